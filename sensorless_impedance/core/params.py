@@ -1,0 +1,286 @@
+"""Every tunable number of the package, declared once with type, default, unit, range and length.
+
+The specs here are the single source of the defaults: the runner builds its configuration from
+them, the ROS nodes declare their parameters (with descriptors) from them, and
+``config/panda.yaml`` must hold the same values (a test checks that).
+
+``validate`` functions raise ``ValueError`` naming the parameter and what is wrong; the previous
+values are never modified (configs are frozen, a change makes a new one).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One parameter: name, default, description (with unit), bounds and fixed length."""
+
+    name: str
+    default: Any
+    description: str
+    low: float | None = None
+    high: float | None = None
+    length: int | None = None  # fixed length of a vector parameter
+    read_only: bool = False
+    choices: tuple | None = None
+
+    @property
+    def kind(self) -> type:
+        d = self.default
+        if isinstance(d, tuple):
+            return tuple
+        return type(d)
+
+    def validate(self, value: Any) -> Any:
+        """Checked and normalised value (tuple of floats for vectors); ValueError otherwise."""
+        n = self.name
+        if self.kind is tuple:
+            if isinstance(value, (str, bytes)) or not hasattr(value, "__len__"):
+                raise ValueError(f"{n}: expected a list of {self.length} numbers, got {value!r}")
+            vals = list(value)
+            if self.length is not None and len(vals) != self.length:
+                raise ValueError(f"{n}: expected {self.length} values, got {len(vals)}")
+            out = []
+            for i, v in enumerate(vals):
+                if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+                    raise ValueError(f"{n}[{i}]: expected a number, got {v!r}")
+                out.append(self._check_number(float(v), f"{n}[{i}]"))
+            return tuple(out)
+        if self.kind is bool:
+            if not isinstance(value, (bool, np.bool_)):
+                raise ValueError(f"{n}: expected true or false, got {value!r}")
+            return bool(value)
+        if self.kind is str:
+            if not isinstance(value, str):
+                raise ValueError(f"{n}: expected a string, got {value!r}")
+            if self.choices is not None and value not in self.choices:
+                raise ValueError(f"{n}: {value!r} is not one of {list(self.choices)}")
+            return value
+        if self.kind is int:
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+                raise ValueError(f"{n}: expected an integer, got {value!r}")
+            return int(self._check_number(int(value), n))
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+            raise ValueError(f"{n}: expected a number, got {value!r}")
+        return self._check_number(float(value), n)
+
+    def _check_number(self, v: float, label: str) -> float:
+        if not math.isfinite(v):
+            raise ValueError(f"{label}: {v} is not finite")
+        if self.low is not None and v < self.low:
+            raise ValueError(f"{label}: {v} is below the minimum {self.low}")
+        if self.high is not None and v > self.high:
+            raise ValueError(f"{label}: {v} is above the maximum {self.high}")
+        return v
+
+
+def _vec(x, n=7) -> tuple:
+    return tuple(float(v) for v in (x if hasattr(x, "__len__") else [x] * n))
+
+
+# --- the specs --------------------------------------------------------------------------------
+CONTROLLER_SPECS: tuple[ParamSpec, ...] = (
+    ParamSpec("mass", _vec([5.0, 5.0, 5.0, 10.0, 10.0, 10.0]),
+              "impedance inertia M per axis [kg, kg, kg, kg m^2, kg m^2, kg m^2]", 1e-3, 1e4, 6),
+    ParamSpec("stiffness", _vec([2000.0, 2000.0, 2000.0, 100.0, 100.0, 100.0]),
+              "impedance stiffness K per axis [N/m x3, Nm/rad x3]", 1.0, 1e5, 6),
+    ParamSpec("damping_ratio", _vec([1.0] * 6),
+              "impedance damping ratio h per axis, D = 2 h sqrt(M K) [-]", 0.05, 10.0, 6),
+    ParamSpec("kp", _vec([1000.0, 1500.0, 1500.0, 1500.0, 400.0, 200.0, 150.0]),
+              "joint PID proportional gains Kp [Nm/rad]", 0.0, 5000.0, 7),
+    ParamSpec("kd", _vec([32.0, 40.0, 30.0, 45.0, 20.0, 20.0, 10.0]),
+              "joint PID derivative gains Kd [Nm s/rad]", 0.0, 200.0, 7),
+    ParamSpec("ki", _vec([15.0, 15.0, 20.0, 40.0, 40.0, 30.0, 40.0]),
+              "joint PID integral gains Ki [Nm/(rad s)]", 0.0, 1000.0, 7),
+    ParamSpec("k_pc", 20.0,
+              "CLIK gain K_pc on the pose error x_imp - x(q_measured) [1/s]; >~60 destabilises "
+              "the loop at 1 kHz", 0.0, 60.0),
+    ParamSpec("k_null", 1.0,
+              "null-space gain pulling q_d to the start configuration [1/s]", 0.0, 50.0),
+    ParamSpec("pinv_damping", 1e-3,
+              "damping lambda of the TCP Jacobian's damped pseudo-inverse [-]", 0.0, 1.0),
+    ParamSpec("compensate_gravity", True,
+              "add g(q) to the command (false when the robot compensates gravity itself, as "
+              "Franka's torque interface does)", read_only=True),
+    ParamSpec("compensate_friction", True, "add the friction model tau_f(qd) to the command"),
+    ParamSpec("armature", _vec(0.0),
+              "rotor inertia added to B(q)'s diagonal in the model [kg m^2]", 0.0, 10.0, 7,
+              read_only=True),
+)
+
+EKF_SPECS: tuple[ParamSpec, ...] = (
+    ParamSpec("process_noise_velocity", _vec(1e-6),
+              "Q block of qd: variance per 1 ms step [(rad/s)^2]", 1e-16, 1.0, 7),
+    ParamSpec("process_noise_position", _vec(1e-12),
+              "Q block of q: variance per step [rad^2]", 1e-20, 1.0, 7),
+    ParamSpec("process_noise_integral", _vec(1e-16),
+              "Q block of int q: variance per step [(rad s)^2]", 1e-24, 1.0, 7),
+    ParamSpec("process_noise_tau_ext", _vec(1e-2),
+              "Q block of tau_ext (random walk): variance per step [Nm^2]", 1e-12, 1e4, 7),
+    ParamSpec("measurement_noise_velocity", _vec(1e-6),
+              "R block of measured qd: variance [(rad/s)^2]", 1e-16, 1.0, 7),
+    ParamSpec("measurement_noise_position", _vec(1e-8),
+              "R block of measured q: variance [rad^2]", 1e-20, 1.0, 7),
+    ParamSpec("initial_covariance_tau_ext", 1.0,
+              "initial variance of the tau_ext state [Nm^2]", 1e-12, 1e6),
+    ParamSpec("armature", _vec(0.0),
+              "rotor inertia in the observer's model [kg m^2]", 0.0, 10.0, 7, read_only=True),
+)
+
+MOMENTUM_SPECS: tuple[ParamSpec, ...] = (
+    ParamSpec("k_o", _vec(50.0), "momentum observer gain K_O per joint [1/s]", 0.1, 1000.0, 7),
+    ParamSpec("armature", _vec(0.0),
+              "rotor inertia in the observer's model [kg m^2]", 0.0, 10.0, 7, read_only=True),
+)
+
+PLANT_SPECS: tuple[ParamSpec, ...] = (
+    ParamSpec("seed", 0, "seed of the measurement noise [-]", 0, 2**31 - 1, read_only=True),
+    ParamSpec("noise_position", 1e-4, "std of the Gaussian noise on measured q [rad]", 0.0, 0.1),
+    ParamSpec("noise_velocity", 1e-3, "std of the noise on measured qd [rad/s]", 0.0, 1.0),
+    ParamSpec("friction_scale", 1.0, "scale of the plant's Gaz friction (1 = the model's) [-]",
+              0.0, 10.0, read_only=True),
+    ParamSpec("link_mass_scale", 1.0,
+              "scale of every link's mass and inertia in the plant (1 = the model's) [-]",
+              0.1, 10.0, read_only=True),
+    ParamSpec("armature", _vec(0.0), "rotor inertia of the plant's joints [kg m^2]", 0.0, 10.0, 7,
+              read_only=True),
+    ParamSpec("payload_mass", 0.0, "mass at the TCP unknown to the model [kg]", 0.0, 5.0,
+              read_only=True),
+    ParamSpec("torque_limits", True, "apply Franka's torque and torque-rate limits"),
+    ParamSpec("gravity_compensation", False,
+              "franka-like: the plant adds g(q) itself, commands exclude gravity", read_only=True),
+    ParamSpec("surface_height", float("nan"),
+              "height [m] of a stiff horizontal table's top in the base frame (nan: no table)",
+              read_only=True),
+)
+
+SPECS: dict[str, tuple[ParamSpec, ...]] = {
+    "controller": CONTROLLER_SPECS,
+    "ekf": EKF_SPECS,
+    "momentum": MOMENTUM_SPECS,
+    "plant": PLANT_SPECS,
+}
+
+
+def spec_defaults(specs: tuple[ParamSpec, ...]) -> dict[str, Any]:
+    return {s.name: s.default for s in specs}
+
+
+def validate(specs: tuple[ParamSpec, ...], values: Mapping[str, Any], *, where: str,
+             base: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """Merge ``values`` over ``base`` (default: the specs' defaults) and validate every field.
+
+    Raises ValueError ``"<where>: <name>: <problem>"``; an unknown name lists the known ones.
+    """
+    by_name = {s.name: s for s in specs}
+    out = dict(base) if base is not None else spec_defaults(specs)
+    for key, value in values.items():
+        spec = by_name.get(key)
+        if spec is None:
+            raise ValueError(f"{where}: unknown parameter {key!r} (known: {sorted(by_name)})")
+        if spec.kind is float and isinstance(value, float) and math.isnan(value) \
+                and math.isnan(spec.default):
+            out[key] = value
+            continue
+        try:
+            out[key] = spec.validate(value)
+        except ValueError as e:
+            raise ValueError(f"{where}: {e}") from None
+    return out
+
+
+def _arrays(d: dict[str, Any]) -> dict[str, Any]:
+    return {k: (np.array(v) if isinstance(v, tuple) else v) for k, v in d.items()}
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Gains of the impedance + position controller (arrays are read-only views)."""
+
+    mass: np.ndarray
+    stiffness: np.ndarray
+    damping_ratio: np.ndarray
+    kp: np.ndarray
+    kd: np.ndarray
+    ki: np.ndarray
+    k_pc: float
+    k_null: float
+    pinv_damping: float
+    compensate_gravity: bool
+    compensate_friction: bool
+    armature: np.ndarray
+
+    @property
+    def damping(self) -> np.ndarray:
+        """D = 2 h sqrt(M K) (6,) [N s/m, Nm s/rad]."""
+        return 2.0 * self.damping_ratio * np.sqrt(self.mass * self.stiffness)
+
+
+@dataclass(frozen=True)
+class EkfConfig:
+    process_noise_velocity: np.ndarray
+    process_noise_position: np.ndarray
+    process_noise_integral: np.ndarray
+    process_noise_tau_ext: np.ndarray
+    measurement_noise_velocity: np.ndarray
+    measurement_noise_position: np.ndarray
+    initial_covariance_tau_ext: float
+    armature: np.ndarray
+
+
+@dataclass(frozen=True)
+class MomentumConfig:
+    k_o: np.ndarray
+    armature: np.ndarray
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    seed: int
+    noise_position: float
+    noise_velocity: float
+    friction_scale: float
+    link_mass_scale: float
+    armature: np.ndarray
+    payload_mass: float
+    torque_limits: bool
+    gravity_compensation: bool
+    surface_height: float
+
+
+_CONFIG_CLASSES = {
+    "controller": ControllerConfig,
+    "ekf": EkfConfig,
+    "momentum": MomentumConfig,
+    "plant": PlantConfig,
+}
+
+
+def make_config(group: str, values: Mapping[str, Any] | None = None, *, where: str | None = None,
+                base=None):
+    """Validated frozen config of ``group`` ('controller', 'ekf', 'momentum', 'plant')."""
+    specs = SPECS[group]
+    base_dict = None if base is None else to_dict(base)
+    checked = validate(specs, values or {}, where=where or group, base=base_dict)
+    cfg = _CONFIG_CLASSES[group](**_arrays(checked))
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if isinstance(v, np.ndarray):
+            v.setflags(write=False)
+    return cfg
+
+
+def to_dict(cfg) -> dict[str, Any]:
+    """Plain values (tuples for vectors) of a config, as YAML and ROS parameters hold them."""
+    out = {}
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        out[f.name] = tuple(float(x) for x in v) if isinstance(v, np.ndarray) else v
+    return out

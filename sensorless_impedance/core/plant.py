@@ -1,0 +1,211 @@
+"""MuJoCo Panda plant at 1 kHz with a franka-like joint torque interface.
+
+Built from the same URDF text as the controller's Pinocchio model
+(:func:`.robot_model.panda_urdf_text`): package:// mesh URIs are resolved to the collision STL
+files, visuals are dropped, static bodies are kept (the TCP body ``panda_hand_tcp`` exists).
+The URDF's joint damping is removed and the joint limits are not simulated as constraints (the
+only constraint forces are contacts, so ``qfrc_constraint`` is the contact torque a joint torque
+sensor would see).
+
+Each :meth:`PandaPlant.step` applies, for one period:
+
+- the command, limited like Franka's (1000 Nm/s rate, then 87/12 Nm magnitude);
+- franka-like gravity compensation when configured (MuJoCo's ``gravcomp``);
+- friction ``-friction_scale * tau_f(qd)`` (Gaz et al.);
+- the external wrench ``h`` (base frame, at the TCP point) of the scripted operator.
+
+Ground truth for that period, as a joint torque sensor would give it:
+``truth_tau_ext = J^T h + qfrc_constraint`` [Nm] and ``truth_wrench`` = h plus the contact
+wrench about the TCP (base frame) [N, Nm].
+Measurements (:meth:`measure`): q, qd with seeded Gaussian noise and ``effort``, the torque the
+motors applied over the last period (command after limits, plus gravity compensation).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+
+import mujoco
+import numpy as np
+
+from .conventions import DT, JOINT_NAMES, N_JOINTS, TAU_MAX, TAU_RATE_MAX, TCP_FRAME
+from .params import PlantConfig
+from .robot_model import friction_torque, panda_description_dir, panda_urdf_text
+
+ARM_BODIES = tuple(f"panda_link{i}" for i in range(1, 8)) + ("panda_hand", "panda_leftfinger",
+                                                              "panda_rightfinger")
+SURFACE_NAME = "surface"
+
+
+def mujoco_urdf_text() -> str:
+    """The shared URDF made loadable by MuJoCo (absolute mesh paths, no visuals)."""
+    mesh_dir = panda_description_dir() / "meshes" / "collision"
+    text = re.sub(r"<visual>.*?</visual>", "", panda_urdf_text(), flags=re.S)
+    text = re.sub(r'filename="package://[^"]*/meshes/collision/([^"]+)"',
+                  lambda m: f'filename="{m.group(1)}"', text)
+    block = (f'<mujoco><compiler meshdir="{mesh_dir}" discardvisual="true" '
+             f'fusestatic="false" balanceinertia="false"/></mujoco>')
+    return re.sub(r"(<robot[^>]*>)", lambda m: m.group(1) + block, text, count=1)
+
+
+def build_mujoco_model(config: PlantConfig, dt: float = DT,
+                       surface_center_xy=(0.35, 0.0)) -> mujoco.MjModel:
+    """Compile the plant's MjModel with the mismatch knobs of ``config`` applied."""
+    spec = mujoco.MjSpec.from_string(mujoco_urdf_text())
+    spec.option.timestep = dt
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_EULER
+    armature = np.broadcast_to(np.asarray(config.armature, float), (N_JOINTS,))
+    for j in spec.joints:
+        j.damping = np.zeros(3)
+        j.frictionloss = 0.0
+        j.limited = mujoco.mjtLimited.mjLIMITED_FALSE
+        j.armature = float(armature[JOINT_NAMES.index(j.name)])
+    for b in spec.bodies:
+        if b.name in ARM_BODIES and config.link_mass_scale != 1.0:
+            b.mass = b.mass * config.link_mass_scale
+            b.fullinertia = np.asarray(b.fullinertia) * config.link_mass_scale
+        if config.gravity_compensation:
+            b.gravcomp = 1.0
+    if config.payload_mass > 0.0:
+        tcp = spec.body(TCP_FRAME)
+        tcp.mass = config.payload_mass
+        tcp.fullinertia = np.array([1e-4, 1e-4, 1e-4, 0.0, 0.0, 0.0]) * config.payload_mass
+        tcp.explicitinertial = True
+        tcp.ipos = np.zeros(3)
+        if config.gravity_compensation:
+            tcp.gravcomp = 1.0
+    # Robot geoms collide with the surface only (no self-collision).
+    for g in spec.geoms:
+        g.contype = 1
+        g.conaffinity = 0
+    if not math.isnan(config.surface_height):
+        half = np.array([0.12, 0.2, 0.05])
+        spec.worldbody.add_geom(
+            name=SURFACE_NAME, type=mujoco.mjtGeom.mjGEOM_BOX, size=half,
+            pos=[surface_center_xy[0], surface_center_xy[1], config.surface_height - half[2]],
+            contype=0, conaffinity=1, solref=[0.002, 1.0], friction=[0.5, 0.005, 0.0001])
+    return spec.compile()
+
+
+class PandaPlant:
+    """The simulated robot. ``reset(q0)`` then alternate ``measure()`` and ``step(tau, h)``."""
+
+    def __init__(self, config: PlantConfig, dt: float = DT):
+        self.config = config
+        self.dt = float(dt)
+        self.model = build_mujoco_model(config, dt)
+        self.data = mujoco.MjData(self.model)
+        if self.model.nv != N_JOINTS:
+            raise ValueError(f"plant has {self.model.nv} dofs, expected {N_JOINTS}")
+        self.tcp_body = self.model.body(TCP_FRAME).id
+        sid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, SURFACE_NAME)
+        self.surface_geom = sid if sid >= 0 else None
+        self.rng = np.random.default_rng(config.seed)
+        self._noise = np.empty((0, 2 * N_JOINTS))
+        self._noise_i = 0
+        self.tau_applied = np.zeros(N_JOINTS)  # command after limits over the last period
+        self.effort = np.zeros(N_JOINTS)
+        self.truth_tau_ext = np.zeros(N_JOINTS)
+        self.truth_wrench = np.zeros(6)
+        self.qfrc_ext = np.zeros(N_JOINTS)
+        self.n_rate_limited = 0
+        self.n_torque_limited = 0
+        self._cf = np.zeros(6)
+        self.step_count = 0
+
+    @property
+    def time(self) -> float:
+        """Simulated time of the current state [s]."""
+        return self.step_count * self.dt
+
+    @property
+    def q(self) -> np.ndarray:
+        """True joint positions (7,) [rad]."""
+        return self.data.qpos
+
+    @property
+    def qd(self) -> np.ndarray:
+        return self.data.qvel
+
+    def reset(self, q0: np.ndarray) -> None:
+        """At rest at q0; the 'previous command' is the torque holding the robot there."""
+        mujoco.mj_resetData(self.model, self.data)
+        self.data.qpos[:] = q0
+        mujoco.mj_forward(self.model, self.data)
+        hold = self.data.qfrc_bias - self.data.qfrc_gravcomp
+        self.tau_applied[:] = 0.0 if self.config.gravity_compensation else hold
+        self.effort[:] = hold
+        self.step_count = 0
+
+    def _next_noise(self) -> np.ndarray:
+        if self._noise_i >= len(self._noise):
+            self._noise = self.rng.standard_normal((1000, 2 * N_JOINTS))
+            self._noise[:, :N_JOINTS] *= self.config.noise_position
+            self._noise[:, N_JOINTS:] *= self.config.noise_velocity
+            self._noise_i = 0
+        row = self._noise[self._noise_i]
+        self._noise_i += 1
+        return row
+
+    def measure(self):
+        """(q, qd, effort) of the current sample: noisy q [rad], qd [rad/s], effort [Nm]."""
+        n = self._next_noise()
+        return self.data.qpos + n[:N_JOINTS], self.data.qvel + n[N_JOINTS:], self.effort.copy()
+
+    def limit_command(self, tau_cmd: np.ndarray) -> np.ndarray:
+        """Franka's limits, rate then magnitude; ValueError for a non-finite or wrong-length command."""
+        tau = np.asarray(tau_cmd, dtype=float)
+        if tau.shape != (N_JOINTS,) or not math.isfinite(float(tau @ tau)):
+            raise ValueError(f"torque command must be 7 finite values [Nm], got {tau_cmd!r}")
+        if not self.config.torque_limits:
+            return tau.copy()
+        step = TAU_RATE_MAX * self.dt
+        rate_limited = np.clip(tau, self.tau_applied - step, self.tau_applied + step)
+        out = np.clip(rate_limited, -TAU_MAX, TAU_MAX)
+        # Counters (cheap: one reduction each).
+        if float(np.abs(rate_limited - tau).max()) > 0.0:
+            self.n_rate_limited += 1
+        if float(np.abs(out - rate_limited).max()) > 0.0:
+            self.n_torque_limited += 1
+        return out
+
+    def step(self, tau_cmd: np.ndarray, wrench: np.ndarray) -> None:
+        """Apply tau_cmd (7,) [Nm] and the external wrench (6,) at the TCP for one period."""
+        m, d = self.model, self.data
+        tau = self.limit_command(tau_cmd)
+        mujoco.mj_step1(m, d)
+        self.qfrc_ext[:] = 0.0
+        p_tcp = d.xpos[self.tcp_body]
+        mujoco.mj_applyFT(m, d, wrench[:3], wrench[3:], p_tcp, self.tcp_body, self.qfrc_ext)
+        d.qfrc_applied[:] = tau - friction_torque(d.qvel, self.config.friction_scale) + self.qfrc_ext
+        mujoco.mj_step2(m, d)
+        self.tau_applied[:] = tau
+        self.effort[:] = tau + d.qfrc_gravcomp
+        self.truth_tau_ext[:] = self.qfrc_ext + d.qfrc_constraint
+        self.truth_wrench[:] = wrench
+        if self.surface_geom is not None and d.ncon:
+            self.truth_wrench += self._contact_wrench(p_tcp)
+        self.step_count += 1
+
+    def _contact_wrench(self, p_tcp: np.ndarray) -> np.ndarray:
+        """Wrench of the surface on the robot about the TCP (base frame)."""
+        m, d = self.model, self.data
+        out = np.zeros(6)
+        for i in range(d.ncon):
+            c = d.contact[i]
+            if self.surface_geom not in (c.geom1, c.geom2):
+                continue
+            mujoco.mj_contactForce(m, d, i, self._cf)
+            frame = c.frame.reshape(3, 3)
+            f = frame.T @ self._cf[:3]  # force of geom1 on geom2, world frame
+            if c.geom2 == self.surface_geom:
+                f = -f  # the robot is geom1: it receives the opposite force
+            out[:3] += f
+            out[3:] += np.cross(c.pos - p_tcp, f)
+        return out
+
+    def tcp_pose(self):
+        """True TCP pose (position (3,), rotation (3, 3)) of the current state."""
+        mujoco.mj_kinematics(self.model, self.data)
+        return self.data.xpos[self.tcp_body].copy(), self.data.xmat[self.tcp_body].reshape(3, 3).copy()

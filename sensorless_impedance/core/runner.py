@@ -1,0 +1,165 @@
+"""Closed loop without ROS: plant, controller, EKF and momentum observers in lockstep at 1 kHz.
+
+Per sample k (stamp t_k = k dt):
+
+1. the plant's measurement y_k = (q_k, qd_k, effort_k);
+2. the controller's command tau_k from y_k and the wrench estimate of sample k-1;
+3. the EKF (predicted with the reference of k-1, updated with y_k) and the momentum observers
+   (with effort_k, the torque applied over [k-1, k]) give the estimates of sample k;
+4. the plant applies tau_k and the operator's wrench h(t_k) over [t_k, t_k+1]; the ground
+   truth of that period is stamped t_k.
+
+Deterministic for a given seed. Which wrench closes the impedance loop is ``wrench_source``:
+'ekf' (default), 'momentum', 'truth' or 'none' (stiff position control).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from .controller import ImpedanceController, jacobian_transpose_pinv
+from .conventions import DT, N_JOINTS
+from .ekf import PaperEKF
+from .momentum_observer import MomentumObserver, momentum_terms
+from .params import ControllerConfig, EkfConfig, MomentumConfig, PlantConfig, make_config
+from .plant import PandaPlant
+from .robot_model import RobotModel
+
+WRENCH_SOURCES = ("ekf", "momentum", "truth", "none")
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    """Everything a closed-loop run needs besides the scenario."""
+
+    controller: ControllerConfig = field(default_factory=lambda: make_config("controller"))
+    ekf: EkfConfig = field(default_factory=lambda: make_config("ekf"))
+    momentum: MomentumConfig = field(default_factory=lambda: make_config("momentum"))
+    plant: PlantConfig = field(default_factory=lambda: make_config("plant"))
+    wrench_source: str = "ekf"
+    momentum_sweep: tuple[float, ...] = (20.0, 50.0, 100.0, 200.0)
+
+    def __post_init__(self):
+        if self.wrench_source not in WRENCH_SOURCES:
+            raise ValueError(f"wrench_source: {self.wrench_source!r} is not one of {list(WRENCH_SOURCES)}")
+
+
+@dataclass
+class RunLog:
+    """Per-sample arrays of a run; row k is sample k (stamp_ns[k] = k dt in ns)."""
+
+    stamp_ns: np.ndarray
+    q: np.ndarray  # measured (N, 7) [rad]
+    qd: np.ndarray  # measured (N, 7) [rad/s]
+    effort: np.ndarray  # (N, 7) [Nm] torque applied over the period before the sample
+    command: np.ndarray  # (N, 7) [Nm]
+    reference: np.ndarray  # (N, 21) [qd_d, q_d, int q_d]
+    truth_tau: np.ndarray  # (N, 7) [Nm]
+    truth_wrench: np.ndarray  # (N, 6)
+    q_true: np.ndarray  # (N, 7) true joint positions [rad]
+    estimates: dict  # prefix -> (tau (N, 7), wrench (N, 6))
+    ekf_nis: np.ndarray  # (N,)
+    n: int = 0
+
+    @classmethod
+    def allocate(cls, n: int, prefixes) -> "RunLog":
+        z = lambda *s: np.zeros((n,) + s)  # noqa: E731
+        return cls(np.zeros(n, dtype=np.int64), z(7), z(7), z(7), z(7), z(21), z(7), z(6), z(7),
+                   {p: (z(7), z(6)) for p in prefixes}, z())
+
+    def trimmed(self) -> "RunLog":
+        n = self.n
+        return RunLog(self.stamp_ns[:n], self.q[:n], self.qd[:n], self.effort[:n],
+                      self.command[:n], self.reference[:n], self.truth_tau[:n],
+                      self.truth_wrench[:n], self.q_true[:n],
+                      {k: (t[:n], w[:n]) for k, (t, w) in self.estimates.items()},
+                      self.ekf_nis[:n], n)
+
+
+def momentum_prefix(k_o: float) -> str:
+    return f"momentum_observer_ko{k_o:g}"
+
+
+class ClosedLoop:
+    """The whole loop; ``wrench_fn(t) -> (6,)`` is the operator's wrench at the TCP [N, Nm]."""
+
+    def __init__(self, settings: RunSettings, wrench_fn: Callable[[float], np.ndarray],
+                 q0: np.ndarray, dt: float = DT):
+        self.settings = settings
+        self.dt = dt
+        self.wrench_fn = wrench_fn
+        c = settings.controller
+        self.model = RobotModel(armature=c.armature)
+        self.plant = PandaPlant(settings.plant, dt)
+        self.plant.reset(np.asarray(q0, dtype=float))
+        self.controller = ImpedanceController(self.model, c, dt)
+        self.ekf = PaperEKF(RobotModel(armature=settings.ekf.armature), settings.ekf,
+                            (c.kp, c.kd, c.ki), dt)
+        mo_model = RobotModel(armature=settings.momentum.armature)
+        self.mo_model = mo_model
+        self.momentum = MomentumObserver(mo_model, settings.momentum.k_o, dt)
+        self.sweep = {momentum_prefix(k): MomentumObserver(mo_model, k, dt)
+                      for k in settings.momentum_sweep}
+        self.k = 0
+        self.h_est = np.zeros(6)
+        self.u_prev = None
+        self.prefixes = ("ekf_observer", "momentum_observer") + tuple(self.sweep)
+
+    def step(self, log: RunLog | None = None) -> None:
+        k, dt = self.k, self.dt
+        plant, s = self.plant, self.settings
+        q, qd, effort = plant.measure()
+        if k == 0:
+            self.controller.reset(q)
+        tau = self.controller.step(q, qd, self.h_est)
+        # Observers of sample k.
+        te_ekf = self.ekf.step(qd, q, self.u_prev)
+        self.u_prev = self.controller.reference()
+        p_mo, beta = momentum_terms(self.mo_model, q, qd)
+        te_mo = self.momentum.step(p_mo, beta, effort)
+        JtInv = jacobian_transpose_pinv(self.model.jacobian(q))
+        h_ekf = JtInv @ te_ekf
+        h_mo = JtInv @ te_mo
+        t = k * dt
+        h_true = self.wrench_fn(t)
+        q_true = plant.q.copy()
+        plant.step(tau, h_true)
+        if s.wrench_source == "ekf":
+            self.h_est = h_ekf
+        elif s.wrench_source == "momentum":
+            self.h_est = h_mo
+        elif s.wrench_source == "truth":
+            self.h_est = plant.truth_wrench.copy()
+        else:
+            self.h_est = np.zeros(6)
+        if log is not None:
+            i = log.n
+            log.stamp_ns[i] = int(round(t * 1e9))
+            log.q[i], log.qd[i], log.effort[i] = q, qd, effort
+            log.command[i] = tau
+            log.reference[i] = self.u_prev
+            log.truth_tau[i] = plant.truth_tau_ext
+            log.truth_wrench[i] = plant.truth_wrench
+            log.q_true[i] = q_true
+            log.ekf_nis[i] = self.ekf.nis
+            log.estimates["ekf_observer"][0][i] = te_ekf
+            log.estimates["ekf_observer"][1][i] = h_ekf
+            log.estimates["momentum_observer"][0][i] = te_mo
+            log.estimates["momentum_observer"][1][i] = h_mo
+            for name, obs in self.sweep.items():
+                r = obs.step(p_mo, beta, effort)
+                log.estimates[name][0][i] = r
+                log.estimates[name][1][i] = JtInv @ r
+            log.n += 1
+        self.k += 1
+
+    def run(self, n_steps: int, progress: Callable[[int], None] | None = None) -> RunLog:
+        log = RunLog.allocate(n_steps, self.prefixes)
+        for i in range(n_steps):
+            self.step(log)
+            if progress is not None and (i + 1) % 1000 == 0:
+                progress(1000)
+        return log.trimmed()
