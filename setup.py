@@ -1,0 +1,34 @@
+"""ament_python packaging of sensorless_impedance (colcon, pip and setup_venv.sh all use it)."""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = "sensorless_impedance"
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    packages=find_packages(exclude=["test"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
+        (f"share/{PACKAGE}", ["package.xml"]),
+        (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml"))),
+        (f"share/{PACKAGE}/config/scenarios", sorted(glob("config/scenarios/*.yaml"))),
+    ],
+    maintainer="Sensorlessimpedance maintainers",
+    maintainer_email="maintainers@users.noreply.sensorlessimpedance.example",
+    description="Sensorless Cartesian impedance control of a position-controlled Franka Panda.",
+    license="Apache-2.0",
+    python_requires=">=3.10",
+    entry_points={
+        "console_scripts": [
+            f"sensorless-impedance = {PACKAGE}.cli:main",
+            f"panda_sim = {PACKAGE}.nodes.panda_sim:main",
+            f"ekf_observer = {PACKAGE}.nodes.ekf_observer:main",
+            f"impedance_controller = {PACKAGE}.nodes.impedance_controller:main",
+            f"recorder = {PACKAGE}.nodes.recorder:main",
+            f"bringup = {PACKAGE}.nodes.bringup:main",
+        ],
+    },
+)
