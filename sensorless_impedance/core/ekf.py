@@ -66,6 +66,7 @@ class PaperEKF:
         self.Q = np.diag(np.concatenate([
             config.process_noise_velocity, config.process_noise_position,
             config.process_noise_integral, config.process_noise_tau_ext]))
+        self._torque_var = np.array(config.process_noise_torque, dtype=float)
         self.R = np.diag(np.concatenate([
             config.measurement_noise_velocity, config.measurement_noise_position]))
 
@@ -135,7 +136,8 @@ class PaperEKF:
     def predict(self, u: np.ndarray) -> None:
         """Time update with the controller's reference u (21,) of the previous sample."""
         self.x, F = self.transition(self.x, u)
-        self.P = F @ self.P @ F.T + self.Q
+        G = F[:, 3 * N:]  # d f / d tau: how a torque disturbance enters the state
+        self.P = F @ self.P @ F.T + self.Q + (G * self._torque_var) @ G.T
         self.x_prior = self.x.copy()
         self.P_prior = self.P.copy()
 

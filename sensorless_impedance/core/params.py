@@ -116,13 +116,18 @@ CONTROLLER_SPECS: tuple[ParamSpec, ...] = (
 )
 
 EKF_SPECS: tuple[ParamSpec, ...] = (
-    ParamSpec("process_noise_velocity", _vec(1e-6),
+    ParamSpec("process_noise_torque", _vec([3.3e-4, 7.2e-4, 6.9e-4, 7.5e-4, 6e-5, 2.4e-5, 1e-5]),
+              "variance per step of the unmodelled joint torque [Nm^2], entering the state "
+              "through d f / d tau (dt B(q)^-1 on qd). Default: 3% of the PID's response to "
+              "the default measurement noise, Kp^2 sigma_q^2 + Kd^2 sigma_qd^2 (tuned on the "
+              "paper scenario)", 0.0, 1e4, 7),
+    ParamSpec("process_noise_velocity", _vec(1e-10),
               "Q block of qd: variance per 1 ms step [(rad/s)^2]", 1e-16, 1.0, 7),
     ParamSpec("process_noise_position", _vec(1e-12),
               "Q block of q: variance per step [rad^2]", 1e-20, 1.0, 7),
     ParamSpec("process_noise_integral", _vec(1e-16),
               "Q block of int q: variance per step [(rad s)^2]", 1e-24, 1.0, 7),
-    ParamSpec("process_noise_tau_ext", _vec(1e-2),
+    ParamSpec("process_noise_tau_ext", _vec([6e-4, 6e-4, 6e-4, 6e-4, 3e-4, 3e-4, 3e-4]),
               "Q block of tau_ext (random walk): variance per step [Nm^2]", 1e-12, 1e4, 7),
     ParamSpec("measurement_noise_velocity", _vec(1e-6),
               "R block of measured qd: variance [(rad/s)^2]", 1e-16, 1.0, 7),
@@ -156,8 +161,8 @@ PLANT_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("torque_limits", True, "apply Franka's torque and torque-rate limits"),
     ParamSpec("gravity_compensation", False,
               "franka-like: the plant adds g(q) itself, commands exclude gravity", read_only=True),
-    ParamSpec("surface_height", float("nan"),
-              "height [m] of a stiff horizontal table's top in the base frame (nan: no table)",
+    ParamSpec("surface", False, "simulate a stiff horizontal table under the TCP", read_only=True),
+    ParamSpec("surface_height", 0.2, "height of the table's top in the base frame [m]", -0.5, 1.5,
               read_only=True),
 )
 
@@ -185,10 +190,6 @@ def validate(specs: tuple[ParamSpec, ...], values: Mapping[str, Any], *, where: 
         spec = by_name.get(key)
         if spec is None:
             raise ValueError(f"{where}: unknown parameter {key!r} (known: {sorted(by_name)})")
-        if spec.kind is float and isinstance(value, float) and math.isnan(value) \
-                and math.isnan(spec.default):
-            out[key] = value
-            continue
         try:
             out[key] = spec.validate(value)
         except ValueError as e:
@@ -225,6 +226,7 @@ class ControllerConfig:
 
 @dataclass(frozen=True)
 class EkfConfig:
+    process_noise_torque: np.ndarray
     process_noise_velocity: np.ndarray
     process_noise_position: np.ndarray
     process_noise_integral: np.ndarray
@@ -252,6 +254,7 @@ class PlantConfig:
     payload_mass: float
     torque_limits: bool
     gravity_compensation: bool
+    surface: bool
     surface_height: float
 
 

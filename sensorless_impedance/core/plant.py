@@ -79,7 +79,7 @@ def build_mujoco_model(config: PlantConfig, dt: float = DT,
     for g in spec.geoms:
         g.contype = 1
         g.conaffinity = 0
-    if not math.isnan(config.surface_height):
+    if config.surface:
         half = np.array([0.12, 0.2, 0.05])
         spec.worldbody.add_geom(
             name=SURFACE_NAME, type=mujoco.mjtGeom.mjGEOM_BOX, size=half,

@@ -16,6 +16,7 @@ Deterministic for a given seed. Which wrench closes the impedance loop is ``wren
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from time import perf_counter_ns
 from typing import Callable
 
 import numpy as np
@@ -107,26 +108,37 @@ class ClosedLoop:
         self.h_est = np.zeros(6)
         self.u_prev = None
         self.prefixes = ("ekf_observer", "momentum_observer") + tuple(self.sweep)
+        #: Optional (n_steps, 4) array: when set, step k writes the wall time [ns] spent in the
+        #: controller, the EKF, the momentum observer and the plant (for the benchmark).
+        self.timings: np.ndarray | None = None
 
     def step(self, log: RunLog | None = None) -> None:
         k, dt = self.k, self.dt
         plant, s = self.plant, self.settings
+        timings = self.timings
         q, qd, effort = plant.measure()
         if k == 0:
             self.controller.reset(q)
+        t0 = perf_counter_ns()
         tau = self.controller.step(q, qd, self.h_est)
+        t1 = perf_counter_ns()
         # Observers of sample k.
         te_ekf = self.ekf.step(qd, q, self.u_prev)
+        t2 = perf_counter_ns()
         self.u_prev = self.controller.reference()
         p_mo, beta = momentum_terms(self.mo_model, q, qd)
         te_mo = self.momentum.step(p_mo, beta, effort)
+        t3 = perf_counter_ns()
         JtInv = jacobian_transpose_pinv(self.model.jacobian(q))
         h_ekf = JtInv @ te_ekf
         h_mo = JtInv @ te_mo
         t = k * dt
         h_true = self.wrench_fn(t)
         q_true = plant.q.copy()
+        t4 = perf_counter_ns()
         plant.step(tau, h_true)
+        if timings is not None and k < len(timings):
+            timings[k] = (t1 - t0, t2 - t1, t3 - t2, perf_counter_ns() - t4)
         if s.wrench_source == "ekf":
             self.h_est = h_ekf
         elif s.wrench_source == "momentum":

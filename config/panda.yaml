@@ -1,0 +1,84 @@
+# Parameters of every node of sensorless_impedance, in ROS 2 params-file format:
+#   ros2 run sensorless_impedance NODE --ros-args --params-file config/panda.yaml
+# The values equal the code's defaults (sensorless_impedance/core/params.py; a test checks
+# it). Regenerate with: sensorless-impedance params-file > config/panda.yaml
+
+impedance_controller:
+  ros__parameters:
+    # impedance inertia M per axis [kg, kg, kg, kg m^2, kg m^2, kg m^2]
+    mass: [5.0, 5.0, 5.0, 10.0, 10.0, 10.0]
+    # impedance stiffness K per axis [N/m x3, Nm/rad x3]
+    stiffness: [2000.0, 2000.0, 2000.0, 100.0, 100.0, 100.0]
+    # impedance damping ratio h per axis, D = 2 h sqrt(M K) [-]
+    damping_ratio: [1.0, 1.0, 1.0, 1.0, 1.0, 1.0]
+    # joint PID proportional gains Kp [Nm/rad]
+    kp: [1000.0, 1500.0, 1500.0, 1500.0, 400.0, 200.0, 150.0]
+    # joint PID derivative gains Kd [Nm s/rad]
+    kd: [32.0, 40.0, 30.0, 45.0, 20.0, 20.0, 10.0]
+    # joint PID integral gains Ki [Nm/(rad s)]
+    ki: [15.0, 15.0, 20.0, 40.0, 40.0, 30.0, 40.0]
+    # CLIK gain K_pc on the pose error x_imp - x(q_measured) [1/s]; >~60 destabilises the loop at 1 kHz
+    k_pc: 20.0
+    # null-space gain pulling q_d to the start configuration [1/s]
+    k_null: 1.0
+    # damping lambda of the TCP Jacobian's damped pseudo-inverse [-]
+    pinv_damping: 0.001
+    # add g(q) to the command (false when the robot compensates gravity itself, as Franka's torque interface does) (read-only)
+    compensate_gravity: true
+    # add the friction model tau_f(qd) to the command
+    compensate_friction: true
+    # rotor inertia added to B(q)'s diagonal in the model [kg m^2] (read-only)
+    armature: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+
+ekf_observer:
+  ros__parameters:
+    # variance per step of the unmodelled joint torque [Nm^2], entering the state through d f / d tau (dt B(q)^-1 on qd). Default: 3% of the PID's response to the default measurement noise, Kp^2 sigma_q^2 + Kd^2 sigma_qd^2 (tuned on the paper scenario)
+    process_noise_torque: [0.00033, 0.00072, 0.00069, 0.00075, 6.0e-05, 2.4e-05, 1.0e-05]
+    # Q block of qd: variance per 1 ms step [(rad/s)^2]
+    process_noise_velocity: [1.0e-10, 1.0e-10, 1.0e-10, 1.0e-10, 1.0e-10, 1.0e-10, 1.0e-10]
+    # Q block of q: variance per step [rad^2]
+    process_noise_position: [1.0e-12, 1.0e-12, 1.0e-12, 1.0e-12, 1.0e-12, 1.0e-12, 1.0e-12]
+    # Q block of int q: variance per step [(rad s)^2]
+    process_noise_integral: [1.0e-16, 1.0e-16, 1.0e-16, 1.0e-16, 1.0e-16, 1.0e-16, 1.0e-16]
+    # Q block of tau_ext (random walk): variance per step [Nm^2]
+    process_noise_tau_ext: [0.0006, 0.0006, 0.0006, 0.0006, 0.0003, 0.0003, 0.0003]
+    # R block of measured qd: variance [(rad/s)^2]
+    measurement_noise_velocity: [1.0e-06, 1.0e-06, 1.0e-06, 1.0e-06, 1.0e-06, 1.0e-06, 1.0e-06]
+    # R block of measured q: variance [rad^2]
+    measurement_noise_position: [1.0e-08, 1.0e-08, 1.0e-08, 1.0e-08, 1.0e-08, 1.0e-08, 1.0e-08]
+    # initial variance of the tau_ext state [Nm^2]
+    initial_covariance_tau_ext: 1.0
+    # rotor inertia in the observer's model [kg m^2] (read-only)
+    armature: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+
+momentum_observer:
+  ros__parameters:
+    # momentum observer gain K_O per joint [1/s]
+    k_o: [50.0, 50.0, 50.0, 50.0, 50.0, 50.0, 50.0]
+    # rotor inertia in the observer's model [kg m^2] (read-only)
+    armature: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+
+panda_sim:
+  ros__parameters:
+    # seed of the measurement noise [-] (read-only)
+    seed: 0
+    # std of the Gaussian noise on measured q [rad]
+    noise_position: 0.0001
+    # std of the noise on measured qd [rad/s]
+    noise_velocity: 0.001
+    # scale of the plant's Gaz friction (1 = the model's) [-] (read-only)
+    friction_scale: 1.0
+    # scale of every link's mass and inertia in the plant (1 = the model's) [-] (read-only)
+    link_mass_scale: 1.0
+    # rotor inertia of the plant's joints [kg m^2] (read-only)
+    armature: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    # mass at the TCP unknown to the model [kg] (read-only)
+    payload_mass: 0.0
+    # apply Franka's torque and torque-rate limits
+    torque_limits: true
+    # franka-like: the plant adds g(q) itself, commands exclude gravity (read-only)
+    gravity_compensation: false
+    # simulate a stiff horizontal table under the TCP (read-only)
+    surface: false
+    # height of the table's top in the base frame [m] (read-only)
+    surface_height: 0.2

@@ -1,0 +1,111 @@
+"""The simulated experiment: scenario -> closed loop -> bag -> metrics and figures (no ROS)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from .core.config_file import load_params_file
+from .core.operator import ScriptedOperator, load_scenario
+from .core.params import make_config
+from .core.recording import config_yaml_text, write_run_bag
+from .core.resources import config_dir
+from .core.runner import ClosedLoop, RunSettings
+
+
+def default_params_file() -> Path | None:
+    """config/panda.yaml where the package finds its config folder, or None."""
+    try:
+        path = config_dir() / "panda.yaml"
+    except FileNotFoundError:
+        return None
+    return path if path.is_file() else None
+
+
+def build_settings(params_file: str | Path | None = None, *, seed: int | None = None,
+                   wrench_source: str = "ekf", scenario=None) -> RunSettings:
+    """RunSettings from a params file (default: the package's config/panda.yaml) and overrides."""
+    path = Path(params_file) if params_file is not None else default_params_file()
+    groups = load_params_file(path) if path is not None else {}
+    plant_values = dict(groups.get("plant", {}))
+    if seed is not None:
+        plant_values["seed"] = int(seed)
+    if scenario is not None and scenario.surface:
+        plant_values["surface"] = True
+        plant_values["surface_height"] = float(scenario.surface["height"])
+    return RunSettings(
+        controller=make_config("controller", groups.get("controller")),
+        ekf=make_config("ekf", groups.get("ekf")),
+        momentum=make_config("momentum", groups.get("momentum")),
+        plant=make_config("plant", plant_values),
+        wrench_source=wrench_source,
+    )
+
+
+def _clear_previous(out: Path) -> None:
+    """Remove what a previous experiment wrote to ``out`` (its bag, metrics and figures)."""
+    bag = out / "bag"
+    if bag.is_dir() and (bag / "metadata.yaml").is_file():
+        shutil.rmtree(bag)
+    elif bag.exists():
+        raise FileExistsError(f"{bag} exists and is not a bag written by this tool; remove it")
+
+
+def run_experiment(scenario: str = "paper", *, duration: float | None = None, seed: int = 0,
+                   out_dir: str | Path = "results", params_file: str | Path | None = None,
+                   wrench_source: str = "ekf", progress: bool = True) -> dict:
+    """Run the closed loop on a scenario, write DIR/bag, DIR/metrics.json and the figures.
+
+    Returns the metrics dict, with ``run`` timing figures added.
+    """
+    from .analysis import analyze_bag
+
+    sc = load_scenario(scenario)
+    settings = build_settings(params_file, seed=seed, wrench_source=wrench_source, scenario=sc)
+    duration = sc.duration if duration is None else float(duration)
+    if not duration > 0.0:
+        raise ValueError(f"duration must be positive [s], got {duration}")
+    n_steps = int(round(duration / 1e-3))
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    _clear_previous(out)
+
+    operator = ScriptedOperator(sc)
+    loop = ClosedLoop(settings, lambda t: operator.wrench(t).copy(), np.array(sc.initial_configuration))
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n_steps, unit="step", unit_scale=True, desc=f"{sc.name} ({duration:g} s)")
+    t0 = time.perf_counter()
+    log = loop.run(n_steps, progress=bar.update if bar is not None else None)
+    t_loop = time.perf_counter() - t0
+    if bar is not None:
+        bar.close()
+    counts = write_run_bag(log, out / "bag", config_yaml_text(settings))
+    t_total = time.perf_counter() - t0
+    metrics = analyze_bag(out / "bag", out_dir=out)
+    metrics["run"] = {
+        "scenario": sc.name,
+        "duration_s": duration,
+        "seed": seed,
+        "wrench_source": wrench_source,
+        "loop_wall_s": t_loop,
+        "loop_and_recording_wall_s": t_total,
+        "realtime_factor": duration / t_total,
+        "messages": sum(counts.values()),
+        "rate_limited_steps": loop.plant.n_rate_limited,
+        "torque_limited_steps": loop.plant.n_torque_limited,
+    }
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    return metrics
+
+
+def ekf_settings_with(settings: RunSettings, **ekf_values) -> RunSettings:
+    """A copy of settings with some EKF parameters changed (for studies)."""
+    return replace(settings, ekf=make_config("ekf", ekf_values, base=settings.ekf))
