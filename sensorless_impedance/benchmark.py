@@ -17,7 +17,7 @@ def _stats_us(ns: np.ndarray) -> dict:
 
 def run_benchmark(seconds: float = 10.0, scenario: str = "paper") -> dict:
     from .core.operator import ScriptedOperator, load_scenario
-    from .core.recording import config_yaml_text, write_run_bag
+    from .core.recording import BagStream, config_yaml_text
     from .core.runner import ClosedLoop
     from .experiment import build_settings
 
@@ -27,12 +27,14 @@ def run_benchmark(seconds: float = 10.0, scenario: str = "paper") -> dict:
     op = ScriptedOperator(sc)
     loop = ClosedLoop(settings, lambda t: op.wrench(t).copy(), np.array(sc.initial_configuration))
     loop.timings = np.zeros((n, 4), dtype=np.int64)
-    t0 = time.perf_counter()
-    log = loop.run(n)
-    t_loop = time.perf_counter() - t0
     with tempfile.TemporaryDirectory() as tmp:
-        write_run_bag(log, Path(tmp) / "bag", config_yaml_text(settings))
-    t_total = time.perf_counter() - t0
+        # As the experiment does: the bag is written by a second process while the loop runs.
+        t0 = time.perf_counter()
+        stream = BagStream(Path(tmp) / "bag", loop.prefixes, config_yaml_text(settings))
+        loop.run(n, on_block=stream.send)
+        t_loop = time.perf_counter() - t0
+        stream.close()
+        t_total = time.perf_counter() - t0
     tm = loop.timings[1:]  # the first step initialises
     names = ("controller", "ekf", "momentum", "plant")
     stats = {name: _stats_us(tm[:, i]) for i, name in enumerate(names)}
@@ -57,6 +59,7 @@ def format_benchmark(r: dict) -> str:
         lines.append(f"{name:12s} {r[key]:12.1f} {r['p99_us'][name]:10.1f} "
                      f"{100 * r['budget_share'][name]:7.1f}%")
     lines.append(f"whole loop step {r['loop_step_us']:.1f} us (all observers, logging)")
-    lines.append(f"real-time factor {r['realtime_factor_loop']:.2f} loop only, "
-                 f"{r['realtime_factor']:.2f} with recording ({r['simulated_s']:g} s simulated)")
+    lines.append(f"real-time factor {r['realtime_factor_loop']:.2f} until the loop ends, "
+                 f"{r['realtime_factor']:.2f} until the bag is closed ({r['simulated_s']:g} s "
+                 f"simulated; the bag is written by a second process during the loop)")
     return "\n".join(lines)

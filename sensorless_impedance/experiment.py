@@ -13,7 +13,7 @@ import numpy as np
 from .core.config_file import load_params_file
 from .core.operator import ScriptedOperator, load_scenario
 from .core.params import make_config
-from .core.recording import config_yaml_text, write_run_bag
+from .core.recording import BagStream, config_yaml_text
 from .core.resources import config_dir
 from .core.runner import ClosedLoop, RunSettings
 
@@ -83,11 +83,13 @@ def run_experiment(scenario: str = "paper", *, duration: float | None = None, se
 
         bar = tqdm(total=n_steps, unit="step", unit_scale=True, desc=f"{sc.name} ({duration:g} s)")
     t0 = time.perf_counter()
-    log = loop.run(n_steps, progress=bar.update if bar is not None else None)
+    stream = BagStream(out / "bag", loop.prefixes, config_yaml_text(settings))
+    log = loop.run(n_steps, progress=bar.update if bar is not None else None,
+                   on_block=stream.send)
     t_loop = time.perf_counter() - t0
     if bar is not None:
         bar.close()
-    counts = write_run_bag(log, out / "bag", config_yaml_text(settings))
+    counts = stream.close()
     t_total = time.perf_counter() - t0
     metrics = analyze_bag(out / "bag", out_dir=out)
     metrics["run"] = {

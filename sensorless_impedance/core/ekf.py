@@ -66,6 +66,7 @@ class PaperEKF:
         self.Q = np.diag(np.concatenate([
             config.process_noise_velocity, config.process_noise_position,
             config.process_noise_integral, config.process_noise_tau_ext]))
+        self._q_diag = np.diag(self.Q).copy()
         self._torque_var = np.array(config.process_noise_torque, dtype=float)
         self.R = np.diag(np.concatenate([
             config.measurement_noise_velocity, config.measurement_noise_position]))
@@ -137,9 +138,13 @@ class PaperEKF:
         """Time update with the controller's reference u (21,) of the previous sample."""
         self.x, F = self.transition(self.x, u)
         G = F[:, 3 * N:]  # d f / d tau: how a torque disturbance enters the state
-        self.P = F @ self.P @ F.T + self.Q + (G * self._torque_var) @ G.T
-        self.x_prior = self.x.copy()
-        self.P_prior = self.P.copy()
+        P = F @ self.P @ F.T
+        P += (G * self._torque_var) @ G.T
+        P.flat[:: NX + 1] += self._q_diag  # Q is diagonal
+        self.P = P
+        # New arrays each step (update() does not modify them in place): no copies needed.
+        self.x_prior = self.x
+        self.P_prior = P
 
     def update(self, z: np.ndarray) -> None:
         """Measurement update with z = [qd, q] (14,), Joseph form."""
@@ -154,10 +159,15 @@ class PaperEKF:
         self.K = sol[:, :NX].T
         self.nis = float(self.y @ sol[:, NX])
         self.x = self.x + self.K @ self.y
-        IKH = self._I.copy()
-        IKH[:, :NZ] -= self.K
-        self.P = IKH @ P @ IKH.T + self.K @ self.R @ self.K.T
-        self.P = 0.5 * (self.P + self.P.T)
+        # Joseph form (I - K H) P (I - K H)^T + K R K^T, written with H = [I_14 0]:
+        # = P - K (H P) - (K (H P))^T + K S K^T, valid for any gain K.
+        KHP = self.K @ P[:NZ, :]
+        Pn = P - KHP
+        Pn -= KHP.T
+        Pn += (self.K @ self.S) @ self.K.T
+        Pn += Pn.T
+        Pn *= 0.5
+        self.P = Pn
 
     def step(self, qd: np.ndarray, q: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
         """One sample: predict with the previous reference, update with [qd, q]; tau_ext (7,)."""

@@ -28,19 +28,32 @@ def momentum_terms(model: RobotModel, q: np.ndarray, qd: np.ndarray):
 
 
 class MomentumObserver:
-    """``step(p, beta, tau_m)`` -> residual r (7,) [Nm], the estimate of tau_ext."""
+    """``step(p, beta, tau_m)`` -> residual r (7,) [Nm], the estimate of tau_ext.
+
+    ``k_o`` may be a scalar, a (7,) per-joint gain, or an (m, 7) bank of gains: then m
+    observers run in one vectorised step on the same data and r is (m, 7).
+    """
 
     def __init__(self, model: RobotModel, k_o, dt: float):
         self.model = model
         self.dt = float(dt)
+        self.r = None
         self.set_gain(k_o)
-        self.r = np.zeros(N_JOINTS)
-        self.integral = np.zeros(N_JOINTS)
+        self.r = np.zeros(self.k_o.shape)
+        self.integral = np.zeros(self.k_o.shape)
         self.p0: np.ndarray | None = None
         self._beta_prev = np.zeros(N_JOINTS)
 
     def set_gain(self, k_o) -> None:
-        self.k_o = np.broadcast_to(np.asarray(k_o, dtype=float), (N_JOINTS,)).copy()
+        k = np.asarray(k_o, dtype=float)
+        shape = k.shape if k.ndim == 2 else (N_JOINTS,)
+        if k.ndim == 2 and k.shape[1] != N_JOINTS:
+            raise ValueError(f"k_o: expected (m, {N_JOINTS}) gains, got shape {k.shape}")
+        self.k_o = np.broadcast_to(k, shape).copy()
+        if not np.all(self.k_o > 0.0):
+            raise ValueError(f"k_o: gains must be positive [1/s], got {self.k_o.tolist()}")
+        if getattr(self, "r", None) is not None and self.r.shape != shape:
+            raise ValueError(f"k_o: shape {shape} differs from the running observer's")
 
     def reset(self) -> None:
         self.r[:] = 0.0

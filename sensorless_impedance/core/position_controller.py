@@ -25,6 +25,9 @@ from .robot_model import RobotModel
 from .rotations import log_so3
 
 
+_NEG_TAU_MAX = -TAU_MAX
+
+
 def damped_pinv(J: np.ndarray, damping: float) -> np.ndarray:
     """J^T (J J^T + damping^2 I)^-1 for a (6, n) Jacobian."""
     JJt = J @ J.T
@@ -34,10 +37,13 @@ def damped_pinv(J: np.ndarray, damping: float) -> np.ndarray:
 
 def clip_torque(tau: np.ndarray, tau_prev: np.ndarray | None, dt: float) -> np.ndarray:
     """Clip to Franka's joint torque limits and, given the previous command, its rate limit."""
+    out = np.minimum(tau, TAU_MAX)
+    np.maximum(out, _NEG_TAU_MAX, out=out)
     if tau_prev is not None:
         step = TAU_RATE_MAX * dt
-        tau = np.clip(tau, tau_prev - step, tau_prev + step)
-    return np.clip(tau, -TAU_MAX, TAU_MAX)
+        np.minimum(out, tau_prev + step, out=out)
+        np.maximum(out, tau_prev - step, out=out)
+    return out
 
 
 class PositionController:

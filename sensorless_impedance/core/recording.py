@@ -1,10 +1,14 @@
 """Write a closed-loop run (:class:`.runner.RunLog`) as a rosbag2 MCAP bag, with the topics of
 the ROS graph (see :class:`.conventions.Topics`). Every message computed from joint-state
 sample k carries that sample's stamp (simulated time), which is also its log time.
+
+:class:`BagStream` writes the bag in a second process while the loop runs (the machine has two
+cores; encoding and MCAP writing cost about as much as the loop itself), fed block by block.
 """
 
 from __future__ import annotations
 
+import multiprocessing as mp
 from pathlib import Path
 
 import numpy as np
@@ -12,42 +16,116 @@ import numpy as np
 from .bag import CONFIG_KEY, CONFIG_RECORD, BagWriter
 from .cdr import Float64MultiArrayEncoder, JointStateEncoder, MsgType, WrenchStampedEncoder
 from .conventions import BASE_FRAME, JOINT_NAMES, Topics
-from .runner import RunLog
 
 
-def write_run_bag(log: RunLog, directory: str | Path, config_yaml: str = "",
-                  compression: str = "zstd") -> dict[str, int]:
-    """Write ``log`` to the bag directory; returns the message count per topic."""
-    js = JointStateEncoder(JOINT_NAMES, "")
-    wr = WrenchStampedEncoder(BASE_FRAME)
-    arr7 = Float64MultiArrayEncoder(7)
-    arr21 = Float64MultiArrayEncoder(21)
-    meta = {CONFIG_RECORD: {CONFIG_KEY: config_yaml}} if config_yaml else None
-    with BagWriter(directory, compression=compression, metadata=meta) as bag:
-        bag.add_topic(Topics.JOINT_STATES, MsgType.JOINT_STATE)
-        bag.add_topic(Topics.EFFORT_COMMAND, MsgType.FLOAT64_MULTI_ARRAY)
-        bag.add_topic(Topics.REFERENCE, MsgType.FLOAT64_MULTI_ARRAY)
-        bag.add_topic(Topics.TRUTH_TORQUES, MsgType.JOINT_STATE)
-        bag.add_topic(Topics.TRUTH_WRENCH, MsgType.WRENCH_STAMPED)
-        for prefix in log.estimates:
-            bag.add_topic(Topics.estimate_torques(prefix), MsgType.JOINT_STATE)
-            bag.add_topic(Topics.estimate_wrench(prefix), MsgType.WRENCH_STAMPED)
+class RunBagWriter:
+    """A bag with the run topics; ``write_rows(rows)`` appends a block of samples.
+
+    Args:
+        directory: the bag directory (created; refused if not empty).
+        prefixes: observer prefix -> whether its wrench topic is written.
+        config_yaml: the run's configuration, stored as an MCAP metadata record.
+    """
+
+    def __init__(self, directory: str | Path, prefixes: dict, config_yaml: str = "",
+                 compression: str = "zstd"):
+        self._js = JointStateEncoder(JOINT_NAMES, "")
+        self._wr = WrenchStampedEncoder(BASE_FRAME)
+        self._arr7 = Float64MultiArrayEncoder(7)
+        self._arr21 = Float64MultiArrayEncoder(21)
+        meta = {CONFIG_RECORD: {CONFIG_KEY: config_yaml}} if config_yaml else None
+        self.bag = BagWriter(directory, compression=compression, metadata=meta)
+        b = self.bag
+        b.add_topic(Topics.JOINT_STATES, MsgType.JOINT_STATE)
+        b.add_topic(Topics.EFFORT_COMMAND, MsgType.FLOAT64_MULTI_ARRAY)
+        b.add_topic(Topics.REFERENCE, MsgType.FLOAT64_MULTI_ARRAY)
+        b.add_topic(Topics.TRUTH_TORQUES, MsgType.JOINT_STATE)
+        b.add_topic(Topics.TRUTH_WRENCH, MsgType.WRENCH_STAMPED)
+        self.prefixes = dict(prefixes)
+        for prefix, has_wrench in self.prefixes.items():
+            b.add_topic(Topics.estimate_torques(prefix), MsgType.JOINT_STATE)
+            if has_wrench:
+                b.add_topic(Topics.estimate_wrench(prefix), MsgType.WRENCH_STAMPED)
+
+    def write_rows(self, rows) -> None:
+        """Append the samples of ``rows`` (a RunLog or its block)."""
+        write, js, wr = self.bag.write, self._js, self._wr
+        arr7, arr21 = self._arr7, self._arr21
         est = [(Topics.estimate_torques(p), Topics.estimate_wrench(p), tau, w)
-               for p, (tau, w) in log.estimates.items()]
-        write = bag.write
-        for i in range(log.n):
-            t = int(log.stamp_ns[i])
-            write(Topics.JOINT_STATES, js.encode(t, log.q[i], log.qd[i], log.effort[i]), t)
-            write(Topics.EFFORT_COMMAND, arr7.encode(log.command[i]), t)
-            write(Topics.REFERENCE, arr21.encode(log.reference[i]), t)
-            write(Topics.TRUTH_TORQUES, js.encode(t, None, None, log.truth_tau[i]), t)
-            tw = log.truth_wrench[i]
+               for p, (tau, w) in rows.estimates.items()]
+        for i in range(rows.n):
+            t = int(rows.stamp_ns[i])
+            write(Topics.JOINT_STATES, js.encode(t, rows.q[i], rows.qd[i], rows.effort[i]), t)
+            write(Topics.EFFORT_COMMAND, arr7.encode(rows.command[i]), t)
+            write(Topics.REFERENCE, arr21.encode(rows.reference[i]), t)
+            write(Topics.TRUTH_TORQUES, js.encode(t, None, None, rows.truth_tau[i]), t)
+            tw = rows.truth_wrench[i]
             write(Topics.TRUTH_WRENCH, wr.encode(t, tw[:3], tw[3:]), t)
             for topic_tau, topic_w, tau, w in est:
                 write(topic_tau, js.encode(t, None, None, tau[i]), t)
-                write(topic_w, wr.encode(t, w[i, :3], w[i, 3:]), t)
-        counts = dict(bag.counts)
+                if w is not None:
+                    write(topic_w, wr.encode(t, w[i, :3], w[i, 3:]), t)
+
+    def close(self) -> dict[str, int]:
+        self.bag.close()
+        return dict(self.bag.counts)
+
+
+def write_run_bag(log, directory: str | Path, config_yaml: str = "",
+                  compression: str = "zstd") -> dict[str, int]:
+    """Write a whole RunLog to a bag directory; returns the message count per topic."""
+    prefixes = {p: w is not None for p, (_, w) in log.estimates.items()}
+    writer = RunBagWriter(directory, prefixes, config_yaml, compression)
+    try:
+        writer.write_rows(log)
+    finally:
+        counts = writer.close()
     return counts
+
+
+def _stream_main(conn, directory, prefixes, config_yaml, compression) -> None:
+    """Child process: write every block received until None, then send the counts back."""
+    try:
+        writer = RunBagWriter(directory, prefixes, config_yaml, compression)
+        while True:
+            rows = conn.recv()
+            if rows is None:
+                break
+            writer.write_rows(rows)
+        conn.send(("ok", writer.close()))
+    except BaseException as e:  # report any failure to the parent, which raises it
+        conn.send(("error", f"{type(e).__name__}: {e}"))
+    finally:
+        conn.close()
+
+
+class BagStream:
+    """Writes a run's bag in a separate process; ``send(rows)`` per block, ``close()`` at the end.
+
+    The blocks are copied (pickled) to the writer, so the loop never waits for the disk.
+    """
+
+    def __init__(self, directory: str | Path, prefixes: dict, config_yaml: str = "",
+                 compression: str = "zstd"):
+        ctx = mp.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_stream_main, daemon=True,
+                                 args=(child, str(directory), dict(prefixes), config_yaml,
+                                       compression))
+        self._proc.start()
+        child.close()
+
+    def send(self, rows) -> None:
+        self._conn.send(rows)
+
+    def close(self) -> dict[str, int]:
+        """Wait for the writer; returns the counts per topic or raises what went wrong."""
+        self._conn.send(None)
+        status, payload = self._conn.recv()
+        self._proc.join()
+        if status != "ok":
+            raise RuntimeError(f"bag writer process failed: {payload}")
+        return payload
 
 
 def config_yaml_text(settings) -> str:

@@ -61,23 +61,29 @@ class RunLog:
     truth_tau: np.ndarray  # (N, 7) [Nm]
     truth_wrench: np.ndarray  # (N, 6)
     q_true: np.ndarray  # (N, 7) true joint positions [rad]
-    estimates: dict  # prefix -> (tau (N, 7), wrench (N, 6))
+    estimates: dict  # prefix -> (tau (N, 7), wrench (N, 6) or None)
     ekf_nis: np.ndarray  # (N,)
     n: int = 0
 
     @classmethod
-    def allocate(cls, n: int, prefixes) -> "RunLog":
+    def allocate(cls, n: int, prefixes: dict) -> "RunLog":
+        """Arrays for n samples; ``prefixes`` maps observer prefix -> whether it has a wrench."""
         z = lambda *s: np.zeros((n,) + s)  # noqa: E731
         return cls(np.zeros(n, dtype=np.int64), z(7), z(7), z(7), z(7), z(21), z(7), z(6), z(7),
-                   {p: (z(7), z(6)) for p in prefixes}, z())
+                   {p: (z(7), z(6) if has_w else None) for p, has_w in prefixes.items()}, z())
+
+    def rows(self, start: int, stop: int) -> "RunLog":
+        """Samples [start, stop) as a RunLog of views."""
+        sl = slice(start, stop)
+        return RunLog(self.stamp_ns[sl], self.q[sl], self.qd[sl], self.effort[sl],
+                      self.command[sl], self.reference[sl], self.truth_tau[sl],
+                      self.truth_wrench[sl], self.q_true[sl],
+                      {k: (t[sl], None if w is None else w[sl])
+                       for k, (t, w) in self.estimates.items()},
+                      self.ekf_nis[sl], stop - start)
 
     def trimmed(self) -> "RunLog":
-        n = self.n
-        return RunLog(self.stamp_ns[:n], self.q[:n], self.qd[:n], self.effort[:n],
-                      self.command[:n], self.reference[:n], self.truth_tau[:n],
-                      self.truth_wrench[:n], self.q_true[:n],
-                      {k: (t[:n], w[:n]) for k, (t, w) in self.estimates.items()},
-                      self.ekf_nis[:n], n)
+        return self.rows(0, self.n)
 
 
 def momentum_prefix(k_o: float) -> str:
@@ -101,13 +107,17 @@ class ClosedLoop:
                             (c.kp, c.kd, c.ki), dt)
         mo_model = RobotModel(armature=settings.momentum.armature)
         self.mo_model = mo_model
-        self.momentum = MomentumObserver(mo_model, settings.momentum.k_o, dt)
-        self.sweep = {momentum_prefix(k): MomentumObserver(mo_model, k, dt)
-                      for k in settings.momentum_sweep}
+        # Row 0: the configured observer; rows 1..: the K_O sweep, one vectorised bank.
+        self.sweep = tuple(momentum_prefix(k) for k in settings.momentum_sweep)
+        gains = np.vstack([settings.momentum.k_o]
+                          + [np.full(N_JOINTS, k) for k in settings.momentum_sweep])
+        self.momentum = MomentumObserver(mo_model, gains, dt)
         self.k = 0
         self.h_est = np.zeros(6)
         self.u_prev = None
-        self.prefixes = ("ekf_observer", "momentum_observer") + tuple(self.sweep)
+        #: Observer prefix -> whether its wrench is logged (not for the K_O sweep).
+        self.prefixes = {"ekf_observer": True, "momentum_observer": True,
+                         **{name: False for name in self.sweep}}
         #: Optional (n_steps, 4) array: when set, step k writes the wall time [ns] spent in the
         #: controller, the EKF, the momentum observer and the plant (for the benchmark).
         self.timings: np.ndarray | None = None
@@ -127,7 +137,8 @@ class ClosedLoop:
         t2 = perf_counter_ns()
         self.u_prev = self.controller.reference()
         p_mo, beta = momentum_terms(self.mo_model, q, qd)
-        te_mo = self.momentum.step(p_mo, beta, effort)
+        r_bank = self.momentum.step(p_mo, beta, effort)
+        te_mo = r_bank[0]
         t3 = perf_counter_ns()
         JtInv = jacobian_transpose_pinv(self.model.jacobian(q))
         h_ekf = JtInv @ te_ekf
@@ -161,17 +172,23 @@ class ClosedLoop:
             log.estimates["ekf_observer"][1][i] = h_ekf
             log.estimates["momentum_observer"][0][i] = te_mo
             log.estimates["momentum_observer"][1][i] = h_mo
-            for name, obs in self.sweep.items():
-                r = obs.step(p_mo, beta, effort)
-                log.estimates[name][0][i] = r
-                log.estimates[name][1][i] = JtInv @ r
+            for j, name in enumerate(self.sweep, start=1):
+                log.estimates[name][0][i] = r_bank[j]
             log.n += 1
         self.k += 1
 
-    def run(self, n_steps: int, progress: Callable[[int], None] | None = None) -> RunLog:
+    def run(self, n_steps: int, progress: Callable[[int], None] | None = None,
+            on_block: Callable[[RunLog], None] | None = None, block: int = 1000) -> RunLog:
+        """Run n_steps samples. Every ``block`` samples, ``progress(block)`` is called and
+        ``on_block`` gets the block's rows (e.g. to stream them to a bag writer)."""
         log = RunLog.allocate(n_steps, self.prefixes)
+        start = 0
         for i in range(n_steps):
             self.step(log)
-            if progress is not None and (i + 1) % 1000 == 0:
-                progress(1000)
+            if (i + 1) % block == 0 or i + 1 == n_steps:
+                if progress is not None:
+                    progress(i + 1 - start)
+                if on_block is not None:
+                    on_block(log.rows(start, i + 1))
+                start = i + 1
         return log.trimmed()
