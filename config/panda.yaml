@@ -32,8 +32,8 @@ impedance_controller:
 
 ekf_observer:
   ros__parameters:
-    # variance per step of the unmodelled joint torque [Nm^2], entering the state through d f / d tau (dt B(q)^-1 on qd). Default: 3% of the PID's response to the default measurement noise, Kp^2 sigma_q^2 + Kd^2 sigma_qd^2 (tuned on the paper scenario)
-    process_noise_torque: [0.00033, 0.00072, 0.00069, 0.00075, 6.0e-05, 2.4e-05, 1.0e-05]
+    # variance per step of the unmodelled joint torque [Nm^2], entering the state through d f / d tau (dt B(q)^-1 on qd). Default: 2% of the PID's response to the default measurement noise, Kp^2 sigma_q^2 + Kd^2 sigma_qd^2 (tuned on the paper scenario)
+    process_noise_torque: [0.00022, 0.00048, 0.00046, 0.0005, 4.0e-05, 1.6e-05, 6.6e-06]
     # Q block of qd: variance per 1 ms step [(rad/s)^2]
     process_noise_velocity: [1.0e-10, 1.0e-10, 1.0e-10, 1.0e-10, 1.0e-10, 1.0e-10, 1.0e-10]
     # Q block of q: variance per step [rad^2]
@@ -41,7 +41,7 @@ ekf_observer:
     # Q block of int q: variance per step [(rad s)^2]
     process_noise_integral: [1.0e-16, 1.0e-16, 1.0e-16, 1.0e-16, 1.0e-16, 1.0e-16, 1.0e-16]
     # Q block of tau_ext (random walk): variance per step [Nm^2]
-    process_noise_tau_ext: [0.0006, 0.0006, 0.0006, 0.0006, 0.0003, 0.0003, 0.0003]
+    process_noise_tau_ext: [0.0008, 0.0015, 0.0008, 0.0008, 0.0003, 0.0003, 0.0003]
     # R block of measured qd: variance [(rad/s)^2]
     measurement_noise_velocity: [1.0e-06, 1.0e-06, 1.0e-06, 1.0e-06, 1.0e-06, 1.0e-06, 1.0e-06]
     # R block of measured q: variance [rad^2]

@@ -409,6 +409,13 @@ def _observer_styles(an: _Analysis) -> dict:
             for i, p in enumerate(an.estimates)}
 
 
+def _plotted(an: _Analysis) -> list[str]:
+    """Observers drawn in the time-series figures: the K_O sweep of the momentum observer
+    (prefixes ``momentum_observer_ko<K>``) only appears in the error chart and the tables."""
+    main = [p for p in an.estimates if not re.fullmatch(r"momentum_observer_ko[0-9.e+-]+", p)]
+    return main or list(an.estimates)
+
+
 _TRUTH_STYLE = {"color": "black", "lw": 2.4, "alpha": 0.55, "label": "ground truth", "zorder": 1}  # under the estimates
 
 
@@ -427,7 +434,8 @@ def _plot_joint_torques(an: _Analysis, path: Path) -> None:
         ax = axes[j]
         if an.truth is not None:
             ax.plot(*_decimated(_seconds(an.truth.stamp_ns, an.t0_ns), _columns(an.truth, [name], "effort")[:, 0]), **_TRUTH_STYLE)
-        for prefix, est in an.estimates.items():
+        for prefix in _plotted(an):
+            est = an.estimates[prefix]
             if name in est.names:
                 t, x = _decimated(_seconds(est.stamp_ns, an.t0_ns), _columns(est, [name], "effort")[:, 0])
                 ax.plot(t, x, label=prefix, **styles[prefix])

@@ -116,9 +116,9 @@ CONTROLLER_SPECS: tuple[ParamSpec, ...] = (
 )
 
 EKF_SPECS: tuple[ParamSpec, ...] = (
-    ParamSpec("process_noise_torque", _vec([3.3e-4, 7.2e-4, 6.9e-4, 7.5e-4, 6e-5, 2.4e-5, 1e-5]),
+    ParamSpec("process_noise_torque", _vec([2.2e-4, 4.8e-4, 4.6e-4, 5e-4, 4e-5, 1.6e-5, 6.6e-6]),
               "variance per step of the unmodelled joint torque [Nm^2], entering the state "
-              "through d f / d tau (dt B(q)^-1 on qd). Default: 3% of the PID's response to "
+              "through d f / d tau (dt B(q)^-1 on qd). Default: 2% of the PID's response to "
               "the default measurement noise, Kp^2 sigma_q^2 + Kd^2 sigma_qd^2 (tuned on the "
               "paper scenario)", 0.0, 1e4, 7),
     ParamSpec("process_noise_velocity", _vec(1e-10),
@@ -127,7 +127,7 @@ EKF_SPECS: tuple[ParamSpec, ...] = (
               "Q block of q: variance per step [rad^2]", 1e-20, 1.0, 7),
     ParamSpec("process_noise_integral", _vec(1e-16),
               "Q block of int q: variance per step [(rad s)^2]", 1e-24, 1.0, 7),
-    ParamSpec("process_noise_tau_ext", _vec([6e-4, 6e-4, 6e-4, 6e-4, 3e-4, 3e-4, 3e-4]),
+    ParamSpec("process_noise_tau_ext", _vec([8e-4, 1.5e-3, 8e-4, 8e-4, 3e-4, 3e-4, 3e-4]),
               "Q block of tau_ext (random walk): variance per step [Nm^2]", 1e-12, 1e4, 7),
     ParamSpec("measurement_noise_velocity", _vec(1e-6),
               "R block of measured qd: variance [(rad/s)^2]", 1e-16, 1.0, 7),
