@@ -382,31 +382,39 @@ class JointStateEncoder:
     def __init__(self, names: Sequence[str], frame_id: str = "") -> None:
         self.names: tuple[str, ...] = tuple(names)
         self.frame_id = frame_id
-        self.n = n = len(self.names)
+        self.n = len(self.names)
+        # Constant byte segments per pattern of present/empty arrays (position, velocity,
+        # effort): with n fixed, every offset and padding is fixed too.
+        self._segments: dict[tuple[bool, bool, bool], tuple[bytes, ...]] = {}
+        self._segments_for((True, True, True))
+
+    def _segments_for(self, pattern: tuple[bool, bool, bool]) -> tuple[bytes, ...]:
+        segs = self._segments.get(pattern)
+        if segs is not None:
+            return segs
+        n = self.n
         b = _Builder()
         b.stamp(0)
-        b.string(frame_id, "frame_id")
+        b.string(self.frame_id, "frame_id")
         b.u32(n)
         for name in self.names:
             b.string(name, "name")
-        b.u32(n)
-        if n:
-            b.align(8)
-        self._mid = bytes(b.body[_STAMP.size:])  # after the stamp, up to the position data
-        # Separators before velocity and effort (count, then padding), given that the previous
-        # sequence had n elements.
-        b.body += bytes(8 * n)
-        start = len(b.body)
-        b.u32(n)
-        if n:
-            b.align(8)
-        self._sep_velocity = bytes(b.body[start:])
-        b.body += bytes(8 * n)
-        start = len(b.body)
-        b.u32(n)
-        if n:
-            b.align(8)
-        self._sep_effort = bytes(b.body[start:])
+        out = []
+        start = _STAMP.size
+        for present in pattern:
+            if present:
+                b.u32(n)
+                if n:
+                    b.align(8)
+                out.append(bytes(b.body[start:]))
+                b.body += bytes(8 * n)
+                start = len(b.body)
+            else:
+                b.u32(0)
+        out.append(bytes(b.body[start:]))
+        segs = tuple(out)
+        self._segments[pattern] = segs
+        return segs
 
     def encode(
         self,
@@ -426,43 +434,18 @@ class JointStateEncoder:
         Returns:
             The CDR bytes, encapsulation header included.
         """
-        if position is None or velocity is None or effort is None:
-            return self._encode_with_empty(stamp_ns, position, velocity, effort)
-        n = self.n
-        return b"".join(
-            (
-                ENCAPSULATION,
-                _pack_stamp(stamp_ns),
-                self._mid,
-                _f64_bytes(position, n, "position"),
-                self._sep_velocity,
-                _f64_bytes(velocity, n, "velocity"),
-                self._sep_effort,
-                _f64_bytes(effort, n, "effort"),
-            )
-        )
-
-    def _encode_with_empty(
-        self,
-        stamp_ns: int,
-        position: ArrayLike | None,
-        velocity: ArrayLike | None,
-        effort: ArrayLike | None,
-    ) -> bytes:
-        """General case: any array may be empty (None); a non-empty one must have n values."""
-        b = _Builder()
-        b.stamp(stamp_ns)
-        b.string(self.frame_id, "frame_id")
-        b.u32(self.n)
-        for name in self.names:
-            b.string(name, "name")
-        for values, what in ((position, "position"), (velocity, "velocity"), (effort, "effort")):
-            if values is None:
-                b.u32(0)
-            else:
-                b.u32(self.n)
-                b.f64(values, self.n, what)
-        return b.message()
+        arrays = (position, velocity, effort)
+        segs = self._segments_for((position is not None, velocity is not None,
+                                   effort is not None))
+        parts = [ENCAPSULATION, _pack_stamp(stamp_ns)]
+        i = 0
+        for values, what in zip(arrays, ("position", "velocity", "effort")):
+            if values is not None:
+                parts.append(segs[i])
+                parts.append(_f64_bytes(values, self.n, what))
+                i += 1
+        parts.append(segs[i])
+        return b"".join(parts)
 
 
 class WrenchStampedEncoder:

@@ -27,7 +27,7 @@ from __future__ import annotations
 import numpy as np
 
 from .conventions import N_JOINTS
-from .linalg import spd_solve
+from . import kernels
 from .params import EkfConfig
 from .robot_model import RobotModel
 
@@ -54,10 +54,8 @@ class PaperEKF:
         self.K = np.zeros((NX, NZ))
         self.nis = 0.0
         self.initialized = False
-        self._I = np.eye(NX)
-        # Constant part of F: the identity rows of qd, q, int q, tau_ext (the dt terms of the
-        # chain q+ = q + dt qd+, int q+ = int q + dt q+ are added on top, row block by block).
-        self._F_const = np.eye(NX)
+        self.update_ok = True
+        self._z = np.zeros(NZ)
 
     # --- configuration --------------------------------------------------------------------
     def set_config(self, config: EkfConfig) -> None:
@@ -67,19 +65,25 @@ class PaperEKF:
             config.process_noise_velocity, config.process_noise_position,
             config.process_noise_integral, config.process_noise_tau_ext]))
         self._q_diag = np.diag(self.Q).copy()
+        self._r_diag = np.concatenate([config.measurement_noise_velocity,
+                                       config.measurement_noise_position])
         self._torque_var = np.array(config.process_noise_torque, dtype=float)
         self.R = np.diag(np.concatenate([
             config.measurement_noise_velocity, config.measurement_noise_position]))
 
     def set_pid_gains(self, kp, kd, ki) -> None:
-        """The controller's PID gains changed: the model follows (no jump in the estimate: the
-        state, including tau_ext, is kept; only the future prediction changes)."""
+        """The controller's PID gains (7,) each, used from the NEXT :meth:`step` on.
+
+        Contract: call it between the step that receives the last reference the controller
+        computed with the old gains and the step that receives the first reference computed
+        with the new ones (with the runner's order, one sample after the controller switched;
+        :meth:`.runner.ClosedLoop.set_controller_config` does that). The state and P are kept,
+        so the estimate does not jump; a gain set applied one sample early or late is a
+        one-period model error of (delta gains) x (tracking error).
+        """
         self.kp = np.array(kp, dtype=float)
         self.kd = np.array(kd, dtype=float)
         self.ki = np.array(ki, dtype=float)
-        # d y / d x for y = Kd (qd_d - qd) + Kp (q_d - q) + Ki (int q_d - int q) + tau_ext.
-        self._dy_dx = np.hstack([-np.diag(self.kd), -np.diag(self.kp), -np.diag(self.ki),
-                                 np.eye(N)])
         self._gains = np.concatenate([self.kd, self.kp, self.ki])
 
     @property
@@ -111,63 +115,34 @@ class PaperEKF:
 
     # --- model ----------------------------------------------------------------------------
     def transition(self, x: np.ndarray, u: np.ndarray, with_jacobian: bool = True):
-        """f(x, u) (28,) and, if asked, F = df/dx (28, 28)."""
-        dt = self.dt
-        q = x[N:2 * N]
-        e = self._gains * (u - x[:3 * N])  # [Kd (qd_d - qd), Kp (q_d - q), Ki (iq_d - iq)]
-        y = e[:N] + e[N:2 * N] + e[2 * N:] + x[3 * N:]
-        a, Binv, da_dq = self.model.inverse_mass_times(q, y)
-        xn = x.copy()
-        xn[:N] += dt * a
-        xn[N:2 * N] += dt * xn[:N]
-        xn[2 * N:3 * N] += dt * xn[N:2 * N]
+        """f(x, u) (28,) and, if asked, F = df/dx (28, 28) (see :func:`.kernels.ekf_transition`)."""
+        y = kernels.pid_torque(x, u, self._gains)
+        a, Binv, da_dq = self.model.inverse_mass_times(x[N:2 * N], y)
+        F = np.empty((NX, NX))
+        xn = kernels.ekf_transition(x, a, Binv, da_dq, self._gains, self.dt, F)
         if not with_jacobian:
             return xn, None
-        F = self._F_const.copy()
-        # d qd+/dx = [I 0 0 0] + dt (B^-1 dy/dx + [0 da/dq 0 0])
-        Av = dt * (Binv @ self._dy_dx)
-        Av[:, N:2 * N] += dt * da_dq
-        F[:N] += Av
-        F[N:2 * N] += dt * F[:N]
-        F[2 * N:3 * N] += dt * F[N:2 * N]
         self.F = F
         return xn, F
 
     # --- filter ---------------------------------------------------------------------------
     def predict(self, u: np.ndarray) -> None:
-        """Time update with the controller's reference u (21,) of the previous sample."""
+        """Time update with the controller's reference u (21,) of the previous sample:
+        P = F P F^T + G diag(process_noise_torque) G^T + Q, G = df/dtau."""
         self.x, F = self.transition(self.x, u)
-        G = F[:, 3 * N:]  # d f / d tau: how a torque disturbance enters the state
-        P = F @ self.P @ F.T
-        P += (G * self._torque_var) @ G.T
-        P.flat[:: NX + 1] += self._q_diag  # Q is diagonal
-        self.P = P
+        self.P = kernels.covariance_predict(F, self.P, self._q_diag, self._torque_var)
         # New arrays each step (update() does not modify them in place): no copies needed.
         self.x_prior = self.x
-        self.P_prior = P
+        self.P_prior = self.P
 
     def update(self, z: np.ndarray) -> None:
-        """Measurement update with z = [qd, q] (14,), Joseph form."""
-        P = self.P
-        self.y = z - self.x[:NZ]
-        self.S = P[:NZ, :NZ] + self.R
-        # One factorisation of S for the gain and the NIS: S^-1 [P H^T]^T and S^-1 y.
-        rhs = np.empty((NZ, NX + 1))
-        rhs[:, :NX] = P[:NZ, :]  # (P H^T)^T = H P (P symmetric)
-        rhs[:, NX] = self.y
-        sol = spd_solve(self.S, rhs)
-        self.K = sol[:, :NX].T
-        self.nis = float(self.y @ sol[:, NX])
-        self.x = self.x + self.K @ self.y
-        # Joseph form (I - K H) P (I - K H)^T + K R K^T, written with H = [I_14 0]:
-        # = P - K (H P) - (K (H P))^T + K S K^T, valid for any gain K.
-        KHP = self.K @ P[:NZ, :]
-        Pn = P - KHP
-        Pn -= KHP.T
-        Pn += (self.K @ self.S) @ self.K.T
-        Pn += Pn.T
-        Pn *= 0.5
-        self.P = Pn
+        """Measurement update with z = [qd, q] (14,), Joseph form (see
+        :func:`.kernels.measurement_update`). If S is not positive-definite the update is
+        skipped (``update_ok`` False) and the prior is kept."""
+        x, P, K, S, y, nis, ok = kernels.measurement_update(self.x, self.P, z, self._r_diag)
+        self.update_ok = ok
+        if ok:
+            self.x, self.P, self.K, self.S, self.y, self.nis = x, P, K, S, y, nis
 
     def step(self, qd: np.ndarray, q: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
         """One sample: predict with the previous reference, update with [qd, q]; tau_ext (7,)."""
@@ -175,6 +150,7 @@ class PaperEKF:
             self.reset(qd, q)
             return self.tau_ext
         self.predict(u_prev)
-        z = np.concatenate([qd, q])
-        self.update(z)
+        self._z[:N] = qd
+        self._z[N:] = q
+        self.update(self._z)
         return self.tau_ext

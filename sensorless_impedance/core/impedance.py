@@ -19,7 +19,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .rotations import euler_to_matrix, matrix_to_euler, s_omega
+from . import kernels
+from .rotations import matrix_to_euler, s_omega
 
 
 class ImpedanceLaw:
@@ -39,7 +40,6 @@ class ImpedanceLaw:
         self.p_c = self.p_d.copy()
         self.R_c = self.R_d.copy()
         self.twist = np.zeros(6)  # xd_imp [pd_c; omega_c]
-        self._w = np.zeros(6)
 
     def set_gains(self, mass, stiffness, damping) -> None:
         self.mass = np.array(mass, dtype=float)
@@ -56,19 +56,12 @@ class ImpedanceLaw:
         omega = self.twist[3:].copy()
         self.p_d = np.array(p_d, dtype=float)
         self.R_d = np.array(R_d, dtype=float)
-        self.xi[:3] = self.p_c - self.p_d
+        self.xi[:3] = self.p_c - self.p_d  # p_c, R_c are kept (updated in place by step)
         self.xi[3:] = matrix_to_euler(self.R_d.T @ self.R_c)
         self.xid[3:] = np.linalg.solve(s_omega(self.xi[3:]), self.R_d.T @ omega)
 
     def step(self, h: np.ndarray, dt: float) -> None:
         """Advance the compliant frame by dt [s] under the external wrench h (6,)."""
-        S = s_omega(self.xi[3:])
-        w = self._w
-        w[:3] = h[:3]
-        w[3:] = S.T @ (self.R_d.T @ h[3:])
-        self.xid += dt * (w - self.damping * self.xid - self.stiffness * self.xi) / self.mass
-        self.xi += dt * self.xid
-        self.p_c = self.p_d + self.xi[:3]
-        self.R_c = self.R_d @ euler_to_matrix(self.xi[3:])
-        self.twist[:3] = self.xid[:3]
-        self.twist[3:] = self.R_d @ (s_omega(self.xi[3:]) @ self.xid[3:])
+        kernels.impedance_step(self.xi, self.xid, self.mass, self.damping, self.stiffness,
+                               self.p_d, self.R_d, np.asarray(h, dtype=float), float(dt),
+                               self.p_c, self.R_c, self.twist)

@@ -19,31 +19,9 @@ from __future__ import annotations
 import numpy as np
 
 from .conventions import N_JOINTS, TAU_MAX, TAU_RATE_MAX
-from .linalg import spd_solve
+from . import kernels
 from .params import ControllerConfig
 from .robot_model import RobotModel
-from .rotations import log_so3
-
-
-_NEG_TAU_MAX = -TAU_MAX
-
-
-def damped_pinv(J: np.ndarray, damping: float) -> np.ndarray:
-    """J^T (J J^T + damping^2 I)^-1 for a (6, n) Jacobian."""
-    JJt = J @ J.T
-    JJt.flat[:: JJt.shape[0] + 1] += damping * damping
-    return spd_solve(JJt, J).T
-
-
-def clip_torque(tau: np.ndarray, tau_prev: np.ndarray | None, dt: float) -> np.ndarray:
-    """Clip to Franka's joint torque limits and, given the previous command, its rate limit."""
-    out = np.minimum(tau, TAU_MAX)
-    np.maximum(out, _NEG_TAU_MAX, out=out)
-    if tau_prev is not None:
-        step = TAU_RATE_MAX * dt
-        np.minimum(out, tau_prev + step, out=out)
-        np.maximum(out, tau_prev - step, out=out)
-    return out
 
 
 class PositionController:
@@ -103,32 +81,18 @@ class PositionController:
              twist_c: np.ndarray) -> np.ndarray:
         """Joint torque command (7,) [Nm] for the measured (q, qd) and compliant pose/twist."""
         c = self.config
-        dt = self.dt
-        n = N_JOINTS
-        ref, meas = self.ref, self.meas
-        p, R = self.model.forward_kinematics(q)
-        self.e_pc[:3] = p_c - p
-        self.e_pc[3:] = log_so3(R_c @ R.T)
-        q_d = ref[n:2 * n]
-        J = self.model.jacobian(q_d)
-        Jp = damped_pinv(J, c.pinv_damping)
-        qd_d = Jp @ (twist_c + c.k_pc * self.e_pc)
-        if c.k_null > 0.0:
-            v_null = c.k_null * (self.q_null - q_d)
-            qd_d += v_null - Jp @ (J @ v_null)
-        ref[:n] = qd_d
-        ref[n:2 * n] += dt * qd_d
-        ref[2 * n:] += dt * ref[n:2 * n]
-        meas[:n] = qd
-        meas[n:2 * n] = q
-        meas[2 * n:] += dt * q
-        e = self._gains * (ref - meas)
-        self.tau_pid[:] = e[:n] + e[n:2 * n] + e[2 * n:]
-        tau = self.tau_pid + self.model.nonlinear_effects(q, qd)
+        m = self.model
+        p, R = m.forward_kinematics(q)
+        J = m.jacobian(self.ref[N_JOINTS:2 * N_JOINTS])
+        kernels.clik_pid(self.ref, self.meas, q, qd, p_c, R_c, twist_c, p, R, J, self._gains,
+                         c.k_pc, c.k_null, self.q_null, c.pinv_damping, self.dt, self.e_pc,
+                         self.tau_pid)
+        tau = self.tau_pid + m.nonlinear_effects(q, qd)
         if not c.compensate_gravity:
-            tau -= self.model.gravity(q)
+            tau -= m.gravity(q)
         if c.compensate_friction:
-            tau += self.model.friction(qd)
-        self.tau[:] = clip_torque(tau, self.tau if self.started else None, dt)
+            tau += m.friction(qd)
+        self.tau = kernels.clip_command(tau, TAU_MAX, self.tau, TAU_RATE_MAX * self.dt,
+                                        self.started)
         self.started = True
         return self.tau

@@ -8,7 +8,12 @@ cores; encoding and MCAP writing cost about as much as the loop itself), fed blo
 
 from __future__ import annotations
 
-import multiprocessing as mp
+import pickle
+from dataclasses import fields
+from types import SimpleNamespace
+import struct
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +21,8 @@ import numpy as np
 from .bag import CONFIG_KEY, CONFIG_RECORD, BagWriter
 from .cdr import Float64MultiArrayEncoder, JointStateEncoder, MsgType, WrenchStampedEncoder
 from .conventions import BASE_FRAME, JOINT_NAMES, Topics
+
+_LEN = struct.Struct("<Q")
 
 
 class RunBagWriter:
@@ -83,49 +90,89 @@ def write_run_bag(log, directory: str | Path, config_yaml: str = "",
     return counts
 
 
-def _stream_main(conn, directory, prefixes, config_yaml, compression) -> None:
-    """Child process: write every block received until None, then send the counts back."""
+def _read_exact(stream, n: int) -> bytes:
+    data = stream.read(n)
+    if len(data) != n:
+        raise EOFError("the parent closed the stream mid-message")
+    return data
+
+
+def stream_main() -> int:
+    """Child process of :class:`BagStream`: read the set-up and the blocks from stdin
+    (length-prefixed pickles), write them, and print the counts as one pickle on stdout."""
+    stdin, stdout = sys.stdin.buffer, sys.stdout.buffer
+    writer = None
     try:
-        writer = RunBagWriter(directory, prefixes, config_yaml, compression)
         while True:
-            rows = conn.recv()
-            if rows is None:
+            (size,) = _LEN.unpack(_read_exact(stdin, _LEN.size))
+            item = pickle.loads(_read_exact(stdin, size))
+            if item is None:
                 break
-            writer.write_rows(rows)
-        conn.send(("ok", writer.close()))
-    except BaseException as e:  # report any failure to the parent, which raises it
-        conn.send(("error", f"{type(e).__name__}: {e}"))
-    finally:
-        conn.close()
+            if writer is None:
+                writer = RunBagWriter(*item)
+            else:
+                writer.write_rows(item)
+        result = ("ok", writer.close() if writer is not None else {})
+    except BaseException as e:  # reported to the parent, which raises it
+        result = ("error", f"{type(e).__name__}: {e}")
+    stdout.write(pickle.dumps(result))
+    stdout.flush()
+    return 0 if result[0] == "ok" else 1
 
 
 class BagStream:
     """Writes a run's bag in a separate process; ``send(rows)`` per block, ``close()`` at the end.
 
-    The blocks are copied (pickled) to the writer, so the loop never waits for the disk.
+    The writer is a child Python process (``python -m sensorless_impedance.core.recording``)
+    fed through a pipe, so the loop only pays for pickling a block; no multiprocessing
+    start-method or ``__main__`` guard is involved.
     """
 
     def __init__(self, directory: str | Path, prefixes: dict, config_yaml: str = "",
                  compression: str = "zstd"):
-        ctx = mp.get_context("spawn")
-        self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_stream_main, daemon=True,
-                                 args=(child, str(directory), dict(prefixes), config_yaml,
-                                       compression))
-        self._proc.start()
-        child.close()
+        self._proc = subprocess.Popen(
+            [sys.executable, "-m", "sensorless_impedance.core.recording"],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+        self._send((str(directory), dict(prefixes), config_yaml, compression))
+
+    def _send(self, item) -> None:
+        data = pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL)
+        try:
+            self._proc.stdin.write(_LEN.pack(len(data)))
+            self._proc.stdin.write(data)
+        except BrokenPipeError:
+            self.close()  # raises the child's error
+            raise
 
     def send(self, rows) -> None:
-        self._conn.send(rows)
+        """Queue a block of rows (a RunLog block) for writing. It travels as a plain namespace
+        of arrays, so the writer process imports no simulation code."""
+        self._send(SimpleNamespace(**{f.name: getattr(rows, f.name) for f in fields(rows)}))
 
     def close(self) -> dict[str, int]:
         """Wait for the writer; returns the counts per topic or raises what went wrong."""
-        self._conn.send(None)
-        status, payload = self._conn.recv()
-        self._proc.join()
+        try:
+            self._send_end()
+        finally:
+            out, _ = self._proc.communicate()
+        try:
+            status, payload = pickle.loads(out)
+        except Exception:
+            raise RuntimeError(f"bag writer process died (exit code {self._proc.returncode})") \
+                from None
         if status != "ok":
             raise RuntimeError(f"bag writer process failed: {payload}")
         return payload
+
+    def _send_end(self) -> None:
+        if self._proc.stdin.closed:
+            return
+        try:
+            data = pickle.dumps(None)
+            self._proc.stdin.write(_LEN.pack(len(data)) + data)
+            self._proc.stdin.flush()
+        except BrokenPipeError:
+            pass
 
 
 def config_yaml_text(settings) -> str:
@@ -137,6 +184,7 @@ def config_yaml_text(settings) -> str:
     data = {
         "controller": to_dict(settings.controller),
         "ekf": to_dict(settings.ekf),
+        "ekf_commanded": to_dict(settings.ekf_commanded),
         "momentum": to_dict(settings.momentum),
         "plant": to_dict(settings.plant),
         "wrench_source": settings.wrench_source,
@@ -153,3 +201,7 @@ def config_yaml_text(settings) -> str:
         return v
 
     return yaml.safe_dump(plain(data), sort_keys=False)
+
+
+if __name__ == "__main__":
+    sys.exit(stream_main())

@@ -1,0 +1,312 @@
+"""Compiled (numba) kernels of the 1 kHz hot path.
+
+The EKF and the controller are a few hundred tiny array operations per sample; as NumPy calls
+each costs ~0.3-0.5 us of interpreter overhead, which put the EKF at ~60 us and the controller
+at ~55 us per step on the CI machine. These kernels do the same arithmetic in compiled loops.
+Pinocchio calls (ABA derivatives, kinematics, Coriolis) stay in Python around them.
+
+Every kernel is pure (inputs are not modified unless named ``out``) and is tested against
+finite differences or a NumPy expression of the same formula.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+N = 7
+
+
+@njit(cache=True)
+def pid_torque(x, u, gains):
+    """y = Kd (qd_d - qd) + Kp (q_d - q) + Ki (iq_d - iq) + tau_ext for the EKF state x (28,),
+    the reference u (21,) and gains = [Kd; Kp; Ki] (21,)."""
+    y = np.empty(N)
+    for i in range(N):
+        y[i] = (gains[i] * (u[i] - x[i]) + gains[N + i] * (u[N + i] - x[N + i])
+                + gains[2 * N + i] * (u[2 * N + i] - x[2 * N + i]) + x[3 * N + i])
+    return y
+
+
+@njit(cache=True)
+def ekf_transition(x, a, Binv, da_dq, gains, dt, F):
+    """Semi-implicit Euler step of the closed loop and its Jacobian.
+
+    x (28,) state, a = B^-1 y (7,), Binv (7, 7), da_dq (7, 7) = d(B^-1 y)/dq at fixed y,
+    gains [Kd; Kp; Ki] (21,). Writes F = df/dx (28, 28) into ``F``; returns f(x) (28,).
+    """
+    xn = x.copy()
+    for i in range(N):
+        xn[i] += dt * a[i]
+    for i in range(N):
+        xn[N + i] += dt * xn[i]
+    for i in range(N):
+        xn[2 * N + i] += dt * xn[N + i]
+    F[:, :] = 0.0
+    for i in range(4 * N):
+        F[i, i] = 1.0
+    # d qd+/dx = [I 0 0 0] + dt B^-1 [-Kd, -Kp, -Ki, I] + dt [0 da/dq 0 0]
+    for r in range(N):
+        for c in range(N):
+            b = dt * Binv[r, c]
+            F[r, c] -= b * gains[c]
+            F[r, N + c] += dt * da_dq[r, c] - b * gains[N + c]
+            F[r, 2 * N + c] -= b * gains[2 * N + c]
+            F[r, 3 * N + c] += b
+    # q+ = q + dt qd+, int q+ = int q + dt q+
+    for r in range(N):
+        for c in range(4 * N):
+            F[N + r, c] += dt * F[r, c]
+    for r in range(N):
+        for c in range(4 * N):
+            F[2 * N + r, c] += dt * F[N + r, c]
+    return xn
+
+
+@njit(cache=True)
+def covariance_predict(F, P, q_diag, torque_var):
+    """F P F^T + G diag(torque_var) G^T + diag(q_diag), with G = F[:, 21:] = df/dtau."""
+    nx = P.shape[0]
+    Pn = (F @ P) @ F.T
+    G = np.ascontiguousarray(F[:, 3 * N:])
+    Gs = G * torque_var
+    Pn += Gs @ G.T
+    for i in range(nx):
+        Pn[i, i] += q_diag[i]
+    return Pn
+
+
+@njit(cache=True)
+def cholesky_solve(A, B):
+    """X with A X = B for symmetric positive-definite A (n, n), B (n, k); returns (X, ok).
+
+    ok is False (and X undefined) when A is not positive-definite."""
+    n = A.shape[0]
+    L = np.zeros((n, n))
+    for j in range(n):
+        s = A[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if not s > 0.0:
+            return np.empty_like(B), False
+        L[j, j] = math.sqrt(s)
+        for i in range(j + 1, n):
+            t = A[i, j]
+            for k in range(j):
+                t -= L[i, k] * L[j, k]
+            L[i, j] = t / L[j, j]
+    X = B.copy()
+    m = B.shape[1]
+    # Row operations, contiguous along the right-hand sides.
+    for i in range(n):  # L W = B
+        for k in range(i):
+            lik = L[i, k]
+            for c in range(m):
+                X[i, c] -= lik * X[k, c]
+        inv = 1.0 / L[i, i]
+        for c in range(m):
+            X[i, c] *= inv
+    for i in range(n - 1, -1, -1):  # L^T X = W
+        for k in range(i + 1, n):
+            lki = L[k, i]
+            for c in range(m):
+                X[i, c] -= lki * X[k, c]
+        inv = 1.0 / L[i, i]
+        for c in range(m):
+            X[i, c] *= inv
+    return X, True
+
+
+@njit(cache=True)
+def measurement_update(x, P, z, r_diag):
+    """Kalman update with H = [I_nz 0] and R = diag(r_diag), Joseph form.
+
+    Returns (x+, P+, K (nx, nz), S (nz, nz), innovation (nz,), NIS, ok); ok is False when S is
+    not positive-definite (then x+, P+ are the inputs).
+    """
+    nx = P.shape[0]
+    nz = z.shape[0]
+    y = z - x[:nz]
+    S = P[:nz, :nz].copy()
+    for i in range(nz):
+        S[i, i] += r_diag[i]
+    rhs = np.empty((nz, nx + 1))
+    rhs[:, :nx] = P[:nz, :]  # (P H^T)^T = H P, P symmetric
+    rhs[:, nx] = y
+    sol, ok = cholesky_solve(S, rhs)
+    if not ok:
+        return x.copy(), P.copy(), np.zeros((nx, nz)), S, y, np.nan, False
+    K = np.ascontiguousarray(sol[:, :nx].T)
+    nis = 0.0
+    for i in range(nz):
+        nis += y[i] * sol[i, nx]
+    xn = x + K @ y
+    # Joseph form (I - K H) P (I - K H)^T + K R K^T = P - K HP - (K HP)^T + K S K^T.
+    HP = np.ascontiguousarray(P[:nz, :])
+    KHP = K @ HP
+    KSK = (K @ S) @ K.T
+    Pn = np.empty((nx, nx))
+    for i in range(nx):
+        for j in range(i, nx):
+            v = P[i, j] - KHP[i, j] - KHP[j, i] + 0.5 * (KSK[i, j] + KSK[j, i])
+            Pn[i, j] = v
+            Pn[j, i] = v
+    return xn, Pn, K, S, y, nis, True
+
+
+# --- controller -------------------------------------------------------------------------------
+@njit(cache=True)
+def euler_xyz_matrix(a, b, c):
+    """Rx(a) Ry(b) Rz(c) (3, 3)."""
+    ca, sa, cb, sb = math.cos(a), math.sin(a), math.cos(b), math.sin(b)
+    cc, sc = math.cos(c), math.sin(c)
+    R = np.empty((3, 3))
+    R[0, 0] = cb * cc
+    R[0, 1] = -cb * sc
+    R[0, 2] = sb
+    R[1, 0] = ca * sc + sa * sb * cc
+    R[1, 1] = ca * cc - sa * sb * sc
+    R[1, 2] = -sa * cb
+    R[2, 0] = sa * sc - ca * sb * cc
+    R[2, 1] = sa * cc + ca * sb * sc
+    R[2, 2] = ca * cb
+    return R
+
+
+@njit(cache=True)
+def s_omega_xyz(a, b):
+    """S_omega of XYZ Euler angles (3, 3): omega = S phi_dot."""
+    ca, sa, cb, sb = math.cos(a), math.sin(a), math.cos(b), math.sin(b)
+    S = np.zeros((3, 3))
+    S[0, 0] = 1.0
+    S[0, 2] = sb
+    S[1, 1] = ca
+    S[1, 2] = -sa * cb
+    S[2, 1] = sa
+    S[2, 2] = ca * cb
+    return S
+
+
+@njit(cache=True)
+def log3(R):
+    """Rotation vector (3,) of a rotation matrix (angle in [0, pi])."""
+    w = np.empty(3)
+    w[0] = R[2, 1] - R[1, 2]
+    w[1] = R[0, 2] - R[2, 0]
+    w[2] = R[1, 0] - R[0, 1]
+    c = 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)
+    c = min(1.0, max(-1.0, c))
+    theta = math.acos(c)
+    if theta < 1e-6:
+        return 0.5 * w
+    if math.pi - theta < 1e-4:
+        # Near pi: the axis from the largest diagonal entry of (R + I) / 2.
+        k = 0
+        for i in range(1, 3):
+            if R[i, i] > R[k, k]:
+                k = i
+        axis = np.empty(3)
+        d = math.sqrt(2.0 * (1.0 + R[k, k]))
+        for i in range(3):
+            axis[i] = (R[i, k] + (1.0 if i == k else 0.0)) / d
+        if axis[0] * w[0] + axis[1] * w[1] + axis[2] * w[2] < 0.0:
+            axis = -axis
+        return theta * axis
+    return (theta / (2.0 * math.sin(theta))) * w
+
+
+@njit(cache=True)
+def impedance_step(xi, xid, mass, damping, stiffness, p_d, R_d, h, dt, p_c, R_c, twist):
+    """One semi-implicit Euler step of M xidd + D xid + K xi = [f; S^T R_d^T mu].
+
+    xi = [p_c - p_d; phi] (6,), xid its rate (6,), updated in place, as are the outputs p_c
+    (3,), R_c (3, 3) and twist = [pd_c; omega_c] (6,) (base frame).
+    """
+    S = s_omega_xyz(xi[3], xi[4])
+    w = np.empty(6)
+    for i in range(3):
+        w[i] = h[i]
+    for i in range(3):  # w_rot = S^T R_d^T mu
+        acc = 0.0
+        for j in range(3):
+            mu_d_j = R_d[0, j] * h[3] + R_d[1, j] * h[4] + R_d[2, j] * h[5]
+            acc += S[j, i] * mu_d_j
+        w[3 + i] = acc
+    for i in range(6):
+        xid[i] += dt * (w[i] - damping[i] * xid[i] - stiffness[i] * xi[i]) / mass[i]
+        xi[i] += dt * xid[i]
+    for i in range(3):
+        p_c[i] = p_d[i] + xi[i]
+    R_c[:, :] = R_d @ euler_xyz_matrix(xi[3], xi[4], xi[5])
+    S1 = s_omega_xyz(xi[3], xi[4])
+    om = R_d @ (S1 @ xid[3:])
+    for i in range(3):
+        twist[i] = xid[i]
+        twist[3 + i] = om[i]
+
+
+@njit(cache=True)
+def gaz_friction(qd, p1, p2, p3, offset, scale):
+    """Gaz et al. friction p1 / (1 + exp(-p2 (qd + p3))) - offset, times scale (7,)."""
+    out = np.empty(qd.shape[0])
+    for i in range(qd.shape[0]):
+        out[i] = scale * (p1[i] / (1.0 + math.exp(-p2[i] * (qd[i] + p3[i]))) - offset[i])
+    return out
+
+
+@njit(cache=True)
+def clik_pid(ref, meas, q, qd, p_c, R_c, twist, p, R, J, gains, k_pc, k_null, q_null, lam, dt,
+             e_pc, tau_pid):
+    """CLIK (eq. 4) and PID (eq. 5) of one sample; updates ref = [qd_d; q_d; iq_d] and
+    meas = [qd; q; iq] in place, writes e_pc (6,) and tau_pid (7,).
+
+    qd_d = J^# (twist + k_pc e_pc) + (I - J^# J) k_null (q_null - q_d), with
+    J^# = J^T (J J^T + lam^2 I)^-1 evaluated at q_d (J given), so that
+    qd_d = v_null + J^T (J J^T + lam^2 I)^-1 (twist + k_pc e_pc - J v_null).
+    """
+    n = q.shape[0]
+    for i in range(3):
+        e_pc[i] = p_c[i] - p[i]
+    eo = log3(R_c @ R.T)
+    for i in range(3):
+        e_pc[3 + i] = eo[i]
+    v_null = np.empty(n)
+    for i in range(n):
+        v_null[i] = k_null * (q_null[i] - ref[n + i])
+    rhs = np.empty((6, 1))
+    Jv = J @ v_null
+    for i in range(6):
+        rhs[i, 0] = twist[i] + k_pc * e_pc[i] - Jv[i]
+    A = J @ J.T
+    for i in range(6):
+        A[i, i] += lam * lam
+    sol, ok = cholesky_solve(A, rhs)
+    if not ok:  # cannot happen for lam > 0; keep the reference still
+        sol = np.zeros((6, 1))
+    for i in range(n):
+        acc = 0.0
+        for r in range(6):
+            acc += J[r, i] * sol[r, 0]
+        ref[i] = acc + v_null[i]
+        ref[n + i] += dt * ref[i]
+        ref[2 * n + i] += dt * ref[n + i]
+        meas[i] = qd[i]
+        meas[n + i] = q[i]
+        meas[2 * n + i] += dt * q[i]
+    for i in range(n):
+        tau_pid[i] = (gains[i] * (ref[i] - meas[i]) + gains[n + i] * (ref[n + i] - meas[n + i])
+                      + gains[2 * n + i] * (ref[2 * n + i] - meas[2 * n + i]))
+
+
+@njit(cache=True)
+def clip_command(tau, tau_max, tau_prev, max_step, use_rate):
+    """Clip tau to +-tau_max and, if use_rate, to tau_prev +- max_step; returns a new array."""
+    out = np.empty(tau.shape[0])
+    for i in range(tau.shape[0]):
+        v = min(tau_max[i], max(-tau_max[i], tau[i]))
+        if use_rate:
+            v = min(tau_prev[i] + max_step, max(tau_prev[i] - max_step, v))
+        out[i] = v
+    return out
