@@ -4,6 +4,9 @@
     sensorless-impedance analyze BAG [--out DIR]
     sensorless-impedance benchmark [--json]
     sensorless-impedance params-file
+    sensorless-impedance observe BAG --observer NAME [--calibration FILE] --out BAG2
+    sensorless-impedance calibrate BAG --out FILE.yaml [--level LEVEL]
+    sensorless-impedance mismatch-report [--out DIR] [--readme README.md]
 """
 
 from __future__ import annotations
@@ -19,8 +22,17 @@ def _cmd_experiment(args) -> int:
 
     metrics = run_experiment(args.scenario, duration=args.duration, seed=args.seed,
                              out_dir=args.out, params_file=args.params_file,
-                             wrench_source=args.wrench_source, progress=not args.no_progress)
+                             wrench_source=args.wrench_source, progress=not args.no_progress,
+                             calibration=args.calibration, render_dir=args.render)
     print(format_table(metrics))
+    if "interaction" in metrics:
+        from .interaction import format_interaction
+
+        print()
+        print(format_interaction(metrics["interaction"]))
+    if "render" in metrics:
+        print()
+        print(metrics["render"]["message"])
     run = metrics["run"]
     print(f"\nreal-time factor {run['realtime_factor']:.2f} (loop {run['loop_wall_s']:.1f} s, "
           f"with recording {run['loop_and_recording_wall_s']:.1f} s, {run['messages']} messages)")
@@ -46,6 +58,42 @@ def _cmd_benchmark(args) -> int:
     return 0
 
 
+def _cmd_observe(args) -> int:
+    from .offline import observe_bag
+
+    result = observe_bag(args.bag, args.observer, args.out, calibration=args.calibration,
+                         params_file=args.params_file, k_o=args.k_o)
+    print(f"replayed {result['samples']} joint-state samples ({result['dt_ms']:.3f} ms period) "
+          f"through {args.observer}; wrote {args.out} with /{result['prefix']}/... and "
+          f"{len(result['counts']) - 2} copied topics")
+    print("RMS of the estimate per joint [Nm]: "
+          + ", ".join(f"{v:.4f}" for v in result["rms"]))
+    for note in result["notes"]:
+        print(f"note: {note}")
+    return 0
+
+
+def _cmd_calibrate(args) -> int:
+    from .offline import calibrate_bag
+
+    result = calibrate_bag(args.bag, args.out, level=args.level, cutoff_hz=args.cutoff)
+    print(result.table())
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _cmd_mismatch_report(args) -> int:
+    from .mismatch import format_report, mismatch_report
+
+    report = mismatch_report(args.out, duration=args.duration, seed=args.seed,
+                             readme=args.readme, progress=not args.no_progress,
+                             interaction=not args.no_interaction, figure=args.figure)
+    print(format_report(report))
+    print(report["calibration"]["table"])
+    print("wrote " + ", ".join(report["files"]) + (f" and updated {args.readme}" if args.readme else ""))
+    return 0
+
+
 def _cmd_params_file(args) -> int:
     from .core.config_file import params_file_text
 
@@ -63,8 +111,13 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--seed", type=int, default=0, help="measurement-noise seed")
     e.add_argument("--out", default="results", help="output folder (default: results)")
     e.add_argument("--params-file", default=None, help="ROS params file (default: config/panda.yaml)")
-    e.add_argument("--wrench-source", default="ekf", choices=["ekf", "momentum", "truth", "none"],
+    e.add_argument("--wrench-source", default="ekf",
+                   choices=["ekf", "ekf_commanded_torque", "momentum", "truth", "none"],
                    help="which wrench closes the impedance loop")
+    e.add_argument("--calibration", default=None,
+                   help="calibration file (YAML) for every observer's model")
+    e.add_argument("--render", default=None, metavar="DIR",
+                   help="also render PNG frames and an animated GIF of the run offscreen into DIR")
     e.add_argument("--no-progress", action="store_true", help="no progress bar")
     e.set_defaults(func=_cmd_experiment)
     a = sub.add_parser("analyze", help="metrics and figures of any bag of this format")
@@ -77,6 +130,40 @@ def build_parser() -> argparse.ArgumentParser:
     b.set_defaults(func=_cmd_benchmark)
     f = sub.add_parser("params-file", help="print config/panda.yaml generated from the defaults")
     f.set_defaults(func=_cmd_params_file)
+    o = sub.add_parser("observe", help="replay a bag's /joint_states through an observer")
+    o.add_argument("bag", help="bag directory or .mcap file")
+    o.add_argument("--observer", required=True,
+                   choices=["ekf_commanded_torque", "momentum", "ekf"],
+                   help="ekf (the paper's) needs /impedance_controller/reference in the bag")
+    o.add_argument("--calibration", default=None, help="calibration file (YAML) for its model")
+    o.add_argument("--out", required=True, help="output bag directory (must not exist or be empty)")
+    o.add_argument("--params-file", default=None,
+                   help="parameters where the bag has no run configuration (default config/panda.yaml)")
+    o.add_argument("--k-o", type=float, default=None, help="momentum observer gain [1/s]")
+    o.set_defaults(func=_cmd_observe)
+    c = sub.add_parser("calibrate", help="fit the observers' model on a free-motion bag")
+    c.add_argument("bag", help="bag directory or .mcap file recorded without contact")
+    c.add_argument("--out", required=True, help="calibration file to write (YAML)")
+    c.add_argument("--level", default="auto", choices=["auto", "friction", "payload", "inertial"],
+                   help="what to fit besides friction and offsets: a payload, or every link's "
+                        "inertial parameters and the armature; auto (default) picks payload or "
+                        "inertial by validation error")
+    c.add_argument("--cutoff", type=float, default=10.0,
+                   help="zero-phase low-pass cutoff for q, qd, qdd and torque [Hz]")
+    c.set_defaults(func=_cmd_calibrate)
+    m = sub.add_parser("mismatch-report",
+                       help="RMSE and delay per observer with matched, mismatched and calibrated "
+                            "model, calibration before/after, table contact (several minutes)")
+    m.add_argument("--out", default="results/mismatch", help="output folder")
+    m.add_argument("--duration", type=float, default=None,
+                   help="[s] of each paper-scenario run (default: the scenario's 51 s)")
+    m.add_argument("--seed", type=int, default=0, help="measurement-noise seed")
+    m.add_argument("--readme", default=None, help="README to update between its markers")
+    m.add_argument("--figure", default=None, help="path of the comparison figure "
+                                                   "(default: OUT/observer_comparison.png)")
+    m.add_argument("--no-interaction", action="store_true", help="skip the table-contact run")
+    m.add_argument("--no-progress", action="store_true", help="no progress bars")
+    m.set_defaults(func=_cmd_mismatch_report)
     return p
 
 

@@ -15,6 +15,8 @@ from .core.operator import ScriptedOperator, load_scenario
 from .core.params import make_config
 from .core.recording import BagStream, config_yaml_text
 from .core.resources import config_dir
+from .core.reference import driver_for
+from .core.robot_model import RobotModel
 from .core.runner import ClosedLoop, RunSettings
 
 
@@ -28,22 +30,32 @@ def default_params_file() -> Path | None:
 
 
 def build_settings(params_file: str | Path | None = None, *, seed: int | None = None,
-                   wrench_source: str = "ekf", scenario=None) -> RunSettings:
-    """RunSettings from a params file (default: the package's config/panda.yaml) and overrides."""
+                   wrench_source: str = "ekf", scenario=None, calibration: str | None = None,
+                   plant_overrides: dict | None = None) -> RunSettings:
+    """RunSettings from a params file (default: the package's config/panda.yaml) and overrides.
+
+    ``calibration`` (a path) sets every observer's ``calibration`` parameter; ``plant_overrides``
+    are plant parameters applied last (e.g. the mismatch knobs).
+    """
     path = Path(params_file) if params_file is not None else default_params_file()
     groups = load_params_file(path) if path is not None else {}
+    if calibration is not None:
+        for group in ("ekf", "ekf_commanded", "momentum"):
+            groups[group] = {**groups.get(group, {}), "calibration": str(calibration)}
     plant_values = dict(groups.get("plant", {}))
     if seed is not None:
         plant_values["seed"] = int(seed)
     if scenario is not None and scenario.surface:
         plant_values["surface"] = True
         plant_values["surface_height"] = float(scenario.surface["height"])
+    plant_values.update(plant_overrides or {})
     return RunSettings(
         controller=make_config("controller", groups.get("controller")),
         ekf=make_config("ekf", groups.get("ekf")),
         momentum=make_config("momentum", groups.get("momentum")),
         plant=make_config("plant", plant_values),
         wrench_source=wrench_source,
+        ekf_commanded=make_config("ekf_commanded", groups.get("ekf_commanded")),
     )
 
 
@@ -58,15 +70,27 @@ def _clear_previous(out: Path) -> None:
 
 def run_experiment(scenario: str = "paper", *, duration: float | None = None, seed: int = 0,
                    out_dir: str | Path = "results", params_file: str | Path | None = None,
-                   wrench_source: str = "ekf", progress: bool = True) -> dict:
+                   wrench_source: str = "ekf", progress: bool = True,
+                   calibration: str | Path | None = None, plant_overrides: dict | None = None,
+                   render_dir: str | Path | None = None, settings: RunSettings | None = None
+                   ) -> dict:
     """Run the closed loop on a scenario, write DIR/bag, DIR/metrics.json and the figures.
+
+    ``calibration``: a calibration file for every observer; ``plant_overrides``: plant
+    parameters (mismatch knobs); ``settings``: use these instead of building them from the
+    params file (then params_file, wrench_source, calibration and plant_overrides are unused);
+    ``render_dir``: also render PNG frames and a GIF of the run there (:mod:`.render`).
+    Scenarios with a surface get ``metrics["interaction"]`` (:mod:`.interaction`).
 
     Returns the metrics dict, with ``run`` timing figures added.
     """
     from .analysis import analyze_bag
 
     sc = load_scenario(scenario)
-    settings = build_settings(params_file, seed=seed, wrench_source=wrench_source, scenario=sc)
+    if settings is None:
+        settings = build_settings(params_file, seed=seed, wrench_source=wrench_source,
+                                  scenario=sc, calibration=calibration,
+                                  plant_overrides=plant_overrides)
     duration = sc.duration if duration is None else float(duration)
     if not duration > 0.0:
         raise ValueError(f"duration must be positive [s], got {duration}")
@@ -76,7 +100,9 @@ def run_experiment(scenario: str = "paper", *, duration: float | None = None, se
     _clear_previous(out)
 
     operator = ScriptedOperator(sc)
-    loop = ClosedLoop(settings, lambda t: operator.wrench(t).copy(), np.array(sc.initial_configuration))
+    reference = driver_for(sc, RobotModel(armature=settings.controller.armature))
+    loop = ClosedLoop(settings, lambda t: operator.wrench(t).copy(), np.array(sc.initial_configuration),
+                      reference=reference)
     bar = None
     if progress:
         from tqdm import tqdm
@@ -92,11 +118,19 @@ def run_experiment(scenario: str = "paper", *, duration: float | None = None, se
     counts = stream.close()
     t_total = time.perf_counter() - t0
     metrics = analyze_bag(out / "bag", out_dir=out)
+    if sc.surface is not None and sc.equilibrium_moves is not None:
+        from .interaction import interaction_metrics
+
+        metrics["interaction"] = interaction_metrics(out / "bag", sc)
+    if render_dir is not None:
+        from .core.render import render_run
+
+        metrics["render"] = render_run(settings.plant, log.stamp_ns, log.q_true, render_dir)
     metrics["run"] = {
         "scenario": sc.name,
         "duration_s": duration,
         "seed": seed,
-        "wrench_source": wrench_source,
+        "wrench_source": settings.wrench_source,
         "loop_wall_s": t_loop,
         "loop_and_recording_wall_s": t_total,
         "realtime_factor": duration / t_total,

@@ -740,6 +740,87 @@ DECODERS: Mapping[str, Callable[..., object]] = MappingProxyType(
 )
 
 
+# --------------------------------------------------------------------------------------------
+# Length of a message, without decoding it
+# --------------------------------------------------------------------------------------------
+
+
+def _skip_string(r: _Reader, what: str) -> None:
+    n = r.u32(what)
+    r._need(n, what)
+    r.pos += n
+
+
+def _skip_f64(r: _Reader, n: int, what: str) -> None:
+    if n:
+        r._align(8)
+        r._need(8 * n, what)
+        r.pos += 8 * n
+
+
+def _skip_header(r: _Reader) -> None:
+    r.stamp("header.stamp")
+    _skip_string(r, "header.frame_id")
+
+
+def _walk_joint_state(r: _Reader) -> None:
+    _skip_header(r)
+    for i in range(r.count(4, "name")):
+        _skip_string(r, f"name[{i}]")
+    for what in ("position", "velocity", "effort"):
+        _skip_f64(r, r.count(8, what), what)
+
+
+def _walk_wrench_stamped(r: _Reader) -> None:
+    _skip_header(r)
+    _skip_f64(r, 6, "wrench")
+
+
+def _walk_pose_stamped(r: _Reader) -> None:
+    _skip_header(r)
+    _skip_f64(r, 7, "pose")
+
+
+def _walk_float64_multi_array(r: _Reader) -> None:
+    for i in range(r.count(12, "layout.dim")):
+        _skip_string(r, f"layout.dim[{i}].label")
+        r.u32(f"layout.dim[{i}].size")
+        r.u32(f"layout.dim[{i}].stride")
+    r.u32("layout.data_offset")
+    _skip_f64(r, r.count(8, "data"), "data")
+
+
+_WALKERS: Mapping[str, Callable[[_Reader], None]] = MappingProxyType(
+    {
+        MsgType.JOINT_STATE: _walk_joint_state,
+        MsgType.WRENCH_STAMPED: _walk_wrench_stamped,
+        MsgType.FLOAT64_MULTI_ARRAY: _walk_float64_multi_array,
+        MsgType.POSE_STAMPED: _walk_pose_stamped,
+        MsgType.CLOCK: lambda r: r.stamp("clock"),
+    }
+)
+
+
+def message_length(msg_type: str, data: bytes) -> int:
+    """Exact length [bytes] of the CDR message that starts ``data``, header included.
+
+    Walks the field lengths and alignment of ``msg_type`` (one of :data:`SUPPORTED_TYPES`)
+    without building any value, and adds the end padding the encapsulation options declare.
+    ``data[:message_length(t, data)]`` drops what a serializer left after the message (rclpy and
+    Fast-CDR can append bytes after an empty trailing sequence), so strict readers accept it.
+
+    Raises:
+        ValueError: unknown type, bad encapsulation, or a buffer too short for its own lengths.
+        TypeError: ``data`` is not bytes-like.
+    """
+    walk = _WALKERS.get(msg_type)
+    if walk is None:
+        raise ValueError(f"unsupported message type {msg_type!r}; supported: {SUPPORTED_TYPES}")
+    r = _Reader(data, msg_type)
+    walk(r)
+    return min(r.end, r.pos + (data[3] & 0x3))
+
+
 def bench_encoders(number: int = 100_000) -> dict[str, float]:
     """Mean encode time per message [us] of each encoder, for 7 joints (not a test).
 

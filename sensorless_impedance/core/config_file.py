@@ -6,34 +6,151 @@
 
 The same file is loaded by ``ros2 run ... --ros-args --params-file`` and by the ROS-free
 runner. Sections map to the core's parameter groups (:data:`NODE_GROUPS`); keys that only a
-node uses (topic names, modes) are listed in :data:`NODE_ONLY_PARAMS` and ignored here.
+node uses (topic names, modes) are listed in :data:`NODE_ONLY_PARAMS` (validated here, not
+returned to the runner). The recorder has node-only parameters and no core group. The nodes that
+follow the plant's /clock get ``use_sim_time: true`` (:data:`SIM_TIME_NODES`): rclpy's own default
+is false, and this file describes the simulated deployment.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import yaml
 
+from .conventions import OBSERVER_PREFIX, Topics
 from .params import SPECS, ParamSpec, validate
 
 #: Node name -> core parameter group.
 NODE_GROUPS: dict[str, str] = {
     "impedance_controller": "controller",
     "ekf_observer": "ekf",
+    "ekf_commanded_torque_observer": "ekf_commanded",
     "momentum_observer": "momentum",
     "panda_sim": "plant",
 }
 
+@dataclass(frozen=True)
+class StringListSpec(ParamSpec):
+    """A parameter holding a non-empty list of strings (a ROS ``string[]``); ``default`` a tuple."""
+
+    def validate(self, value: Any) -> tuple[str, ...]:
+        if isinstance(value, (str, bytes)) or not hasattr(value, "__len__"):
+            raise ValueError(f"{self.name}: expected a list of strings, got {value!r}")
+        out = tuple(value)
+        if not out:
+            raise ValueError(f"{self.name}: expected at least one string")
+        for i, v in enumerate(out):
+            if not isinstance(v, str):
+                raise ValueError(f"{self.name}[{i}]: expected a string, got {v!r}")
+        return out
+
+
+_MODE_HELP = (
+    "delivery of the 1 kHz streams: 'lockstep' (reliable, deep, transient-local queues; the plant "
+    "steps only once the command and the observers' estimates of the sample are in, so a run is "
+    "deterministic) or 'realtime' (best-effort keep-last; the plant steps at 1 kHz wall clock). "
+    "Set the same mode on every node")
+
+
+_OBSERVER_HELP = ("which observer this node runs: " + ", ".join(
+    f"'{k}' (publishes under /{v}/)" for k, v in OBSERVER_PREFIX.items()))
+
+
+def _mode() -> ParamSpec:
+    return ParamSpec("mode", "lockstep", _MODE_HELP, read_only=True,
+                     choices=("lockstep", "realtime"))
+
+
+#: Every topic of the table a recorder records by default.
+RECORDED_TOPICS: tuple[str, ...] = (
+    Topics.CLOCK, Topics.JOINT_STATES, Topics.EFFORT_COMMAND, Topics.REFERENCE,
+    Topics.CURRENT_POSE, Topics.EQUILIBRIUM_POSE, Topics.TRUTH_TORQUES, Topics.TRUTH_WRENCH,
+    Topics.APPLY_WRENCH,
+    *(t for prefix in OBSERVER_PREFIX.values()
+      for t in (Topics.estimate_torques(prefix), Topics.estimate_wrench(prefix))),
+    *(Topics.diagnostics(prefix) for kind, prefix in OBSERVER_PREFIX.items()
+      if kind != "momentum"),
+)
+
 #: Parameters that exist only on a node (declared there), not in the core groups.
 NODE_ONLY_PARAMS: dict[str, tuple[ParamSpec, ...]] = {
-    "impedance_controller": (),
-    "ekf_observer": (),
-    "momentum_observer": (),
-    "panda_sim": (),
+    "impedance_controller": (
+        _mode(),
+        ParamSpec("wrench_topic", Topics.estimate_wrench(OBSERVER_PREFIX["ekf"]),
+                  "WrenchStamped topic of the external wrench estimate that closes the impedance "
+                  "loop (base frame, at the TCP); '' for none (stiff position control)",
+                  read_only=True),
+    ),
+    "ekf_observer": (
+        ParamSpec("observer", "ekf", _OBSERVER_HELP, read_only=True,
+                  choices=tuple(OBSERVER_PREFIX)),
+        _mode(),
+        ParamSpec("controller_node", "/impedance_controller",
+                  "node whose kp, kd, ki the EKF's model follows (read at start, then from "
+                  "/parameter_events); '' to use the default gains of core/params.py",
+                  read_only=True),
+    ),
+    "ekf_commanded_torque_observer": (
+        ParamSpec("observer", "ekf_commanded_torque", _OBSERVER_HELP, read_only=True,
+                  choices=tuple(OBSERVER_PREFIX)),
+        _mode(),
+    ),
+    "momentum_observer": (
+        ParamSpec("observer", "momentum", _OBSERVER_HELP, read_only=True,
+                  choices=tuple(OBSERVER_PREFIX)),
+        _mode(),
+    ),
+    "panda_sim": (
+        _mode(),
+        ParamSpec("scenario", "paper",
+                  "the scripted operator: a scenario name (config/scenarios), a YAML file, or "
+                  "'none' (no operator; push with /panda_sim/apply_wrench)", read_only=True),
+        ParamSpec("duration", 0.0,
+                  "simulated time to run [s]; 0: the scenario's duration (without a scenario: "
+                  "until stopped)", 0.0, 1e6, read_only=True),
+        ParamSpec("publish_ground_truth", True,
+                  "publish /panda_sim/external_joint_torques and "
+                  "/panda_sim/external_wrench_in_base_frame"),
+        ParamSpec("apply_wrench_duration", 0.0,
+                  "how long a wrench received on /panda_sim/apply_wrench is applied [s]; 0: until "
+                  "the next message", 0.0, 1e4),
+        StringListSpec("lockstep_observers", (OBSERVER_PREFIX["ekf"],),
+                       "observers (topic prefixes) whose estimate of sample k the plant waits for "
+                       "in lockstep before stepping; empty entries are ignored, [''] waits for "
+                       "none", read_only=True),
+        ParamSpec("autostart", True,
+                  "start stepping once the controller (and the lockstep observers) are "
+                  "connected; false: wait for the ~/start service (std_srvs/Trigger)",
+                  read_only=True),
+        ParamSpec("exit_when_done", False,
+                  "end the process when the run's duration is reached", read_only=True),
+    ),
+    "recorder": (
+        ParamSpec("output", "",
+                  "bag directory to create (refused if not empty); '' for "
+                  "rosbag2_YYYY_MM_DD-HH_MM_SS in the working directory", read_only=True),
+        StringListSpec("topics", RECORDED_TOPICS,
+                       "topics to record (each subscribed once a publisher appears, with that "
+                       "publisher's reliability and durability)", read_only=True),
+        ParamSpec("compression", "zstd", "MCAP chunk compression", read_only=True,
+                  choices=("zstd", "lz4", "none")),
+    ),
 }
+
+#: Nodes that take their time from the plant's /clock in this deployment.
+SIM_TIME_NODES: tuple[str, ...] = ("impedance_controller", "ekf_observer",
+                                   "ekf_commanded_torque_observer", "momentum_observer",
+                                   "recorder")
+
+
+def node_specs(node: str) -> tuple[ParamSpec, ...]:
+    """Every parameter spec of a node's section: its core group's, then its node-only ones."""
+    group = NODE_GROUPS.get(node)
+    return (SPECS[group] if group is not None else ()) + NODE_ONLY_PARAMS[node]
 
 
 def _format_value(v: Any) -> str:
@@ -64,15 +181,37 @@ def params_file_text() -> str:
         "# it). Regenerate with: sensorless-impedance params-file > config/panda.yaml",
         "",
     ]
-    for node, group in NODE_GROUPS.items():
+    for node in NODE_ONLY_PARAMS:
         lines.append(f"{node}:")
         lines.append("  ros__parameters:")
-        for spec in SPECS[group] + NODE_ONLY_PARAMS[node]:
+        if node in SIM_TIME_NODES:
+            lines.append("    # take the time from the plant's /clock (rclpy's default: false)")
+            lines.append("    use_sim_time: true")
+        for spec in node_specs(node):
             ro = " (read-only)" if spec.read_only else ""
             lines.append(f"    # {spec.description}{ro}")
             lines.append(f"    {spec.name}: {_format_value(spec.default)}")
         lines.append("")
     return "\n".join(lines)
+
+
+def _key_lines(text: str) -> dict[tuple[str, str], int]:
+    """(node, parameter) -> 1-based line of the parameter's key in a params file."""
+    out: dict[tuple[str, str], int] = {}
+    try:
+        root = yaml.compose(text)
+    except yaml.YAMLError:
+        return out
+    if not isinstance(root, yaml.MappingNode):
+        return out
+    for node_key, section in root.value:
+        if not isinstance(section, yaml.MappingNode):
+            continue
+        for ros_key, params in section.value:
+            if ros_key.value == "ros__parameters" and isinstance(params, yaml.MappingNode):
+                for k, _ in params.value:
+                    out[(node_key.value, k.value)] = k.start_mark.line + 1
+    return out
 
 
 def load_params_file(path: str | Path) -> dict[str, dict[str, Any]]:
@@ -91,20 +230,33 @@ def load_params_file(path: str | Path) -> dict[str, dict[str, Any]]:
         mark = getattr(e, "problem_mark", None)
         where = f"{path}:{mark.line + 1}" if mark is not None else str(path)
         raise ValueError(f"{where}: not valid YAML: {getattr(e, 'problem', e)}") from None
+    lines = _key_lines(text)
     if data is None:
         data = {}
     if not isinstance(data, dict):
         raise ValueError(f"{path}: expected a mapping of node names, got {type(data).__name__}")
     out: dict[str, dict[str, Any]] = {}
     for node, section in data.items():
-        if node not in NODE_GROUPS:
-            raise ValueError(f"{path}: unknown node {node!r} (known: {sorted(NODE_GROUPS)})")
+        if node not in NODE_ONLY_PARAMS:
+            raise ValueError(f"{path}: unknown node {node!r} (known: {sorted(NODE_ONLY_PARAMS)})")
         if not isinstance(section, dict) or not isinstance(section.get("ros__parameters"), dict):
             raise ValueError(f"{path}: {node}: expected a 'ros__parameters' mapping")
         values = dict(section["ros__parameters"])
-        for extra in NODE_ONLY_PARAMS[node]:
-            values.pop(extra.name, None)
-        group = NODE_GROUPS[node]
-        validate(SPECS[group], values, where=f"{path}: {node}")
+        values.pop("use_sim_time", None)
+        extras = {spec.name: spec for spec in NODE_ONLY_PARAMS[node]}
+        group = NODE_GROUPS.get(node)
+        for key, value in values.items():  # one by one, to name the line of a bad value
+            line = lines.get((node, key))
+            where = f"{path}:{line}: {node}" if line else f"{path}: {node}"
+            if key in extras:
+                validate((extras[key],), {key: value}, where=where)
+            elif group is None:
+                raise ValueError(f"{where}: unknown parameter {key!r} "
+                                 f"(known: {sorted(extras)})")
+            else:
+                validate(SPECS[group], {key: value}, where=where)
+        if group is None:
+            continue
+        values = {k: v for k, v in values.items() if k not in extras}
         out[group] = values
     return out

@@ -52,6 +52,15 @@ class ImpedanceController:
         if self.impedance is not None:
             self.impedance.set_gains(config.mass, config.stiffness, config.damping)
 
+    def set_equilibrium(self, p_d: np.ndarray, R_d: np.ndarray,
+                        q_null: np.ndarray | None = None) -> None:
+        """Move the impedance equilibrium x^d to (p_d (3,) [m], R_d (3, 3)) and, if given, the
+        CLIK's null-space reference to q_null (7,) [rad] (see :mod:`.reference`). Call after
+        :meth:`reset`; the compliant frame keeps its state and follows through M, D, K."""
+        self.impedance.set_equilibrium(p_d, R_d)
+        if q_null is not None:
+            self.position.q_null[:] = q_null
+
     def step(self, q: np.ndarray, qd: np.ndarray, h_ext: np.ndarray) -> np.ndarray:
         imp = self.impedance
         imp.step(h_ext, self.dt)

@@ -60,6 +60,7 @@ class Topics:
     TRUTH_TORQUES = "/panda_sim/external_joint_torques"
     TRUTH_WRENCH = "/panda_sim/external_wrench_in_base_frame"
     APPLY_WRENCH = "/panda_sim/apply_wrench"
+    CONTROL_SUCCESS_RATE = "/panda_sim/control_command_success_rate"
     CLOCK = "/clock"
 
     @staticmethod
@@ -72,6 +73,12 @@ class Topics:
         """Wrench estimate topic of an observer, e.g. ``/ekf_observer/external_wrench_in_base_frame``."""
         return f"/{prefix}/external_wrench_in_base_frame"
 
+    @staticmethod
+    def diagnostics(prefix: str) -> str:
+        """Filter diagnostics of an observer, e.g. ``/ekf_observer/diagnostics``."""
+        return f"/{prefix}/diagnostics"
+
 
 #: Observer name -> topic prefix.
-OBSERVER_PREFIX = {"ekf": "ekf_observer", "momentum": "momentum_observer"}
+OBSERVER_PREFIX = {"ekf": "ekf_observer", "momentum": "momentum_observer",
+                   "ekf_commanded_torque": "ekf_commanded_torque_observer"}

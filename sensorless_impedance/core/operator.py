@@ -38,6 +38,7 @@ from typing import Any, NamedTuple
 import numpy as np
 import yaml
 
+from . import reference
 from .conventions import N_JOINTS, Q_READY
 from .resources import scenario_path
 
@@ -45,7 +46,8 @@ from .resources import scenario_path
 EVENT_KINDS = {"push": slice(0, 3), "twist": slice(3, 6)}
 EVENT_FIELDS = ("kind", "vector", "start", "duration", "ramp")
 SCENARIO_REQUIRED = ("name", "duration", "events")
-SCENARIO_OPTIONAL = ("description", "initial_configuration", "surface")
+SCENARIO_OPTIONAL = ("description", "initial_configuration", "surface", "joint_trajectory",
+                     "equilibrium_moves")
 
 
 @dataclass(frozen=True)
@@ -95,6 +97,9 @@ class Scenario:
         initial_configuration: (7,) joint angles at t = 0 [rad], URDF joint order.
         surface: the plant's table options (``{"height": [m], ...}``) or ``None``; passed through.
         source: the file it was read from, or ``"<string>"``.
+        joint_trajectory: a :class:`.reference.MultiSine` moving the equilibrium, or ``None``.
+        equilibrium_moves: :class:`.reference.EquilibriumMoves` of the TCP equilibrium, or
+            ``None`` (see :mod:`.reference`; the two cannot be combined).
     """
 
     name: str
@@ -104,6 +109,8 @@ class Scenario:
     initial_configuration: tuple[float, ...] = tuple(float(v) for v in Q_READY)
     surface: dict[str, Any] | None = field(default=None, hash=False)
     source: str = "<string>"
+    joint_trajectory: Any = None
+    equilibrium_moves: Any = None
 
 
 class HoldInterval(NamedTuple):
@@ -267,8 +274,19 @@ def _parse(data: Any, check: _Checker) -> Scenario:
     if not isinstance(raw_events, list):
         raise check.error(("events",), f"must be a list of events, got {raw_events!r}")
     events = tuple(_parse_event(raw, i, check, duration) for i, raw in enumerate(raw_events))
+    joint_trajectory = equilibrium_moves = None
+    if data.get("joint_trajectory") is not None and data.get("equilibrium_moves") is not None:
+        raise check.error(("equilibrium_moves",),
+                          "cannot be combined with joint_trajectory (both move the equilibrium)")
+    if data.get("joint_trajectory") is not None:
+        joint_trajectory = reference.parse_joint_trajectory(data["joint_trajectory"], check,
+                                                            duration, q0)
+    if data.get("equilibrium_moves") is not None:
+        equilibrium_moves = reference.parse_equilibrium_moves(data["equilibrium_moves"], check,
+                                                              duration)
     return Scenario(name=name, description=description, duration=duration, events=events,
-                    initial_configuration=q0, surface=surface, source=check.source)
+                    initial_configuration=q0, surface=surface, source=check.source,
+                    joint_trajectory=joint_trajectory, equilibrium_moves=equilibrium_moves)
 
 
 def parse_scenario(data: dict, source: str = "<string>") -> Scenario:

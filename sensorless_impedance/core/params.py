@@ -137,12 +137,42 @@ EKF_SPECS: tuple[ParamSpec, ...] = (
               "initial variance of the tau_ext state [Nm^2]", 1e-12, 1e6),
     ParamSpec("armature", _vec(0.0),
               "rotor inertia in the observer's model [kg m^2]", 0.0, 10.0, 7, read_only=True),
+    ParamSpec("calibration", "",
+              "calibration file (YAML, see core/calibration.py) applied to the observer's model, "
+              "or empty for the nominal model [path]", read_only=True),
+)
+
+EKF_COMMANDED_SPECS: tuple[ParamSpec, ...] = (
+    ParamSpec("process_noise_torque", _vec(0.0),
+              "variance per step of an unmodelled joint torque entering like the input [Nm^2] "
+              "(through dt B(q)^-1 on qd; the input is the applied torque itself, so 0 by default)",
+              0.0, 1e4, 7),
+    ParamSpec("process_noise_velocity", _vec(1e-10),
+              "Q block of qd: variance per 1 ms step [(rad/s)^2]", 1e-16, 1.0, 7),
+    ParamSpec("process_noise_position", _vec(1e-12),
+              "Q block of q: variance per step [rad^2]", 1e-20, 1.0, 7),
+    ParamSpec("process_noise_tau_ext", _vec([6e-4, 6e-4, 6e-4, 6e-4, 3e-4, 3e-4, 3e-4]),
+              "Q block of tau_ext (random walk): variance per step [Nm^2]", 1e-12, 1e4, 7),
+    ParamSpec("measurement_noise_velocity", _vec(1e-6),
+              "R block of measured qd: variance [(rad/s)^2]", 1e-16, 1.0, 7),
+    ParamSpec("measurement_noise_position", _vec(1e-8),
+              "R block of measured q: variance [rad^2]", 1e-20, 1.0, 7),
+    ParamSpec("initial_covariance_tau_ext", 1.0,
+              "initial variance of the tau_ext state [Nm^2]", 1e-12, 1e6),
+    ParamSpec("armature", _vec(0.0),
+              "rotor inertia in the observer's model [kg m^2]", 0.0, 10.0, 7, read_only=True),
+    ParamSpec("calibration", "",
+              "calibration file (YAML, see core/calibration.py) applied to the observer's model, "
+              "or empty for the nominal model [path]", read_only=True),
 )
 
 MOMENTUM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("k_o", _vec(50.0), "momentum observer gain K_O per joint [1/s]", 0.1, 1000.0, 7),
     ParamSpec("armature", _vec(0.0),
               "rotor inertia in the observer's model [kg m^2]", 0.0, 10.0, 7, read_only=True),
+    ParamSpec("calibration", "",
+              "calibration file (YAML, see core/calibration.py) applied to the observer's model, "
+              "or empty for the nominal model [path]", read_only=True),
 )
 
 PLANT_SPECS: tuple[ParamSpec, ...] = (
@@ -154,6 +184,10 @@ PLANT_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("link_mass_scale", 1.0,
               "scale of every link's mass and inertia in the plant (1 = the model's) [-]",
               0.1, 10.0, read_only=True),
+    ParamSpec("link_mass_scales", _vec(1.0),
+              "per-body scale of mass and inertia in the plant, multiplying link_mass_scale: entry "
+              "i for the body moved by joint i+1 (panda_link1..7; the last also scales the hand "
+              "and fingers rigidly attached to panda_link7) [-]", 0.1, 10.0, 7, read_only=True),
     ParamSpec("armature", _vec(0.0), "rotor inertia of the plant's joints [kg m^2]", 0.0, 10.0, 7,
               read_only=True),
     ParamSpec("payload_mass", 0.0, "mass at the TCP unknown to the model [kg]", 0.0, 5.0,
@@ -169,6 +203,7 @@ PLANT_SPECS: tuple[ParamSpec, ...] = (
 SPECS: dict[str, tuple[ParamSpec, ...]] = {
     "controller": CONTROLLER_SPECS,
     "ekf": EKF_SPECS,
+    "ekf_commanded": EKF_COMMANDED_SPECS,
     "momentum": MOMENTUM_SPECS,
     "plant": PLANT_SPECS,
 }
@@ -235,12 +270,29 @@ class EkfConfig:
     measurement_noise_position: np.ndarray
     initial_covariance_tau_ext: float
     armature: np.ndarray
+    calibration: str
+
+
+@dataclass(frozen=True)
+class EkfCommandedConfig:
+    """Covariances of the commanded-torque EKF (:mod:`.ekf_commanded`)."""
+
+    process_noise_torque: np.ndarray
+    process_noise_velocity: np.ndarray
+    process_noise_position: np.ndarray
+    process_noise_tau_ext: np.ndarray
+    measurement_noise_velocity: np.ndarray
+    measurement_noise_position: np.ndarray
+    initial_covariance_tau_ext: float
+    armature: np.ndarray
+    calibration: str
 
 
 @dataclass(frozen=True)
 class MomentumConfig:
     k_o: np.ndarray
     armature: np.ndarray
+    calibration: str
 
 
 @dataclass(frozen=True)
@@ -250,6 +302,7 @@ class PlantConfig:
     noise_velocity: float
     friction_scale: float
     link_mass_scale: float
+    link_mass_scales: np.ndarray
     armature: np.ndarray
     payload_mass: float
     torque_limits: bool
@@ -261,6 +314,7 @@ class PlantConfig:
 _CONFIG_CLASSES = {
     "controller": ControllerConfig,
     "ekf": EkfConfig,
+    "ekf_commanded": EkfCommandedConfig,
     "momentum": MomentumConfig,
     "plant": PlantConfig,
 }
@@ -268,7 +322,8 @@ _CONFIG_CLASSES = {
 
 def make_config(group: str, values: Mapping[str, Any] | None = None, *, where: str | None = None,
                 base=None):
-    """Validated frozen config of ``group`` ('controller', 'ekf', 'momentum', 'plant')."""
+    """Validated frozen config of ``group`` ('controller', 'ekf', 'ekf_commanded', 'momentum',
+    'plant')."""
     specs = SPECS[group]
     base_dict = None if base is None else to_dict(base)
     checked = validate(specs, values or {}, where=where or group, base=base_dict)

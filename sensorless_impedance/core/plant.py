@@ -49,6 +49,16 @@ def mujoco_urdf_text() -> str:
     return re.sub(r"(<robot[^>]*>)", lambda m: m.group(1) + block, text, count=1)
 
 
+def body_mass_scale(config: PlantConfig, body: str) -> float:
+    """Scale of a body's mass and inertia in the plant: ``link_mass_scale`` times the entry of
+    ``link_mass_scales`` of the joint that moves it (the hand and fingers move with joint 7);
+    1 for bodies that are not part of the arm."""
+    if body not in ARM_BODIES:
+        return 1.0
+    index = int(body[len("panda_link"):]) - 1 if body.startswith("panda_link") else N_JOINTS - 1
+    return float(config.link_mass_scale) * float(config.link_mass_scales[index])
+
+
 def build_mujoco_model(config: PlantConfig, dt: float = DT,
                        surface_center_xy=(0.35, 0.0)) -> mujoco.MjModel:
     """Compile the plant's MjModel with the mismatch knobs of ``config`` applied."""
@@ -62,9 +72,10 @@ def build_mujoco_model(config: PlantConfig, dt: float = DT,
         j.limited = mujoco.mjtLimited.mjLIMITED_FALSE
         j.armature = float(armature[JOINT_NAMES.index(j.name)])
     for b in spec.bodies:
-        if b.name in ARM_BODIES and config.link_mass_scale != 1.0:
-            b.mass = b.mass * config.link_mass_scale
-            b.fullinertia = np.asarray(b.fullinertia) * config.link_mass_scale
+        scale = body_mass_scale(config, b.name)
+        if scale != 1.0:
+            b.mass = b.mass * scale
+            b.fullinertia = np.asarray(b.fullinertia) * scale
         if config.gravity_compensation:
             b.gravcomp = 1.0
     if config.payload_mass > 0.0:
@@ -186,7 +197,22 @@ class PandaPlant:
         self.truth_wrench[:] = wrench
         if self.surface_geom is not None and d.ncon:
             self.truth_wrench += self._contact_wrench(p_tcp)
+        if d.xfrc_applied.any():  # a perturbation from MuJoCo's viewer (Ctrl + right drag)
+            self._add_perturbation(p_tcp)
         self.step_count += 1
+
+    def _add_perturbation(self, p_tcp: np.ndarray) -> None:
+        """Add the Cartesian forces MuJoCo applied at body centres of mass (``xfrc_applied``,
+        set by the interactive viewer) to the ground truth: their joint torques, and their
+        wrench about the TCP (base frame)."""
+        m, d = self.model, self.data
+        qfrc = np.zeros(m.nv)
+        for b in np.flatnonzero(np.any(d.xfrc_applied != 0.0, axis=1)):
+            f, mu = d.xfrc_applied[b, :3], d.xfrc_applied[b, 3:]
+            mujoco.mj_applyFT(m, d, f, mu, d.xipos[b], int(b), qfrc)
+            self.truth_wrench[:3] += f
+            self.truth_wrench[3:] += mu + np.cross(d.xipos[b] - p_tcp, f)
+        self.truth_tau_ext += qfrc
 
     def _contact_wrench(self, p_tcp: np.ndarray) -> np.ndarray:
         """Wrench of the surface on the robot about the TCP (base frame)."""
@@ -204,6 +230,30 @@ class PandaPlant:
             out[:3] += f
             out[3:] += np.cross(c.pos - p_tcp, f)
         return out
+
+    def lowest_point_z(self, bodies=("panda_hand", "panda_leftfinger", "panda_rightfinger")
+                       ) -> float:
+        """Height [m] of the lowest collision point of ``bodies`` (default the hand and its
+        fingers) in the current state, base frame: mesh vertices and box corners (for placing a
+        table under the fingertips)."""
+        m, d = self.model, self.data
+        mujoco.mj_kinematics(m, d)
+        corners = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], float)
+        ids = {m.body(name).id for name in bodies}
+        low = np.inf
+        for g in range(m.ngeom):
+            if m.geom_bodyid[g] not in ids:
+                continue
+            if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH:
+                mid = m.geom_dataid[g]
+                local = m.mesh_vert[m.mesh_vertadr[mid]:m.mesh_vertadr[mid] + m.mesh_vertnum[mid]]
+            elif m.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX:
+                local = corners * m.geom_size[g]
+            else:
+                local = np.zeros((1, 3))  # other primitives: their centre (none in this URDF)
+            world = d.geom_xpos[g] + local @ d.geom_xmat[g].reshape(3, 3).T
+            low = min(low, float(world[:, 2].min()))
+        return low
 
     def tcp_pose(self):
         """True TCP pose (position (3,), rotation (3, 3)) of the current state."""

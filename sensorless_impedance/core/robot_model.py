@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
+from . import kernels
 from .conventions import (
     FRICTION_P1,
     FRICTION_P2,
@@ -125,9 +126,13 @@ class RobotModel:
         armature: rotor inertia added to the diagonal of B [kg m^2] (scalar or (7,)); 0 by
             default (the URDF has none).
         friction_scale: scale of the Gaz friction model used by :meth:`friction`.
+        calibration: a :class:`.calibration.Calibration` (or None): its link inertias, payload
+            and armature replace the URDF's and ``armature``, and :meth:`friction` becomes its
+            per-joint friction plus its constant offset (``friction_scale`` is then unused).
     """
 
-    def __init__(self, armature: float | np.ndarray = 0.0, friction_scale: float = 1.0):
+    def __init__(self, armature: float | np.ndarray = 0.0, friction_scale: float = 1.0,
+                 calibration=None):
         self.model = pin.buildModelFromXML(panda_urdf_text())
         if self.model.nq != N_JOINTS:
             raise ValueError(f"expected {N_JOINTS} joints, the URDF gives {self.model.nq}")
@@ -136,6 +141,14 @@ class RobotModel:
             raise ValueError(f"unexpected joint order {names}")
         self.model.armature = np.broadcast_to(np.asarray(armature, float), (N_JOINTS,)).copy()
         self.friction_scale = float(friction_scale)
+        self.calibration = calibration
+        #: Calibrated friction + offset (None: the nominal Gaz model times friction_scale).
+        self.friction_model = None
+        if calibration is not None:
+            from .calibration import apply_to_pinocchio
+
+            apply_to_pinocchio(calibration, self.model)
+            self.friction_model = calibration.friction_model()
         self.data = self.model.createData()
         self.tcp_id = self.model.getFrameId(TCP_FRAME)
         # A copy without gravity: ABA there is B^-1 tau, used by the EKF's Jacobian.
@@ -164,17 +177,28 @@ class RobotModel:
         return pin.computeGeneralizedGravity(self.model, self.data, q).copy()
 
     def friction(self, qd: np.ndarray) -> np.ndarray:
-        """tau_f(qd) (7,) [Nm] with this model's friction scale."""
-        return friction_torque(qd, self.friction_scale)
+        """tau_f(qd) (7,) [Nm] with this model's friction scale (or its calibration's friction
+        plus offset)."""
+        if self.friction_model is not None:
+            return self.friction_model.torque(qd)
+        return kernels.gaz_friction(qd, FRICTION_P1, FRICTION_P2, FRICTION_P3, _FRICTION_OFFSET,
+                                    self.friction_scale)
+
+    def friction_jacobian_diag(self, qd: np.ndarray) -> np.ndarray:
+        """d friction(qd) / d qd (7,) [Nm s/rad], the diagonal of the friction Jacobian."""
+        if self.friction_model is not None:
+            return self.friction_model.derivative(qd)
+        return friction_derivative(qd, self.friction_scale)
 
     def inverse_mass_times(self, q: np.ndarray, y: np.ndarray):
         """``a = B(q)^-1 y``, ``B(q)^-1`` and ``d a / d q`` at fixed ``y`` (all via ABA).
 
-        Returns (a (7,), Binv (7, 7), da_dq (7, 7)).
+        Returns (a (7,), Binv (7, 7), da_dq (7, 7)): views into Pinocchio's data, valid until
+        the next call (copy them to keep them).
         """
-        pin.computeABADerivatives(self.model_nograv, self.data_nograv, q, self._zero, y)
-        d = self.data_nograv
-        return d.ddq.copy(), _symmetrize_upper(d.Minv), d.ddq_dq.copy()
+        da_dq, _, Minv = pin.computeABADerivatives(self.model_nograv, self.data_nograv, q,
+                                                   self._zero, y)
+        return self.data_nograv.ddq, Minv, da_dq
 
     # --- kinematics ---------------------------------------------------------------------
     def forward_kinematics(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

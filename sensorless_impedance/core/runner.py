@@ -10,7 +10,12 @@ Per sample k (stamp t_k = k dt):
    truth of that period is stamped t_k.
 
 Deterministic for a given seed. Which wrench closes the impedance loop is ``wrench_source``:
-'ekf' (default), 'momentum', 'truth' or 'none' (stiff position control).
+'ekf' (default), 'ekf_commanded_torque', 'momentum', 'truth' or 'none' (stiff position control).
+
+Observers: the paper's EKF, the commanded-torque EKF (:mod:`.ekf_commanded`, input effort_k like
+the momentum observers) and the momentum observers; each loads its ``calibration`` parameter
+(:mod:`.observers`). An optional ``reference`` (:class:`.reference.EquilibriumDriver`) moves the
+impedance equilibrium along a scenario's trajectory before the controller's step.
 """
 
 from __future__ import annotations
@@ -24,12 +29,22 @@ import numpy as np
 from .controller import ImpedanceController, jacobian_transpose_pinv
 from .conventions import DT, N_JOINTS
 from .ekf import PaperEKF
+from .ekf_commanded import PREFIX as EKF_COMMANDED_PREFIX
+from .ekf_commanded import CommandedTorqueEKF
 from .momentum_observer import MomentumObserver, momentum_terms
-from .params import ControllerConfig, EkfConfig, MomentumConfig, PlantConfig, make_config
+from .observers import CompensationResidual, observer_model
+from .params import (
+    ControllerConfig,
+    EkfCommandedConfig,
+    EkfConfig,
+    MomentumConfig,
+    PlantConfig,
+    make_config,
+)
 from .plant import PandaPlant
 from .robot_model import RobotModel
 
-WRENCH_SOURCES = ("ekf", "momentum", "truth", "none")
+WRENCH_SOURCES = ("ekf", "ekf_commanded_torque", "momentum", "truth", "none")
 
 
 @dataclass(frozen=True)
@@ -42,10 +57,15 @@ class RunSettings:
     plant: PlantConfig = field(default_factory=lambda: make_config("plant"))
     wrench_source: str = "ekf"
     momentum_sweep: tuple[float, ...] = (20.0, 50.0, 100.0, 200.0)
+    ekf_commanded: EkfCommandedConfig = field(default_factory=lambda: make_config("ekf_commanded"))
+    #: Run the commanded-torque EKF (prefix ekf_commanded_torque_observer).
+    commanded_torque_ekf: bool = True
 
     def __post_init__(self):
         if self.wrench_source not in WRENCH_SOURCES:
             raise ValueError(f"wrench_source: {self.wrench_source!r} is not one of {list(WRENCH_SOURCES)}")
+        if self.wrench_source == "ekf_commanded_torque" and not self.commanded_torque_ekf:
+            raise ValueError("wrench_source: 'ekf_commanded_torque' needs commanded_torque_ekf")
 
 
 @dataclass
@@ -91,21 +111,32 @@ def momentum_prefix(k_o: float) -> str:
 
 
 class ClosedLoop:
-    """The whole loop; ``wrench_fn(t) -> (6,)`` is the operator's wrench at the TCP [N, Nm]."""
+    """The whole loop; ``wrench_fn(t) -> (6,)`` is the operator's wrench at the TCP [N, Nm];
+    ``reference`` (optional) has ``apply(controller, t)``, called each sample before the
+    controller's step (e.g. :class:`.reference.EquilibriumDriver`)."""
 
     def __init__(self, settings: RunSettings, wrench_fn: Callable[[float], np.ndarray],
-                 q0: np.ndarray, dt: float = DT):
+                 q0: np.ndarray, dt: float = DT, reference=None):
         self.settings = settings
         self.dt = dt
         self.wrench_fn = wrench_fn
+        self.reference = reference
         c = settings.controller
         self.model = RobotModel(armature=c.armature)
         self.plant = PandaPlant(settings.plant, dt)
         self.plant.reset(np.asarray(q0, dtype=float))
         self.controller = ImpedanceController(self.model, c, dt)
-        self.ekf = PaperEKF(RobotModel(armature=settings.ekf.armature), settings.ekf,
-                            (c.kp, c.kd, c.ki), dt)
-        mo_model = RobotModel(armature=settings.momentum.armature)
+        ekf_model = observer_model(settings.ekf.armature, settings.ekf.calibration)
+        self.ekf = PaperEKF(ekf_model, settings.ekf, (c.kp, c.kd, c.ki), dt)
+        #: With a calibration, the paper EKF's estimate less the compensation error d(q, qd).
+        self.ekf_correction = (CompensationResidual(self.model, ekf_model, c)
+                               if ekf_model.calibration is not None else None)
+        self.ekf_commanded = None
+        if settings.commanded_torque_ekf:
+            cfg = settings.ekf_commanded
+            self.ekf_commanded = CommandedTorqueEKF(observer_model(cfg.armature, cfg.calibration),
+                                                    cfg, dt)
+        mo_model = observer_model(settings.momentum.armature, settings.momentum.calibration)
         self.mo_model = mo_model
         # Row 0: the configured observer; rows 1..: the K_O sweep, one vectorised bank.
         self.sweep = tuple(momentum_prefix(k) for k in settings.momentum_sweep)
@@ -118,9 +149,13 @@ class ClosedLoop:
         #: Observer prefix -> whether its wrench is logged (not for the K_O sweep).
         self.prefixes = {"ekf_observer": True, "momentum_observer": True,
                          **{name: False for name in self.sweep}}
+        if self.ekf_commanded is not None:
+            self.prefixes[EKF_COMMANDED_PREFIX] = True
         #: Optional (n_steps, 4) array: when set, step k writes the wall time [ns] spent in the
-        #: controller, the EKF, the momentum observer and the plant (for the benchmark).
+        #: controller, the EKF, the momentum observer and the plant (for the benchmark); a 5th
+        #: column, if present, gets the commanded-torque EKF's.
         self.timings: np.ndarray | None = None
+        self._pending_ekf_gains = None
 
     def step(self, log: RunLog | None = None) -> None:
         k, dt = self.k, self.dt
@@ -129,31 +164,49 @@ class ClosedLoop:
         q, qd, effort = plant.measure()
         if k == 0:
             self.controller.reset(q)
+        if self.reference is not None:
+            self.reference.apply(self.controller, k * dt)
         t0 = perf_counter_ns()
         tau = self.controller.step(q, qd, self.h_est)
         t1 = perf_counter_ns()
         # Observers of sample k.
         te_ekf = self.ekf.step(qd, q, self.u_prev)
+        if self._pending_ekf_gains is not None:
+            # u_k (below) is the first reference computed with the new gains.
+            self.ekf.set_pid_gains(*self._pending_ekf_gains)
+            self._pending_ekf_gains = None
         t2 = perf_counter_ns()
         self.u_prev = self.controller.reference()
         p_mo, beta = momentum_terms(self.mo_model, q, qd)
         r_bank = self.momentum.step(p_mo, beta, effort)
         te_mo = r_bank[0]
         t3 = perf_counter_ns()
+        if self.ekf_correction is not None:
+            te_ekf = te_ekf - self.ekf_correction(q, qd)
+        te_cmd = None
+        if self.ekf_commanded is not None:
+            te_cmd = self.ekf_commanded.step(qd, q, effort)
+        t_cmd = perf_counter_ns() - t3
         JtInv = jacobian_transpose_pinv(self.model.jacobian(q))
         h_ekf = JtInv @ te_ekf
         h_mo = JtInv @ te_mo
+        h_cmd = None if te_cmd is None else JtInv @ te_cmd
         t = k * dt
         h_true = self.wrench_fn(t)
         q_true = plant.q.copy()
         t4 = perf_counter_ns()
         plant.step(tau, h_true)
         if timings is not None and k < len(timings):
-            timings[k] = (t1 - t0, t2 - t1, t3 - t2, perf_counter_ns() - t4)
+            row = (t1 - t0, t2 - t1, t3 - t2, perf_counter_ns() - t4)
+            timings[k, :4] = row
+            if timings.shape[1] > 4:
+                timings[k, 4] = t_cmd
         if s.wrench_source == "ekf":
             self.h_est = h_ekf
         elif s.wrench_source == "momentum":
             self.h_est = h_mo
+        elif s.wrench_source == "ekf_commanded_torque":
+            self.h_est = h_cmd
         elif s.wrench_source == "truth":
             self.h_est = plant.truth_wrench.copy()
         else:
@@ -172,10 +225,19 @@ class ClosedLoop:
             log.estimates["ekf_observer"][1][i] = h_ekf
             log.estimates["momentum_observer"][0][i] = te_mo
             log.estimates["momentum_observer"][1][i] = h_mo
+            if te_cmd is not None:
+                log.estimates[EKF_COMMANDED_PREFIX][0][i] = te_cmd
+                log.estimates[EKF_COMMANDED_PREFIX][1][i] = h_cmd
             for j, name in enumerate(self.sweep, start=1):
                 log.estimates[name][0][i] = r_bank[j]
             log.n += 1
         self.k += 1
+
+    def set_controller_config(self, config: ControllerConfig) -> None:
+        """New controller gains from the next sample on; the EKF's model follows them exactly
+        from the first prediction that spans a command computed with them (one sample later)."""
+        self.controller.set_config(config)
+        self._pending_ekf_gains = (config.kp, config.kd, config.ki)
 
     def run(self, n_steps: int, progress: Callable[[int], None] | None = None,
             on_block: Callable[[RunLog], None] | None = None, block: int = 1000) -> RunLog:
