@@ -5,6 +5,8 @@
 
 impedance_controller:
   ros__parameters:
+    # take the time from the plant's /clock (rclpy's default: false)
+    use_sim_time: true
     # impedance inertia M per axis [kg, kg, kg, kg m^2, kg m^2, kg m^2]
     mass: [5.0, 5.0, 5.0, 10.0, 10.0, 10.0]
     # impedance stiffness K per axis [N/m x3, Nm/rad x3]
@@ -29,9 +31,15 @@ impedance_controller:
     compensate_friction: true
     # rotor inertia added to B(q)'s diagonal in the model [kg m^2] (read-only)
     armature: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    # delivery of the 1 kHz streams: 'lockstep' (reliable, deep, transient-local queues; the plant steps only once the command and the observers' estimates of the sample are in, so a run is deterministic) or 'realtime' (best-effort keep-last; the plant steps at 1 kHz wall clock). Set the same mode on every node (read-only)
+    mode: "lockstep"
+    # WrenchStamped topic of the external wrench estimate that closes the impedance loop (base frame, at the TCP); '' for none (stiff position control) (read-only)
+    wrench_topic: "/ekf_observer/external_wrench_in_base_frame"
 
 ekf_observer:
   ros__parameters:
+    # take the time from the plant's /clock (rclpy's default: false)
+    use_sim_time: true
     # variance per step of the unmodelled joint torque [Nm^2], entering the state through d f / d tau (dt B(q)^-1 on qd). Default: 2% of the PID's response to the default measurement noise, Kp^2 sigma_q^2 + Kd^2 sigma_qd^2 (tuned on the paper scenario)
     process_noise_torque: [0.00022, 0.00048, 0.00046, 0.0005, 4.0e-05, 1.6e-05, 6.6e-06]
     # Q block of qd: variance per 1 ms step [(rad/s)^2]
@@ -50,13 +58,56 @@ ekf_observer:
     initial_covariance_tau_ext: 1.0
     # rotor inertia in the observer's model [kg m^2] (read-only)
     armature: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    # calibration file (YAML, see core/calibration.py) applied to the observer's model, or empty for the nominal model [path] (read-only)
+    calibration: ""
+    # which observer this node runs: 'ekf' (publishes under /ekf_observer/), 'momentum' (publishes under /momentum_observer/), 'ekf_commanded_torque' (publishes under /ekf_commanded_torque_observer/) (read-only)
+    observer: "ekf"
+    # delivery of the 1 kHz streams: 'lockstep' (reliable, deep, transient-local queues; the plant steps only once the command and the observers' estimates of the sample are in, so a run is deterministic) or 'realtime' (best-effort keep-last; the plant steps at 1 kHz wall clock). Set the same mode on every node (read-only)
+    mode: "lockstep"
+    # node whose kp, kd, ki the EKF's model follows (read at start, then from /parameter_events); '' to use the default gains of core/params.py (read-only)
+    controller_node: "/impedance_controller"
+
+ekf_commanded_torque_observer:
+  ros__parameters:
+    # take the time from the plant's /clock (rclpy's default: false)
+    use_sim_time: true
+    # variance per step of an unmodelled joint torque entering like the input [Nm^2] (through dt B(q)^-1 on qd; the input is the applied torque itself, so 0 by default)
+    process_noise_torque: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    # Q block of qd: variance per 1 ms step [(rad/s)^2]
+    process_noise_velocity: [1.0e-10, 1.0e-10, 1.0e-10, 1.0e-10, 1.0e-10, 1.0e-10, 1.0e-10]
+    # Q block of q: variance per step [rad^2]
+    process_noise_position: [1.0e-12, 1.0e-12, 1.0e-12, 1.0e-12, 1.0e-12, 1.0e-12, 1.0e-12]
+    # Q block of tau_ext (random walk): variance per step [Nm^2]
+    process_noise_tau_ext: [0.0006, 0.0006, 0.0006, 0.0006, 0.0003, 0.0003, 0.0003]
+    # R block of measured qd: variance [(rad/s)^2]
+    measurement_noise_velocity: [1.0e-06, 1.0e-06, 1.0e-06, 1.0e-06, 1.0e-06, 1.0e-06, 1.0e-06]
+    # R block of measured q: variance [rad^2]
+    measurement_noise_position: [1.0e-08, 1.0e-08, 1.0e-08, 1.0e-08, 1.0e-08, 1.0e-08, 1.0e-08]
+    # initial variance of the tau_ext state [Nm^2]
+    initial_covariance_tau_ext: 1.0
+    # rotor inertia in the observer's model [kg m^2] (read-only)
+    armature: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    # calibration file (YAML, see core/calibration.py) applied to the observer's model, or empty for the nominal model [path] (read-only)
+    calibration: ""
+    # which observer this node runs: 'ekf' (publishes under /ekf_observer/), 'momentum' (publishes under /momentum_observer/), 'ekf_commanded_torque' (publishes under /ekf_commanded_torque_observer/) (read-only)
+    observer: "ekf_commanded_torque"
+    # delivery of the 1 kHz streams: 'lockstep' (reliable, deep, transient-local queues; the plant steps only once the command and the observers' estimates of the sample are in, so a run is deterministic) or 'realtime' (best-effort keep-last; the plant steps at 1 kHz wall clock). Set the same mode on every node (read-only)
+    mode: "lockstep"
 
 momentum_observer:
   ros__parameters:
+    # take the time from the plant's /clock (rclpy's default: false)
+    use_sim_time: true
     # momentum observer gain K_O per joint [1/s]
     k_o: [50.0, 50.0, 50.0, 50.0, 50.0, 50.0, 50.0]
     # rotor inertia in the observer's model [kg m^2] (read-only)
     armature: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    # calibration file (YAML, see core/calibration.py) applied to the observer's model, or empty for the nominal model [path] (read-only)
+    calibration: ""
+    # which observer this node runs: 'ekf' (publishes under /ekf_observer/), 'momentum' (publishes under /momentum_observer/), 'ekf_commanded_torque' (publishes under /ekf_commanded_torque_observer/) (read-only)
+    observer: "momentum"
+    # delivery of the 1 kHz streams: 'lockstep' (reliable, deep, transient-local queues; the plant steps only once the command and the observers' estimates of the sample are in, so a run is deterministic) or 'realtime' (best-effort keep-last; the plant steps at 1 kHz wall clock). Set the same mode on every node (read-only)
+    mode: "lockstep"
 
 panda_sim:
   ros__parameters:
@@ -70,6 +121,8 @@ panda_sim:
     friction_scale: 1.0
     # scale of every link's mass and inertia in the plant (1 = the model's) [-] (read-only)
     link_mass_scale: 1.0
+    # per-body scale of mass and inertia in the plant, multiplying link_mass_scale: entry i for the body moved by joint i+1 (panda_link1..7; the last also scales the hand and fingers rigidly attached to panda_link7) [-] (read-only)
+    link_mass_scales: [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]
     # rotor inertia of the plant's joints [kg m^2] (read-only)
     armature: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
     # mass at the TCP unknown to the model [kg] (read-only)
@@ -82,3 +135,30 @@ panda_sim:
     surface: false
     # height of the table's top in the base frame [m] (read-only)
     surface_height: 0.2
+    # delivery of the 1 kHz streams: 'lockstep' (reliable, deep, transient-local queues; the plant steps only once the command and the observers' estimates of the sample are in, so a run is deterministic) or 'realtime' (best-effort keep-last; the plant steps at 1 kHz wall clock). Set the same mode on every node (read-only)
+    mode: "lockstep"
+    # the scripted operator: a scenario name (config/scenarios), a YAML file, or 'none' (no operator; push with /panda_sim/apply_wrench) (read-only)
+    scenario: "paper"
+    # simulated time to run [s]; 0: the scenario's duration (without a scenario: until stopped) (read-only)
+    duration: 0.0
+    # publish /panda_sim/external_joint_torques and /panda_sim/external_wrench_in_base_frame
+    publish_ground_truth: true
+    # how long a wrench received on /panda_sim/apply_wrench is applied [s]; 0: until the next message
+    apply_wrench_duration: 0.0
+    # observers (topic prefixes) whose estimate of sample k the plant waits for in lockstep before stepping; empty entries are ignored, [''] waits for none (read-only)
+    lockstep_observers: ["ekf_observer"]
+    # start stepping once the controller (and the lockstep observers) are connected; false: wait for the ~/start service (std_srvs/Trigger) (read-only)
+    autostart: true
+    # end the process when the run's duration is reached (read-only)
+    exit_when_done: false
+
+recorder:
+  ros__parameters:
+    # take the time from the plant's /clock (rclpy's default: false)
+    use_sim_time: true
+    # bag directory to create (refused if not empty); '' for rosbag2_YYYY_MM_DD-HH_MM_SS in the working directory (read-only)
+    output: ""
+    # topics to record (each subscribed once a publisher appears, with that publisher's reliability and durability) (read-only)
+    topics: ["/clock", "/joint_states", "/effort_command", "/impedance_controller/reference", "/impedance_controller/current_pose", "/impedance_controller/equilibrium_pose", "/panda_sim/external_joint_torques", "/panda_sim/external_wrench_in_base_frame", "/panda_sim/apply_wrench", "/ekf_observer/external_joint_torques", "/ekf_observer/external_wrench_in_base_frame", "/momentum_observer/external_joint_torques", "/momentum_observer/external_wrench_in_base_frame", "/ekf_commanded_torque_observer/external_joint_torques", "/ekf_commanded_torque_observer/external_wrench_in_base_frame", "/ekf_observer/diagnostics", "/ekf_commanded_torque_observer/diagnostics"]
+    # MCAP chunk compression (read-only)
+    compression: "zstd"

@@ -21,7 +21,14 @@ from mcap.reader import make_reader
 
 from sensorless_impedance import cli
 from sensorless_impedance.analysis import FIGURES
-from sensorless_impedance.core.config_file import NODE_GROUPS, load_params_file, params_file_text
+from sensorless_impedance.core.config_file import (
+    NODE_GROUPS,
+    NODE_ONLY_PARAMS,
+    SIM_TIME_NODES,
+    load_params_file,
+    node_specs,
+    params_file_text,
+)
 from sensorless_impedance.core.conventions import BASE_FRAME, DT, JOINT_NAMES
 from sensorless_impedance.core.operator import load_scenario
 from sensorless_impedance.core.params import SPECS, make_config, to_dict
@@ -321,16 +328,18 @@ def test_make_config_rejects_bad_vectors_naming_the_parameter(group, name, value
 def test_panda_yaml_holds_the_code_defaults():
     path = config_dir() / "panda.yaml"
     data = yaml.safe_load(path.read_text())
-    assert set(data) == set(NODE_GROUPS)
-    for node, group in NODE_GROUPS.items():
-        values = data[node]["ros__parameters"]
-        specs = {s.name: s for s in SPECS[group]}
+    assert set(data) == set(NODE_ONLY_PARAMS)  # every node's section (the recorder's too)
+    for node in NODE_ONLY_PARAMS:
+        values = dict(data[node]["ros__parameters"])
+        assert values.pop("use_sim_time", False) == (node in SIM_TIME_NODES), node
+        specs = {s.name: s for s in node_specs(node)}
         assert set(values) == set(specs), node  # every parameter, nothing else
         for name, spec in specs.items():
             value = values[name]
             if isinstance(spec.default, tuple):
                 assert isinstance(value, list) and len(value) == len(spec.default), name
-                assert all(isinstance(v, float) for v in value), (name, value)  # YAML 1.1 floats
+                kind = str if isinstance(spec.default[0], str) else float  # YAML 1.1 floats
+                assert all(isinstance(v, kind) for v in value), (name, value)
                 assert tuple(value) == spec.default, name
             else:
                 assert type(value) is type(spec.default) and value == spec.default, name

@@ -1,0 +1,83 @@
+"""``bringup``: panda_sim, impedance_controller, ekf_observer, momentum_observer and optionally the
+commanded-torque EKF and the recorder in one process, on one executor: a one-command start of
+the simulated graph.
+
+    bringup --ros-args --params-file config/panda.yaml -p panda_sim:scenario:=push_hold
+    bringup --record results/bag --ros-args --params-file config/panda.yaml
+
+The nodes read their sections of the params file by name. All but panda_sim use the plant's
+/clock (``use_sim_time`` true). With ``exit_when_done`` on panda_sim the process ends (and the
+bag is closed) when the run's duration is reached; otherwise on Ctrl-C or SIGTERM.
+"""
+
+from __future__ import annotations
+
+from rclpy.parameter import Parameter
+
+from .ekf_observer import ObserverNode
+from .impedance_controller import ImpedanceControllerNode
+from .panda_sim import PandaSim
+from .recorder import Recorder
+from .runtime import parse_args, run
+
+NODES = ("panda_sim", "impedance_controller", "ekf_observer", "momentum_observer",
+         "ekf_commanded_torque_observer", "recorder")
+
+
+def sim_time() -> list[Parameter]:
+    return [Parameter("use_sim_time", Parameter.Type.BOOL, True)]
+
+
+def make_graph(*, momentum: bool = True, commanded_torque_ekf: bool = False,
+               record: str | None = None,
+               overrides: dict[str, dict] | None = None, **kwargs) -> list:
+    """The nodes of the simulated graph: [panda_sim, impedance_controller, ekf_observer,
+    (momentum_observer), (recorder)].
+
+    Args:
+        momentum: include the momentum observer.
+        commanded_torque_ekf: include the commanded-torque EKF.
+        record: bag directory of a recorder to include, or None.
+        overrides: node name -> {parameter: value}, over the command line's (for tests).
+        kwargs: for every node (e.g. ``context``).
+    """
+    overrides = overrides or {}
+
+    def params(name: str, sim_clock: bool = True) -> list[Parameter]:
+        given = [Parameter(k, value=v) for k, v in overrides.get(name, {}).items()]
+        return (sim_time() if sim_clock else []) + given
+
+    nodes = [PandaSim(parameter_overrides=params("panda_sim", False), **kwargs),
+             ImpedanceControllerNode(parameter_overrides=params("impedance_controller"),
+                                     **kwargs),
+             ObserverNode("ekf_observer", parameter_overrides=params("ekf_observer"), **kwargs)]
+    if momentum:
+        nodes.append(ObserverNode("momentum_observer",
+                                  parameter_overrides=params("momentum_observer"), **kwargs))
+    if commanded_torque_ekf:
+        name = "ekf_commanded_torque_observer"
+        nodes.append(ObserverNode(name, parameter_overrides=params(name), **kwargs))
+    if record:
+        nodes.append(Recorder(output=record, parameter_overrides=params("recorder"), **kwargs))
+    return nodes
+
+
+def _arguments(parser) -> None:
+    parser.add_argument("--record", metavar="DIR", default=None,
+                        help="also run the recorder, writing the bag directory DIR")
+    parser.add_argument("--no-momentum", action="store_true",
+                        help="without the momentum observer")
+    parser.add_argument("--commanded-torque-ekf", action="store_true",
+                        help="also run the commanded-torque EKF")
+
+
+def main(argv=None) -> int:
+    args = parse_args("bringup", __doc__.split("\n\n")[0], argv, help_nodes=NODES,
+                      add_arguments=_arguments)
+    return run(lambda: make_graph(momentum=not args.no_momentum,
+                                  commanded_torque_ekf=args.commanded_torque_ekf,
+                                  record=args.record), argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

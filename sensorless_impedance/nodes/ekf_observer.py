@@ -1,0 +1,348 @@
+"""``ekf_observer``: an external-torque observer as a node (parameter ``observer``): the paper's
+EKF ('ekf'), the momentum observer ('momentum') or the commanded-torque EKF
+('ekf_commanded_torque'), each with the model (and optional ``calibration``) the runner gives it.
+
+Run it once per observer, side by side::
+
+    ros2 run sensorless_impedance ekf_observer
+    ros2 run sensorless_impedance ekf_observer --ros-args -r __node:=momentum_observer
+
+(a node named after an observer's prefix, e.g. ``momentum_observer``, defaults to that observer
+and reads that section of config/panda.yaml). Subscribes /joint_states and, for the EKF,
+/impedance_controller/reference
+(the position controller's [qd_d; q_d; int q_d], its input) and /parameter_events (the
+controller's kp, kd, ki are in the EKF's model: it reads them from the controller at start and
+follows their changes, at its next cycle boundary, keeping its state, so the estimate does not
+jump). Publishes under /ekf_observer/ or /momentum_observer/, stamped with the joint state's
+header.stamp:
+
+- external_joint_torques (sensor_msgs/JointState, effort = tau_ext [Nm], the torque the
+  environment applies to the joints);
+- external_wrench_in_base_frame (geometry_msgs/WrenchStamped, J^-T tau_ext, base frame, at the
+  TCP [N, Nm]);
+- diagnostics (EKFs only; std_msgs/Float64MultiArray, data = [|innovation of qd| [rad/s],
+  |innovation of q| [rad], NIS [-]], labelled in layout.dim), published right after the estimate.
+
+The paper's EKF processes joint state k with the reference of sample k-1: in lockstep it takes
+the references in order (one per joint state, reliable), in realtime the newest one. With a
+calibration, its estimate is corrected by the controller's compensation error
+(core.observers.CompensationResidual), for which it also reads the controller's armature and
+compensation switches. The momentum observer and the commanded-torque EKF take the effort of the
+joint state (the torque applied over the last period) instead.
+"""
+
+from __future__ import annotations
+
+import array
+from collections import deque
+
+import numpy as np
+from geometry_msgs.msg import WrenchStamped
+from rcl_interfaces.msg import ParameterEvent
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from rclpy.parameter import parameter_value_to_python
+from rclpy.parameter_client import AsyncParameterClient
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+
+from sensorless_impedance.core.config_file import NODE_GROUPS, NODE_ONLY_PARAMS, node_specs
+from sensorless_impedance.core.controller import jacobian_transpose_pinv
+from sensorless_impedance.core.conventions import (
+    BASE_FRAME,
+    DT,
+    JOINT_NAMES,
+    N_JOINTS,
+    OBSERVER_PREFIX,
+    Topics,
+)
+from sensorless_impedance.core.ekf import PaperEKF
+from sensorless_impedance.core.ekf_commanded import CommandedTorqueEKF
+from sensorless_impedance.core.momentum_observer import MomentumObserver, momentum_terms
+from sensorless_impedance.core.observers import CompensationResidual, observer_model
+from sensorless_impedance.core.params import CONTROLLER_SPECS, make_config
+from sensorless_impedance.core.robot_model import RobotModel
+
+from . import qos
+from .parameters import ParameterSet, descriptor
+from .runtime import parse_args, run
+
+NODE = "ekf_observer"
+#: config/panda.yaml section (= topic prefix) and core group of each observer kind.
+SECTION = dict(OBSERVER_PREFIX)
+GROUP = {kind: NODE_GROUPS[section] for kind, section in SECTION.items()}
+PID_NAMES = ("kp", "kd", "ki")
+#: What the paper's EKF reads from the controller: its PID gains (in the filter's model) and
+#: what its compensation error under a calibrated model depends on (read once).
+CONTROLLER_NAMES = PID_NAMES + ("armature", "compensate_gravity", "compensate_friction")
+_CONTROLLER_SPECS = {s.name: s for s in CONTROLLER_SPECS}
+_PID_SPECS = {n: _CONTROLLER_SPECS[n] for n in PID_NAMES}
+_DT_NS = int(round(DT * 1e9))
+_SERVICE_POLL_S = 0.05  # wall-clock period of the look for the controller's parameters [s]
+
+
+def _f64(values: np.ndarray) -> array.array:
+    return array.array("d", np.ascontiguousarray(values, dtype=float).tobytes())
+
+
+def _as_array(values) -> np.ndarray:
+    return np.frombuffer(values, dtype=float) if isinstance(values, array.array) \
+        else np.asarray(values, dtype=float)
+
+
+def _absolute(name: str) -> str:
+    return name if not name or name.startswith("/") else "/" + name
+
+
+class ObserverNode(Node):
+    """The observer node. The default of ``observer`` comes from the node's name."""
+
+    def __init__(self, node_name: str = NODE, **kwargs):
+        super().__init__(node_name, **kwargs)
+        default_kind = next((k for k, v in SECTION.items() if v == self.get_name()), "ekf")
+        kind_spec = next(s for s in NODE_ONLY_PARAMS[SECTION[default_kind]] if s.name == "observer")
+        self.declare_parameter("observer", kind_spec.default, descriptor(kind_spec))
+        kind = self.get_parameter("observer").value
+        if kind not in OBSERVER_PREFIX:
+            raise ValueError(f"{self.get_fully_qualified_name()}: observer: {kind!r} is not one "
+                             f"of {list(OBSERVER_PREFIX)}")
+        self.kind = kind
+        self.prefix = OBSERVER_PREFIX[kind]
+        specs = tuple(s for s in node_specs(SECTION[kind]) if s.name != "observer")
+        self.params = ParameterSet(self, specs, group=GROUP[kind])
+        settings = self.params.active
+        self.mode = settings.node["mode"]
+        cfg = settings.core
+        self.model = observer_model(cfg.armature, cfg.calibration)
+
+        stream = qos.stream_qos(self.mode)
+        self._pub_tau = self.create_publisher(JointState, Topics.estimate_torques(self.prefix),
+                                              stream)
+        self._pub_wrench = self.create_publisher(WrenchStamped,
+                                                 Topics.estimate_wrench(self.prefix), stream)
+        self.published = {Topics.estimate_torques(self.prefix): 0,
+                          Topics.estimate_wrench(self.prefix): 0}
+        self._js: deque[JointState] = deque()
+        self._refs: deque[np.ndarray] = deque()
+        self._first = True
+        self.cycles = 0
+
+        self.ekf: PaperEKF | None = None
+        self.ekf_commanded: CommandedTorqueEKF | None = None
+        self.momentum: MomentumObserver | None = None
+        self._correction: CompensationResidual | None = None
+        self.gains_known = True
+        if kind == "ekf":
+            self._setup_ekf(cfg, settings.node["controller_node"], stream)
+        elif kind == "ekf_commanded_torque":
+            self.ekf_commanded = CommandedTorqueEKF(self.model, cfg, DT)
+            self._setup_diagnostics(stream)
+        else:
+            self.momentum = MomentumObserver(self.model, cfg.k_o, DT)
+        self.create_subscription(JointState, Topics.JOINT_STATES, self._on_joint_state, stream)
+
+        self._tau_msg = JointState()
+        self._tau_msg.name = list(JOINT_NAMES)
+        self._wrench_msg = WrenchStamped()
+        self._wrench_msg.header.frame_id = BASE_FRAME
+
+    # --- set-up ---------------------------------------------------------------------------
+    def _setup_ekf(self, cfg, controller_node: str, stream) -> None:
+        self._pid = {s.name: np.array(s.default) for s in _PID_SPECS.values()}
+        self._pid_pending: dict[str, np.ndarray] = {}
+        # Announced changes: (stamp [ns] of the event, {name: gains}), applied when the joint
+        # state to process is stamped more than one sample after the event.
+        self._pid_changes: list[tuple[int, dict[str, np.ndarray]]] = []
+        self._last_stamp_ns = 0
+        self._pid_from_events: set[str] = set()
+        self.ekf = PaperEKF(self.model, cfg, tuple(self._pid[n] for n in PID_NAMES), DT)
+        self._setup_diagnostics(stream)
+        self.create_subscription(Float64MultiArray, Topics.REFERENCE, self._on_reference, stream)
+        self.controller_node = _absolute(controller_node)
+        if not self.controller_node:
+            self._set_controller(make_config("controller"))
+        else:
+            self.gains_known = False
+            self.create_subscription(ParameterEvent, "/parameter_events", self._on_parameter_event,
+                                     qos.PARAMETER_EVENTS)
+            self._param_client = AsyncParameterClient(self, self.controller_node)
+            self._gains_timer = self.create_timer(
+                _SERVICE_POLL_S, self._request_gains, clock=Clock(clock_type=ClockType.STEADY_TIME))
+            self._gains_request = None
+
+    def _setup_diagnostics(self, stream) -> None:
+        self._pub_diag = self.create_publisher(Float64MultiArray,
+                                               Topics.diagnostics(self.prefix), stream)
+        self.published[Topics.diagnostics(self.prefix)] = 0
+        self._diag_msg = Float64MultiArray()
+        self._diag_msg.layout.dim = [MultiArrayDimension(
+            label="innovation_norm_qd,innovation_norm_q,nis", size=3, stride=3)]
+
+    def _set_controller(self, config) -> None:
+        """The controller's configuration is known: its compensation error model, if needed."""
+        if self.model.calibration is not None:
+            self._correction = CompensationResidual(RobotModel(armature=config.armature),
+                                                    self.model, config)
+
+    def _request_gains(self) -> None:
+        if self._gains_request is not None or not self._param_client.services_are_ready():
+            return
+        self._gains_request = self._param_client.get_parameters(list(CONTROLLER_NAMES))
+        self._gains_request.add_done_callback(self._on_gains)
+
+    def _on_gains(self, future) -> None:
+        try:
+            values = future.result().values
+        except Exception as e:  # noqa: BLE001 (a failed service call: ask again)
+            self.get_logger().warning(f"reading the PID gains of {self.controller_node} failed: "
+                                      f"{e!r}; retrying")
+            self._gains_request = None
+            return
+        given = {n: parameter_value_to_python(v) for n, v in zip(CONTROLLER_NAMES, values)}
+        try:
+            config = make_config("controller", given, where=self.controller_node)
+        except ValueError as e:
+            self.get_logger().error(f"the parameters of {self.controller_node} are not usable: {e}")
+            return
+        self._gains_timer.cancel()
+        self._set_controller(config)
+        for name in PID_NAMES:
+            if name in self._pid_from_events:
+                continue  # a change announced since is newer
+            self._set_gain(name, given[name])
+        self.gains_known = True
+        self.get_logger().info(f"PID gains of {self.controller_node}: "
+                               + ", ".join(f"{n} {self._pending_or_active(n).tolist()}"
+                                           for n in PID_NAMES))
+        self._try_process()
+
+    def _pending_or_active(self, name: str) -> np.ndarray:
+        return self._pid_pending.get(name, self._pid[name])
+
+    def _set_gain(self, name: str, value, into: dict | None = None) -> None:
+        try:
+            gains = np.array(_PID_SPECS[name].validate(value))
+        except ValueError as e:
+            self.get_logger().error(f"ignoring {self.controller_node}'s {e}")
+            return
+        (self._pid_pending if into is None else into)[name] = gains
+
+    def _on_parameter_event(self, event: ParameterEvent) -> None:
+        """The controller applies a change from its first joint state stamped after the event
+        (sample m); command m is the first computed with it, and the EKF's prediction over
+        [m, m+1] (when processing joint state m+1) is the first to use it."""
+        if event.node != self.controller_node:
+            return
+        change: dict[str, np.ndarray] = {}
+        for p in list(event.new_parameters) + list(event.changed_parameters):
+            if p.name in _PID_SPECS:
+                self._pid_from_events.add(p.name)
+                self._set_gain(p.name, parameter_value_to_python(p.value), into=change)
+        if change:
+            stamp = event.stamp.sec * 1_000_000_000 + event.stamp.nanosec
+            if stamp > self._last_stamp_ns + 1_000_000_000:
+                stamp = -1  # not on the plant's clock: apply at the next sample
+            self._pid_changes.append((stamp, change))
+
+    # --- inputs ---------------------------------------------------------------------------
+    def _on_reference(self, msg: Float64MultiArray) -> None:
+        if len(msg.data) != 3 * N_JOINTS:
+            self.get_logger().warning(f"ignoring a reference of {len(msg.data)} values "
+                                      f"(expected {3 * N_JOINTS})", throttle_duration_sec=1.0)
+            return
+        u = _as_array(msg.data).copy()
+        if self.mode == "realtime":
+            self._refs.clear()
+        self._refs.append(u)
+        self._try_process()
+
+    def _on_joint_state(self, msg: JointState) -> None:
+        if self.mode == "realtime" and self._js:
+            self._js.clear()  # never process behind time
+        self._js.append(msg)
+        self._try_process()
+
+    # --- the loop -------------------------------------------------------------------------
+    def _try_process(self) -> None:
+        while self._js and self.gains_known:
+            if self.ekf is not None and not self._first:
+                if not self._refs:
+                    return  # the reference of the previous sample is not in yet
+                u = self._refs[0] if self.mode == "realtime" else self._refs.popleft()
+            else:
+                u = None
+            self._process(self._js.popleft(), u)
+
+    def _apply_pending(self) -> None:
+        """At a cycle boundary: new parameters, and the PID gains now in the commands."""
+        settings = self.params.take_pending()
+        if self.ekf is not None:
+            if settings is not None:
+                self.ekf.set_config(settings.core)
+            while self._pid_changes and self._stamp_ns > self._pid_changes[0][0] + _DT_NS:
+                self._pid_pending.update(self._pid_changes.pop(0)[1])
+            if self._pid_pending:
+                self._pid.update(self._pid_pending)
+                self._pid_pending = {}
+                self.ekf.set_pid_gains(*(self._pid[n] for n in PID_NAMES))
+        elif settings is not None and self.ekf_commanded is not None:
+            self.ekf_commanded.set_config(settings.core)
+        elif settings is not None:
+            self.momentum.set_gain(settings.core.k_o)
+
+    def _process(self, msg: JointState, u_prev: np.ndarray | None) -> None:
+        if len(msg.position) != N_JOINTS or len(msg.velocity) != N_JOINTS \
+                or len(msg.effort) != N_JOINTS:
+            self.get_logger().warning("joint state without 7 positions, velocities and efforts: "
+                                      "ignored", throttle_duration_sec=1.0)
+            return
+        self._stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        self._apply_pending()
+        self._last_stamp_ns = self._stamp_ns
+        q = _as_array(msg.position)
+        qd = _as_array(msg.velocity)
+        if self.ekf is not None:
+            tau = self.ekf.step(qd, q, u_prev)
+            if self._correction is not None:
+                tau = tau - self._correction(q, qd)
+        elif self.ekf_commanded is not None:
+            tau = self.ekf_commanded.step(qd, q, _as_array(msg.effort))
+        else:
+            p, beta = momentum_terms(self.model, q, qd)
+            tau = self.momentum.step(p, beta, _as_array(msg.effort))
+        self._first = False
+        h = jacobian_transpose_pinv(self.model.jacobian(q)) @ tau
+        self.cycles += 1
+
+        m = self._tau_msg
+        m.header.stamp = msg.header.stamp
+        m.effort = _f64(tau)
+        self._pub_tau.publish(m)
+        w = self._wrench_msg
+        w.header.stamp = msg.header.stamp
+        w.wrench.force.x, w.wrench.force.y, w.wrench.force.z = (float(v) for v in h[:3])
+        w.wrench.torque.x, w.wrench.torque.y, w.wrench.torque.z = (float(v) for v in h[3:])
+        self._pub_wrench.publish(w)
+        self.published[Topics.estimate_torques(self.prefix)] += 1
+        self.published[Topics.estimate_wrench(self.prefix)] += 1
+        kf = self.ekf if self.ekf is not None else self.ekf_commanded
+        if kf is not None:
+            y = kf.y
+            self._diag_msg.data = [float(np.linalg.norm(y[:N_JOINTS])),
+                                   float(np.linalg.norm(y[N_JOINTS:])), float(kf.nis)]
+            self._pub_diag.publish(self._diag_msg)
+            self.published[Topics.diagnostics(self.prefix)] += 1
+
+    @property
+    def pid_gains(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(kp, kd, ki) in the EKF's model now."""
+        return tuple(self._pid[n].copy() for n in PID_NAMES)
+
+
+def main(argv=None) -> int:
+    parse_args(NODE, __doc__.split("\n\n")[0], argv, help_nodes=tuple(SECTION.values()))
+    return run(lambda: [ObserverNode()], argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

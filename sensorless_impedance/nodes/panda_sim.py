@@ -1,0 +1,326 @@
+"""``panda_sim``: the MuJoCo Panda as "hardware" with a franka-like joint torque interface.
+
+Subscribes /effort_command (std_msgs/Float64MultiArray, 7 torques [Nm]) and
+/panda_sim/apply_wrench (geometry_msgs/WrenchStamped, base frame, at the TCP); publishes /clock,
+/joint_states (q [rad], qd [rad/s], effort = the torque applied over the last period [Nm]), the
+ground truth /panda_sim/external_joint_torques (JointState, effort = tau_ext [Nm], the torque the
+environment applies to the joints) and /panda_sim/external_wrench_in_base_frame (WrenchStamped,
+the environment's wrench on the robot at the TCP), both of the period [t_k, t_k+1] stamped t_k.
+
+Modes (parameter ``mode``):
+
+- ``lockstep``: publish /clock t_k, then /joint_states k; wait for the command for k (the first
+  command received after publishing k: one per joint state, reliable and in order) and for the
+  estimate stamped t_k of each of ``lockstep_observers``; then step the core plant with the
+  command and the operator's wrench at t_k (plus any applied wrench), publish the ground truth
+  stamped t_k, and go on with k+1. This is :class:`~sensorless_impedance.core.runner.ClosedLoop`'s
+  order, so a run gives the runner's numbers for the same seed and scenario, whatever the load.
+- ``realtime``: a 1 kHz wall-clock timer steps the plant with a zero-order hold on the last
+  command. A cycle is fresh if a command arrived since the last joint state; cycles without one
+  are counted as missing, extra commands in a cycle as late. Every 100 cycles the share of the
+  last 100 that were fresh (Franka's control_command_success_rate) is published as a
+  std_msgs/Float64 on /panda_sim/control_command_success_rate.
+"""
+
+from __future__ import annotations
+
+import array
+import math
+from collections import deque
+
+import numpy as np
+from geometry_msgs.msg import WrenchStamped
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from rclpy.task import Future
+from rosgraph_msgs.msg import Clock as ClockMsg
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64, Float64MultiArray
+from std_srvs.srv import Trigger
+
+from sensorless_impedance.core.config_file import node_specs
+from sensorless_impedance.core.conventions import (
+    BASE_FRAME,
+    DT,
+    JOINT_NAMES,
+    N_JOINTS,
+    Q_READY,
+    Topics,
+)
+from sensorless_impedance.core.operator import ScriptedOperator, load_scenario
+from sensorless_impedance.core.params import make_config
+from sensorless_impedance.core.plant import PandaPlant
+
+from . import qos
+from .parameters import ParameterSet, Settings
+from .runtime import parse_args, run, set_stamp, stamp_to_ns
+
+NODE = "panda_sim"
+#: Window of the control command success rate [cycles].
+SUCCESS_WINDOW = 100
+_START_POLL_S = 0.01  # wall-clock period of the start check in lockstep [s]
+
+
+def _f64(values: np.ndarray) -> array.array:
+    return array.array("d", values.tobytes())
+
+
+class PandaSim(Node):
+    """The simulated robot node. ``finished`` is a Future done at the end of the run when
+    ``exit_when_done`` is set (``main()`` then returns)."""
+
+    def __init__(self, node_name: str = NODE, **kwargs):
+        super().__init__(node_name, **kwargs)
+        self.params = ParameterSet(self, node_specs(NODE), group="plant")
+        opts = self.params.active.node
+        self.mode = opts["mode"]
+        name = opts["scenario"]
+        self.scenario = None if name == "none" else load_scenario(name)
+        self._operator = ScriptedOperator(self.scenario) if self.scenario is not None else None
+        q0 = np.array(self.scenario.initial_configuration if self.scenario else Q_READY)
+        duration = opts["duration"] or (self.scenario.duration if self.scenario else math.inf)
+        #: Samples of the run (None: until stopped).
+        self.n_steps = int(round(duration / DT)) if math.isfinite(duration) else None
+        self.plant = PandaPlant(self._plant_config(self.params.active), DT)
+        self.plant.reset(q0)
+        self.finished: Future | None = Future() if opts["exit_when_done"] else None
+
+        stream = qos.stream_qos(self.mode)
+        self._pub_clock = self.create_publisher(ClockMsg, Topics.CLOCK, stream)
+        self._pub_js = self.create_publisher(JointState, Topics.JOINT_STATES, stream)
+        self._pub_truth_tau = self.create_publisher(JointState, Topics.TRUTH_TORQUES, stream)
+        self._pub_truth_wrench = self.create_publisher(WrenchStamped, Topics.TRUTH_WRENCH, stream)
+        self._sub_cmd = self.create_subscription(Float64MultiArray, Topics.EFFORT_COMMAND,
+                                                 self._on_command, stream)
+        self.create_subscription(WrenchStamped, Topics.APPLY_WRENCH, self._on_apply_wrench,
+                                 qos.LOW_RATE)
+        self.create_service(Trigger, "~/start", self._on_start)
+        self._observers = tuple(o for o in opts["lockstep_observers"] if o) \
+            if self.mode == "lockstep" else ()
+        self._obs_subs = [
+            self.create_subscription(JointState, Topics.estimate_torques(o),
+                                     lambda msg, o=o: self._on_estimate(o, msg), stream)
+            for o in self._observers]
+
+        # Preallocated messages and buffers.
+        self._clock_msg = ClockMsg()
+        self._js_msg = JointState()
+        self._js_msg.name = list(JOINT_NAMES)
+        self._truth_tau_msg = JointState()
+        self._truth_tau_msg.name = list(JOINT_NAMES)
+        self._truth_wrench_msg = WrenchStamped()
+        self._truth_wrench_msg.header.frame_id = BASE_FRAME
+        self._h = np.zeros(6)
+        self._applied = np.zeros(6)  # wrench from /panda_sim/apply_wrench [N, Nm]
+        self._applied_until = -math.inf  # [s] of simulated time
+        #: Simulated time [s] from which the last applied wrench acts (None before any).
+        self.applied_from: float | None = None
+        self._tau = self.plant.tau_applied.copy()  # held command (realtime), [Nm]
+
+        #: Index of the sample published last (its command is awaited in lockstep).
+        self.k = 0
+        self.started = False
+        self.done = False
+        self._stamp_ns = 0
+        self._cmd: np.ndarray | None = None
+        self._missing: set[str] = set()
+        #: Messages published per topic (the recorder's counts must equal these).
+        self.published = {t: 0 for t in (Topics.CLOCK, Topics.JOINT_STATES, Topics.TRUTH_TORQUES,
+                                         Topics.TRUTH_WRENCH)}
+        #: Realtime statistics: cycles without a fresh command, surplus (late) commands.
+        self.missing_commands = 0
+        self.late_commands = 0
+        self._commands_in_cycle = 0
+        self._fresh = deque(maxlen=SUCCESS_WINDOW)
+
+        wall = Clock(clock_type=ClockType.STEADY_TIME)
+        self._start_timer = None
+        self._rt_timer = None
+        if self.mode == "realtime":
+            self._pub_status = self.create_publisher(Float64, Topics.CONTROL_SUCCESS_RATE,
+                                                     qos.LOW_RATE)
+            self._rt_timer = self.create_timer(DT, self._on_tick, clock=wall, autostart=False)
+            if opts["autostart"]:
+                self.start()
+        elif opts["autostart"]:
+            self._start_timer = self.create_timer(_START_POLL_S, self._poll_start, clock=wall)
+        self.get_logger().info(
+            f"{self.mode}, scenario {name}, "
+            f"{'until stopped' if self.n_steps is None else f'{self.n_steps} samples'}"
+            + (f", waiting for {', '.join(self._observers)}" if self._observers else ""))
+
+    # --- configuration --------------------------------------------------------------------
+    def _plant_config(self, settings: Settings):
+        """The plant options, with the scenario's table (as the experiment does)."""
+        cfg = settings.core
+        if self.scenario is not None and self.scenario.surface:
+            cfg = make_config("plant", {"surface": True,
+                                        "surface_height": float(self.scenario.surface["height"])},
+                              base=cfg)
+        return cfg
+
+    def _apply_pending_parameters(self) -> None:
+        settings = self.params.take_pending()
+        if settings is not None:
+            # Live options (noise, torque limits) are read by the plant at each step; a new
+            # noise level applies from the next block of 1000 pre-drawn samples.
+            self.plant.config = self._plant_config(settings)
+
+    # --- start ----------------------------------------------------------------------------
+    def _connected(self) -> bool:
+        return (self._sub_cmd.get_publisher_count() > 0
+                and self._pub_js.get_subscription_count() > 0
+                and all(s.get_publisher_count() > 0 for s in self._obs_subs))
+
+    def _poll_start(self) -> None:
+        if self._connected():
+            self.start()
+
+    def _on_start(self, request, response):
+        response.success = not self.started
+        response.message = "started" if response.success else "already running"
+        self.start()
+        return response
+
+    def start(self) -> None:
+        """Publish the first sample (lockstep) or start the 1 kHz timer (realtime)."""
+        if self.started:
+            return
+        self.started = True
+        if self._start_timer is not None:
+            self._start_timer.cancel()
+        self._publish_sample()
+        if self._rt_timer is not None:
+            self._rt_timer.reset()
+
+    # --- inputs ---------------------------------------------------------------------------
+    def _on_command(self, msg: Float64MultiArray) -> None:
+        if len(msg.data) != N_JOINTS:
+            self.get_logger().warning(
+                f"ignoring a command of {len(msg.data)} values (expected {N_JOINTS})",
+                throttle_duration_sec=1.0)
+            return
+        tau = np.frombuffer(msg.data, dtype=float) if isinstance(msg.data, array.array) \
+            else np.asarray(msg.data, dtype=float)
+        if self.mode == "realtime":
+            self._tau = tau.copy()
+            self._commands_in_cycle += 1
+            return
+        if not self.started or self.done or self._cmd is not None:
+            self.get_logger().warning("command received while none was awaited: ignored",
+                                      throttle_duration_sec=1.0)
+            return
+        self._cmd = tau.copy()
+        self._maybe_step()
+
+    def _on_estimate(self, observer: str, msg: JointState) -> None:
+        if stamp_to_ns(msg.header.stamp) == self._stamp_ns:
+            self._missing.discard(observer)
+            self._maybe_step()
+
+    def _on_apply_wrench(self, msg: WrenchStamped) -> None:
+        if msg.header.frame_id not in ("", BASE_FRAME):
+            self.get_logger().warning(
+                f"apply_wrench refused: frame {msg.header.frame_id!r} is not {BASE_FRAME!r} "
+                "(the wrench must be in the base frame, at the TCP)")
+            return
+        f, m = msg.wrench.force, msg.wrench.torque
+        h = np.array([f.x, f.y, f.z, m.x, m.y, m.z])
+        if not np.all(np.isfinite(h)):
+            self.get_logger().warning(f"apply_wrench refused: not finite: {h.tolist()}")
+            return
+        duration = self.params.active.node["apply_wrench_duration"]
+        self._applied[:] = h
+        t = self.k * DT
+        self._applied_until = t + duration if duration > 0.0 else math.inf
+        self.applied_from = t
+        self.get_logger().info(f"applying {h.tolist()} [N, Nm] from t = {t:.3f} s"
+                               + (f" for {duration:g} s" if duration > 0.0 else ""))
+
+    # --- the loop -------------------------------------------------------------------------
+    def _maybe_step(self) -> None:
+        if self._cmd is not None and not self._missing:
+            cmd, self._cmd = self._cmd, None
+            self._advance(cmd)
+
+    def _on_tick(self) -> None:
+        n = self._commands_in_cycle
+        self._commands_in_cycle = 0
+        self._fresh.append(n > 0)
+        if n == 0:
+            self.missing_commands += 1
+        else:
+            self.late_commands += n - 1
+        self._advance(self._tau)
+        if self.k % SUCCESS_WINDOW == 0:
+            rate = Float64()
+            rate.data = sum(self._fresh) / len(self._fresh)
+            self._pub_status.publish(rate)
+
+    def _advance(self, tau: np.ndarray) -> None:
+        """Step the plant over [t_k, t_k+1], publish the truth of k, then sample k+1."""
+        self._apply_pending_parameters()
+        t = self.k * DT
+        h = self._h
+        if self._operator is not None:
+            h[:] = self._operator.wrench(t)
+        else:
+            h[:] = 0.0
+        if t < self._applied_until:
+            h += self._applied
+        self.plant.step(tau, h)
+        if self.params.active.node["publish_ground_truth"]:
+            m = self._truth_tau_msg
+            set_stamp(m.header.stamp, self._stamp_ns)
+            m.effort = _f64(self.plant.truth_tau_ext)
+            self._pub_truth_tau.publish(m)
+            w = self._truth_wrench_msg
+            set_stamp(w.header.stamp, self._stamp_ns)
+            tw = self.plant.truth_wrench
+            w.wrench.force.x, w.wrench.force.y, w.wrench.force.z = (float(v) for v in tw[:3])
+            w.wrench.torque.x, w.wrench.torque.y, w.wrench.torque.z = (float(v) for v in tw[3:])
+            self._pub_truth_wrench.publish(w)
+            self.published[Topics.TRUTH_TORQUES] += 1
+            self.published[Topics.TRUTH_WRENCH] += 1
+        self.k += 1
+        if self.n_steps is not None and self.k >= self.n_steps:
+            self._finish()
+            return
+        self._publish_sample()
+
+    def _publish_sample(self) -> None:
+        """/clock t_k, then /joint_states k (the measurement of the current state)."""
+        t = self.k * DT
+        self._stamp_ns = stamp_ns = int(round(t * 1e9))
+        self._missing = set(self._observers)
+        set_stamp(self._clock_msg.clock, stamp_ns)
+        self._pub_clock.publish(self._clock_msg)
+        q, qd, effort = self.plant.measure()
+        m = self._js_msg
+        set_stamp(m.header.stamp, stamp_ns)
+        m.position = _f64(q)
+        m.velocity = _f64(qd)
+        m.effort = _f64(effort)
+        self._pub_js.publish(m)
+        self.published[Topics.CLOCK] += 1
+        self.published[Topics.JOINT_STATES] += 1
+
+    def _finish(self) -> None:
+        self.done = True
+        if self._rt_timer is not None:
+            self._rt_timer.cancel()
+        extra = ""
+        if self.mode == "realtime":
+            extra = f", {self.missing_commands} cycles without a command, {self.late_commands} late"
+        self.get_logger().info(f"done: {self.k} samples ({self.k * DT:g} s simulated){extra}")
+        if self.finished is not None and not self.finished.done():
+            self.finished.set_result(True)
+
+
+def main(argv=None) -> int:
+    parse_args(NODE, __doc__.split("\n\n")[0], argv, help_nodes=(NODE,))
+    return run(lambda: [PandaSim()], argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
