@@ -26,7 +26,7 @@ def run_benchmark(seconds: float = 10.0, scenario: str = "paper") -> dict:
     n = int(round(seconds * 1000))
     op = ScriptedOperator(sc)
     loop = ClosedLoop(settings, lambda t: op.wrench(t).copy(), np.array(sc.initial_configuration))
-    loop.timings = np.zeros((n, 4), dtype=np.int64)
+    loop.timings = np.zeros((n, 5), dtype=np.int64)
     with tempfile.TemporaryDirectory() as tmp:
         # As the experiment does: the bag is written by a second process while the loop runs.
         t0 = time.perf_counter()
@@ -36,11 +36,12 @@ def run_benchmark(seconds: float = 10.0, scenario: str = "paper") -> dict:
         stream.close()
         t_total = time.perf_counter() - t0
     tm = loop.timings[1:]  # the first step initialises
-    names = ("controller", "ekf", "momentum", "plant")
+    names = ("controller", "ekf", "momentum", "plant", "ekf_commanded")
     stats = {name: _stats_us(tm[:, i]) for i, name in enumerate(names)}
     return {
         "simulated_s": seconds,
         "ekf_step_us": stats["ekf"]["median"],
+        "ekf_commanded_step_us": stats["ekf_commanded"]["median"],
         "momentum_step_us": stats["momentum"]["median"],
         "controller_step_us": stats["controller"]["median"],
         "plant_step_us": stats["plant"]["median"],
@@ -54,7 +55,8 @@ def run_benchmark(seconds: float = 10.0, scenario: str = "paper") -> dict:
 
 def format_benchmark(r: dict) -> str:
     lines = [f"{'component':12s} {'median [us]':>12s} {'p99 [us]':>10s} {'of 1 ms':>8s}"]
-    for name, key in (("ekf", "ekf_step_us"), ("momentum", "momentum_step_us"),
+    for name, key in (("ekf", "ekf_step_us"), ("ekf_commanded", "ekf_commanded_step_us"),
+                      ("momentum", "momentum_step_us"),
                       ("controller", "controller_step_us"), ("plant", "plant_step_us")):
         lines.append(f"{name:12s} {r[key]:12.1f} {r['p99_us'][name]:10.1f} "
                      f"{100 * r['budget_share'][name]:7.1f}%")

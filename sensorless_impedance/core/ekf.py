@@ -130,7 +130,7 @@ class PaperEKF:
         """Time update with the controller's reference u (21,) of the previous sample:
         P = F P F^T + G diag(process_noise_torque) G^T + Q, G = df/dtau."""
         self.x, F = self.transition(self.x, u)
-        self.P = kernels.covariance_predict(F, self.P, self._q_diag, self._torque_var)
+        self.P = kernels.covariance_predict(F, self.P, self._q_diag, self._torque_var, 3 * N)
         # New arrays each step (update() does not modify them in place): no copies needed.
         self.x_prior = self.x
         self.P_prior = self.P

@@ -36,7 +36,7 @@ import numpy as np
 import pinocchio as pin
 
 from .conventions import N_JOINTS
-from .linalg import spd_solve
+from . import kernels
 from .params import EkfCommandedConfig
 from .robot_model import RobotModel
 
@@ -72,6 +72,8 @@ class CommandedTorqueEKF:
         self.K = np.zeros((NX, NZ))
         self.nis = 0.0
         self.initialized = False
+        self.update_ok = True
+        self._z = np.zeros(NZ)
 
     # --- configuration --------------------------------------------------------------------
     def set_config(self, config: EkfCommandedConfig) -> None:
@@ -82,6 +84,8 @@ class CommandedTorqueEKF:
                                        config.process_noise_tau_ext])
         self.Q = np.diag(self._q_diag)
         self._torque_var = np.array(config.process_noise_torque, dtype=float)
+        self._r_diag = np.concatenate([config.measurement_noise_velocity,
+                                       config.measurement_noise_position])
         self.R = np.diag(np.concatenate([config.measurement_noise_velocity,
                                          config.measurement_noise_position]))
 
@@ -121,52 +125,29 @@ class CommandedTorqueEKF:
             xn[N:2 * N] += dt * xn[:N]
             return xn, None
         da_dq, da_dv, Binv = pin.computeABADerivatives(self._pin_model, self._pin_data, q, qd, tau)
-        a = self._pin_data.ddq
-        xn[:N] += dt * a
-        xn[N:2 * N] += dt * xn[:N]
-        F = np.eye(NX)
-        # d qd+/dx = [I 0 0] + dt [da/dqd - B^-1 diag(tau_f'), da/dq, B^-1]
-        F[:N, :N] += dt * (da_dv - Binv * self.model.friction_jacobian_diag(qd))
-        F[:N, N:2 * N] += dt * da_dq
-        F[:N, 2 * N:] = dt * Binv
-        # d q+/dx = [0 I 0] + dt d qd+/dx
-        F[N:2 * N] += dt * F[:N]
+        F = np.empty((NX, NX))
+        xn = kernels.commanded_transition(x, self._pin_data.ddq, Binv, da_dq, da_dv,
+                                          self.model.friction_jacobian_diag(qd), dt, F)
         self.F = F
         return xn, F
 
     # --- filter ---------------------------------------------------------------------------
     def predict(self, u: np.ndarray) -> None:
-        """Time update with the torque u (7,) [Nm] applied over the last period."""
+        """Time update with the torque u (7,) [Nm] applied over the last period:
+        P = F P F^T + G diag(process_noise_torque) G^T + Q, G = df/dtau."""
         self.x, F = self.transition(self.x, u)
-        G = F[:, 2 * N:]  # d f / d tau: how a torque disturbance enters the state
-        P = F @ self.P @ F.T
-        P += (G * self._torque_var) @ G.T
-        P.flat[:: NX + 1] += self._q_diag
-        self.P = P
+        self.P = kernels.covariance_predict(F, self.P, self._q_diag, self._torque_var, 2 * N)
         self.x_prior = self.x
-        self.P_prior = P
+        self.P_prior = self.P
 
     def update(self, z: np.ndarray) -> None:
-        """Measurement update with z = [qd, q] (14,), Joseph form."""
-        P = self.P
-        self.y = z - self.x[:NZ]
-        self.S = P[:NZ, :NZ] + self.R
-        rhs = np.empty((NZ, NX + 1))
-        rhs[:, :NX] = P[:NZ, :]  # (P H^T)^T = H P
-        rhs[:, NX] = self.y
-        sol = spd_solve(self.S, rhs)
-        self.K = sol[:, :NX].T
-        self.nis = float(self.y @ sol[:, NX])
-        self.x = self.x + self.K @ self.y
-        # Joseph form (I - K H) P (I - K H)^T + K R K^T with H = [I_14 0]:
-        # = P - K (H P) - (K (H P))^T + K S K^T.
-        KHP = self.K @ P[:NZ, :]
-        Pn = P - KHP
-        Pn -= KHP.T
-        Pn += (self.K @ self.S) @ self.K.T
-        Pn += Pn.T
-        Pn *= 0.5
-        self.P = Pn
+        """Measurement update with z = [qd, q] (14,), Joseph form (the paper EKF's kernel,
+        :func:`.kernels.measurement_update`). If S is not positive-definite the prior is kept
+        (``update_ok`` False)."""
+        x, P, K, S, y, nis, ok = kernels.measurement_update(self.x, self.P, z, self._r_diag)
+        self.update_ok = ok
+        if ok:
+            self.x, self.P, self.K, self.S, self.y, self.nis = x, P, K, S, y, nis
 
     def step(self, qd: np.ndarray, q: np.ndarray, tau_applied: np.ndarray) -> np.ndarray:
         """One sample: predict with the torque applied since the previous sample, update with
@@ -175,5 +156,7 @@ class CommandedTorqueEKF:
             self.reset(qd, q)
             return self.tau_ext
         self.predict(tau_applied)
-        self.update(np.concatenate([qd, q]))
+        self._z[:N] = qd
+        self._z[N:] = q
+        self.update(self._z)
         return self.tau_ext

@@ -66,11 +66,12 @@ def ekf_transition(x, a, Binv, da_dq, gains, dt, F):
 
 
 @njit(cache=True)
-def covariance_predict(F, P, q_diag, torque_var):
-    """F P F^T + G diag(torque_var) G^T + diag(q_diag), with G = F[:, 21:] = df/dtau."""
+def covariance_predict(F, P, q_diag, torque_var, g_start):
+    """F P F^T + G diag(torque_var) G^T + diag(q_diag), with G = F[:, g_start:g_start + 7] =
+    df/dtau (the columns of the tau_ext state, through which a joint torque enters)."""
     nx = P.shape[0]
     Pn = (F @ P) @ F.T
-    G = np.ascontiguousarray(F[:, 3 * N:])
+    G = np.ascontiguousarray(F[:, g_start:g_start + N])
     Gs = G * torque_var
     Pn += Gs @ G.T
     for i in range(nx):
@@ -310,3 +311,32 @@ def clip_command(tau, tau_max, tau_prev, max_step, use_rate):
             v = min(tau_prev[i] + max_step, max(tau_prev[i] - max_step, v))
         out[i] = v
     return out
+
+
+@njit(cache=True)
+def commanded_transition(x, a, Binv, da_dq, da_dv, dfric, dt, F):
+    """Semi-implicit Euler step of B qdd = u - C qd - g - tau_f(qd) + tau_ext and its Jacobian.
+
+    x = [qd, q, tau_ext] (21,), a = qdd (7,), Binv (7, 7), da_dq, da_dv (7, 7) from ABA
+    derivatives at the applied torque, dfric = d tau_f / d qd (7,). Writes F (21, 21) and
+    returns f(x) (21,).
+    """
+    xn = x.copy()
+    for i in range(N):
+        xn[i] += dt * a[i]
+    for i in range(N):
+        xn[N + i] += dt * xn[i]
+    F[:, :] = 0.0
+    for i in range(3 * N):
+        F[i, i] = 1.0
+    # d qd+/dx = [I 0 0] + dt [da/dqd - B^-1 diag(tau_f'), da/dq, B^-1]
+    for r in range(N):
+        for c in range(N):
+            F[r, c] += dt * (da_dv[r, c] - Binv[r, c] * dfric[c])
+            F[r, N + c] += dt * da_dq[r, c]
+            F[r, 2 * N + c] = dt * Binv[r, c]
+    # d q+/dx = [0 I 0] + dt d qd+/dx
+    for r in range(N):
+        for c in range(3 * N):
+            F[N + r, c] += dt * F[r, c]
+    return xn
