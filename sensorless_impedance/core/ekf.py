@@ -36,40 +36,113 @@ NX = 4 * N
 NZ = 2 * N
 
 
-class PaperEKF:
-    """The paper's EKF. ``pid_gains`` = (kp, kd, ki) (7,) each, the controller's PID gains."""
+class JointTorqueEKF:
+    """What every external-torque EKF here shares: the state ends with ``tau_ext`` (7,) (a
+    random walk), the measurement is ``z = [qd, q]`` (``H = [I_14 0]``), the process noise is a
+    diagonal Q per block plus a joint-torque variance entering through ``G = df/dtau_ext``, and the
+    update is Joseph-form (compiled kernels, :mod:`.kernels`).
 
-    def __init__(self, model: RobotModel, config: EkfConfig, pid_gains, dt: float):
+    Subclasses set ``NX`` and define ``transition(x, u)``, ``reset(qd, q, ...)`` and
+    ``_process_noise_blocks(config)`` (the diagonal of Q in state order).
+
+    Diagnostics after each :meth:`step` (filterpy-style): ``x_prior``, ``P_prior``, ``x``
+    (posterior), ``P``, ``F``, ``y`` innovation (14,), ``S`` (14, 14), ``K`` (NX, 14), ``nis``,
+    ``update_ok`` (False when S was not positive-definite and the prior was kept).
+    """
+
+    NX: int = 0
+
+    def __init__(self, model: RobotModel, config, dt: float):
+        nx = self.NX
         self.model = model
         self.dt = float(dt)
+        self._te = nx - N  # first index of tau_ext in the state
         self.set_config(config)
-        self.set_pid_gains(*pid_gains)
-        self.x = np.zeros(NX)
-        self.P = np.eye(NX)
-        self.x_prior = np.zeros(NX)
-        self.P_prior = np.eye(NX)
-        self.F = np.eye(NX)
+        self.x = np.zeros(nx)
+        self.P = np.eye(nx)
+        self.x_prior = np.zeros(nx)
+        self.P_prior = np.eye(nx)
+        self.F = np.eye(nx)
         self.y = np.zeros(NZ)
         self.S = np.eye(NZ)
-        self.K = np.zeros((NX, NZ))
+        self.K = np.zeros((nx, NZ))
         self.nis = 0.0
         self.initialized = False
         self.update_ok = True
         self._z = np.zeros(NZ)
 
     # --- configuration --------------------------------------------------------------------
-    def set_config(self, config: EkfConfig) -> None:
+    def _process_noise_blocks(self, config) -> list[np.ndarray]:
+        raise NotImplementedError
+
+    def set_config(self, config) -> None:
         """New covariances Q, R (the state and P are kept)."""
         self.config = config
-        self.Q = np.diag(np.concatenate([
-            config.process_noise_velocity, config.process_noise_position,
-            config.process_noise_integral, config.process_noise_tau_ext]))
-        self._q_diag = np.diag(self.Q).copy()
+        self._q_diag = np.concatenate(self._process_noise_blocks(config))
+        self.Q = np.diag(self._q_diag)
+        self._torque_var = np.array(config.process_noise_torque, dtype=float)
         self._r_diag = np.concatenate([config.measurement_noise_velocity,
                                        config.measurement_noise_position])
-        self._torque_var = np.array(config.process_noise_torque, dtype=float)
-        self.R = np.diag(np.concatenate([
-            config.measurement_noise_velocity, config.measurement_noise_position]))
+        self.R = np.diag(self._r_diag)
+
+    @property
+    def tau_ext(self) -> np.ndarray:
+        """Posterior estimate of tau_ext (7,) [Nm] (a view)."""
+        return self.x[self._te:]
+
+    def reset_tau_ext(self) -> None:
+        """Divergence recovery: tau_ext back to 0 with its initial variance, cross terms cleared."""
+        te = self._te
+        self.x[te:] = 0.0
+        self.P[te:, :] = 0.0
+        self.P[:, te:] = 0.0
+        self.P[te:, te:] = np.eye(N) * self.config.initial_covariance_tau_ext
+
+    # --- filter ---------------------------------------------------------------------------
+    def predict(self, u: np.ndarray) -> None:
+        """Time update with the input u of the last period:
+        P = F P F^T + G diag(process_noise_torque) G^T + Q, G = df/dtau."""
+        self.x, F = self.transition(self.x, u)
+        self.P = kernels.covariance_predict(F, self.P, self._q_diag, self._torque_var, self._te)
+        # New arrays each step (update() does not modify them in place): no copies needed.
+        self.x_prior = self.x
+        self.P_prior = self.P
+
+    def update(self, z: np.ndarray) -> None:
+        """Measurement update with z = [qd, q] (14,), Joseph form (see
+        :func:`.kernels.measurement_update`). If S is not positive-definite the update is
+        skipped (``update_ok`` False) and the prior is kept."""
+        x, P, K, S, y, nis, ok = kernels.measurement_update(self.x, self.P, z, self._r_diag)
+        self.update_ok = ok
+        if ok:
+            self.x, self.P, self.K, self.S, self.y, self.nis = x, P, K, S, y, nis
+
+    def step(self, qd: np.ndarray, q: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """One sample: predict with the input of the last period, update with [qd, q]; returns
+        tau_ext (7,) [Nm]. The first call initialises at the measurement."""
+        if not self.initialized:
+            self.reset(qd, q)
+            return self.tau_ext
+        self.predict(u)
+        self._z[:N] = qd
+        self._z[N:] = q
+        self.update(self._z)
+        return self.tau_ext
+
+
+class PaperEKF(JointTorqueEKF):
+    """The paper's EKF. ``pid_gains`` = (kp, kd, ki) (7,) each, the controller's PID gains; the
+    input u of :meth:`step` is the controller's reference of the previous sample (21,)."""
+
+    NX = NX
+
+    def __init__(self, model: RobotModel, config: EkfConfig, pid_gains, dt: float):
+        self.set_pid_gains(*pid_gains)
+        super().__init__(model, config, dt)
+
+    def _process_noise_blocks(self, config: EkfConfig) -> list[np.ndarray]:
+        return [config.process_noise_velocity, config.process_noise_position,
+                config.process_noise_integral, config.process_noise_tau_ext]
 
     def set_pid_gains(self, kp, kd, ki) -> None:
         """The controller's PID gains (7,) each, used from the NEXT :meth:`step` on.
@@ -86,11 +159,6 @@ class PaperEKF:
         self.ki = np.array(ki, dtype=float)
         self._gains = np.concatenate([self.kd, self.kp, self.ki])
 
-    @property
-    def tau_ext(self) -> np.ndarray:
-        """Posterior estimate of tau_ext (7,) [Nm] (a view)."""
-        return self.x[3 * N:]
-
     def reset(self, qd: np.ndarray, q: np.ndarray, int_q: np.ndarray | None = None,
               tau_ext: np.ndarray | None = None) -> None:
         """Initialise at the first measurement; ``int_q`` defaults to ``dt q`` (the controller's
@@ -106,13 +174,6 @@ class PaperEKF:
             np.full(N, c.initial_covariance_tau_ext)]))
         self.initialized = True
 
-    def reset_tau_ext(self) -> None:
-        """Divergence recovery: tau_ext back to 0 with its initial variance, cross terms cleared."""
-        self.x[3 * N:] = 0.0
-        self.P[3 * N:, :] = 0.0
-        self.P[:, 3 * N:] = 0.0
-        self.P[3 * N:, 3 * N:] = np.eye(N) * self.config.initial_covariance_tau_ext
-
     # --- model ----------------------------------------------------------------------------
     def transition(self, x: np.ndarray, u: np.ndarray, with_jacobian: bool = True):
         """f(x, u) (28,) and, if asked, F = df/dx (28, 28) (see :func:`.kernels.ekf_transition`)."""
@@ -124,33 +185,3 @@ class PaperEKF:
             return xn, None
         self.F = F
         return xn, F
-
-    # --- filter ---------------------------------------------------------------------------
-    def predict(self, u: np.ndarray) -> None:
-        """Time update with the controller's reference u (21,) of the previous sample:
-        P = F P F^T + G diag(process_noise_torque) G^T + Q, G = df/dtau."""
-        self.x, F = self.transition(self.x, u)
-        self.P = kernels.covariance_predict(F, self.P, self._q_diag, self._torque_var, 3 * N)
-        # New arrays each step (update() does not modify them in place): no copies needed.
-        self.x_prior = self.x
-        self.P_prior = self.P
-
-    def update(self, z: np.ndarray) -> None:
-        """Measurement update with z = [qd, q] (14,), Joseph form (see
-        :func:`.kernels.measurement_update`). If S is not positive-definite the update is
-        skipped (``update_ok`` False) and the prior is kept."""
-        x, P, K, S, y, nis, ok = kernels.measurement_update(self.x, self.P, z, self._r_diag)
-        self.update_ok = ok
-        if ok:
-            self.x, self.P, self.K, self.S, self.y, self.nis = x, P, K, S, y, nis
-
-    def step(self, qd: np.ndarray, q: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
-        """One sample: predict with the previous reference, update with [qd, q]; tau_ext (7,)."""
-        if not self.initialized:
-            self.reset(qd, q)
-            return self.tau_ext
-        self.predict(u_prev)
-        self._z[:N] = qd
-        self._z[N:] = q
-        self.update(self._z)
-        return self.tau_ext

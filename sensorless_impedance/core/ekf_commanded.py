@@ -35,8 +35,9 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 
-from .conventions import N_JOINTS
 from . import kernels
+from .conventions import N_JOINTS
+from .ekf import JointTorqueEKF
 from .params import EkfCommandedConfig
 from .robot_model import RobotModel
 
@@ -47,7 +48,7 @@ NZ = 2 * N
 PREFIX = "ekf_commanded_torque_observer"
 
 
-class CommandedTorqueEKF:
+class CommandedTorqueEKF(JointTorqueEKF):
     """EKF on ``B qdd = tau - C qd - g - tau_f + tau_ext`` with the applied torque as input.
 
     Args:
@@ -56,43 +57,16 @@ class CommandedTorqueEKF:
         dt: sample period [s].
     """
 
+    NX = NX
+
     def __init__(self, model: RobotModel, config: EkfCommandedConfig, dt: float):
-        self.model = model
-        self.dt = float(dt)
         self._pin_model = model.model
         self._pin_data = model.model.createData()
-        self.set_config(config)
-        self.x = np.zeros(NX)
-        self.P = np.eye(NX)
-        self.x_prior = np.zeros(NX)
-        self.P_prior = np.eye(NX)
-        self.F = np.eye(NX)
-        self.y = np.zeros(NZ)
-        self.S = np.eye(NZ)
-        self.K = np.zeros((NX, NZ))
-        self.nis = 0.0
-        self.initialized = False
-        self.update_ok = True
-        self._z = np.zeros(NZ)
+        super().__init__(model, config, dt)
 
-    # --- configuration --------------------------------------------------------------------
-    def set_config(self, config: EkfCommandedConfig) -> None:
-        """New covariances Q, R (the state and P are kept)."""
-        self.config = config
-        self._q_diag = np.concatenate([config.process_noise_velocity,
-                                       config.process_noise_position,
-                                       config.process_noise_tau_ext])
-        self.Q = np.diag(self._q_diag)
-        self._torque_var = np.array(config.process_noise_torque, dtype=float)
-        self._r_diag = np.concatenate([config.measurement_noise_velocity,
-                                       config.measurement_noise_position])
-        self.R = np.diag(np.concatenate([config.measurement_noise_velocity,
-                                         config.measurement_noise_position]))
-
-    @property
-    def tau_ext(self) -> np.ndarray:
-        """Posterior estimate of tau_ext (7,) [Nm] (a view)."""
-        return self.x[2 * N:]
+    def _process_noise_blocks(self, config: EkfCommandedConfig) -> list[np.ndarray]:
+        return [config.process_noise_velocity, config.process_noise_position,
+                config.process_noise_tau_ext]
 
     def reset(self, qd: np.ndarray, q: np.ndarray, tau_ext: np.ndarray | None = None) -> None:
         """Initialise at the first measurement."""
@@ -104,13 +78,6 @@ class CommandedTorqueEKF:
                                          c.measurement_noise_position,
                                          np.full(N, c.initial_covariance_tau_ext)]))
         self.initialized = True
-
-    def reset_tau_ext(self) -> None:
-        """Divergence recovery: tau_ext back to 0 with its initial variance, cross terms cleared."""
-        self.x[2 * N:] = 0.0
-        self.P[2 * N:, :] = 0.0
-        self.P[:, 2 * N:] = 0.0
-        self.P[2 * N:, 2 * N:] = np.eye(N) * self.config.initial_covariance_tau_ext
 
     # --- model ----------------------------------------------------------------------------
     def transition(self, x: np.ndarray, u: np.ndarray, with_jacobian: bool = True):
@@ -130,33 +97,3 @@ class CommandedTorqueEKF:
                                           self.model.friction_jacobian_diag(qd), dt, F)
         self.F = F
         return xn, F
-
-    # --- filter ---------------------------------------------------------------------------
-    def predict(self, u: np.ndarray) -> None:
-        """Time update with the torque u (7,) [Nm] applied over the last period:
-        P = F P F^T + G diag(process_noise_torque) G^T + Q, G = df/dtau."""
-        self.x, F = self.transition(self.x, u)
-        self.P = kernels.covariance_predict(F, self.P, self._q_diag, self._torque_var, 2 * N)
-        self.x_prior = self.x
-        self.P_prior = self.P
-
-    def update(self, z: np.ndarray) -> None:
-        """Measurement update with z = [qd, q] (14,), Joseph form (the paper EKF's kernel,
-        :func:`.kernels.measurement_update`). If S is not positive-definite the prior is kept
-        (``update_ok`` False)."""
-        x, P, K, S, y, nis, ok = kernels.measurement_update(self.x, self.P, z, self._r_diag)
-        self.update_ok = ok
-        if ok:
-            self.x, self.P, self.K, self.S, self.y, self.nis = x, P, K, S, y, nis
-
-    def step(self, qd: np.ndarray, q: np.ndarray, tau_applied: np.ndarray) -> np.ndarray:
-        """One sample: predict with the torque applied since the previous sample, update with
-        [qd, q]; returns tau_ext (7,) [Nm]. The first call initialises."""
-        if not self.initialized:
-            self.reset(qd, q)
-            return self.tau_ext
-        self.predict(tau_applied)
-        self._z[:N] = qd
-        self._z[N:] = q
-        self.update(self._z)
-        return self.tau_ext
