@@ -35,6 +35,26 @@ impedance_controller:
     mode: "lockstep"
     # WrenchStamped topic of the external wrench estimate that closes the impedance loop (base frame, at the TCP); '' for none (stiff position control) (read-only)
     wrench_topic: "/ekf_observer/external_wrench_in_base_frame"
+    # numpy .npz file written at shutdown with the controller's per-cycle times (joint state received, command published, wrench estimate received) (monotonic-clock ns, for `sensorless-impedance benchmark --graph`); '' for none (read-only)
+    stats_file: ""
+    # a wrench estimate older than this many samples (1 ms each, of the joint states' time) is stale: the controller uses zero wrench (stiff position hold) [samples] (read-only)
+    stale_wrench_samples: 5
+    # time over which a wrench estimate that is valid again is ramped in [s] (read-only)
+    wrench_ramp_time: 0.1
+    # no valid joint state for this many samples (1 ms each, of the node's clock, /clock with use_sim_time): the controller reports it is not commanding [samples] (read-only)
+    stale_joint_state_samples: 20
+    # estimated force above which the controller yields no further (the wrench is scaled down to it) and reports (ISO/TS 15066 transient contact) [N]
+    max_wrench_force: 150.0
+    # largest move of the equilibrium position taken at once [m] (read-only)
+    max_equilibrium_step: 0.1
+    # largest rotation of the equilibrium taken at once [rad] (read-only)
+    max_equilibrium_rotation: 0.5
+    # an equilibrium pose beyond max_equilibrium_step/rotation: 'refuse' it, or 'approach' it at equilibrium_speed/angular_speed (read-only)
+    equilibrium_policy: "refuse"
+    # speed of the equilibrium approaching a far target [m/s] (read-only)
+    equilibrium_speed: 0.05
+    # angular speed of the equilibrium approaching a far target [rad/s] (read-only)
+    equilibrium_angular_speed: 0.25
 
 ekf_observer:
   ros__parameters:
@@ -66,6 +86,12 @@ ekf_observer:
     mode: "lockstep"
     # node whose kp, kd, ki the EKF's model follows (read at start, then from /parameter_events); '' to use the default gains of core/params.py (read-only)
     controller_node: "/impedance_controller"
+    # samples of the windowed NIS divergence test [samples] (read-only)
+    nis_window: 100
+    # false-alarm probability per window of the chi-square bound on the windowed NIS of a consistent filter [-] (read-only)
+    nis_false_alarm: 1.0e-06
+    # allowance for model mismatch: divergence is declared above this times the chi-square bound [-] (read-only)
+    nis_scale: 3.0
 
 ekf_commanded_torque_observer:
   ros__parameters:
@@ -93,6 +119,12 @@ ekf_commanded_torque_observer:
     observer: "ekf_commanded_torque"
     # delivery of the 1 kHz streams: 'lockstep' (reliable, deep, transient-local queues; the plant steps only once the command and the observers' estimates of the sample are in, so a run is deterministic) or 'realtime' (best-effort keep-last; the plant steps at 1 kHz wall clock). Set the same mode on every node (read-only)
     mode: "lockstep"
+    # samples of the windowed NIS divergence test [samples] (read-only)
+    nis_window: 100
+    # false-alarm probability per window of the chi-square bound on the windowed NIS of a consistent filter [-] (read-only)
+    nis_false_alarm: 1.0e-06
+    # allowance for model mismatch: divergence is declared above this times the chi-square bound [-] (read-only)
+    nis_scale: 3.0
 
 momentum_observer:
   ros__parameters:
@@ -145,6 +177,10 @@ panda_sim:
     publish_ground_truth: true
     # how long a wrench received on /panda_sim/apply_wrench is applied [s]; 0: until the next message
     apply_wrench_duration: 0.0
+    # realtime: consecutive cycles without a fresh command after which the plant raises communication_constraints_violation (brakes, ignores commands until ~/error_recovery) [cycles] (read-only)
+    max_missed_cycles: 20
+    # numpy .npz file written at shutdown with the per-cycle times of the plant (joint state published, command received, tick) (monotonic-clock ns, for `sensorless-impedance benchmark --graph`); '' for none (read-only)
+    stats_file: ""
     # observers (topic prefixes) whose estimate of sample k the plant waits for in lockstep before stepping; empty entries are ignored, [''] waits for none (read-only)
     lockstep_observers: ["ekf_observer"]
     # start stepping once the controller (and the lockstep observers) are connected; false: wait for the ~/start service (std_srvs/Trigger) (read-only)
@@ -162,3 +198,5 @@ recorder:
     topics: ["/clock", "/joint_states", "/effort_command", "/impedance_controller/reference", "/impedance_controller/current_pose", "/impedance_controller/equilibrium_pose", "/panda_sim/external_joint_torques", "/panda_sim/external_wrench_in_base_frame", "/panda_sim/apply_wrench", "/ekf_observer/external_joint_torques", "/ekf_observer/external_wrench_in_base_frame", "/momentum_observer/external_joint_torques", "/momentum_observer/external_wrench_in_base_frame", "/ekf_commanded_torque_observer/external_joint_torques", "/ekf_commanded_torque_observer/external_wrench_in_base_frame", "/ekf_observer/diagnostics", "/ekf_commanded_torque_observer/diagnostics"]
     # MCAP chunk compression (read-only)
     compression: "zstd"
+    # uncompressed size at which an MCAP chunk is closed and written (after a SIGKILL the file is readable up to the last chunk written; smaller loses less) [bytes] (read-only)
+    chunk_size: 786432

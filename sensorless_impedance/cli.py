@@ -3,6 +3,7 @@
     sensorless-impedance experiment [--scenario NAME|FILE] [--duration S] [--seed N] [--out DIR]
     sensorless-impedance analyze BAG [--out DIR]
     sensorless-impedance benchmark [--json]
+    sensorless-impedance benchmark --graph [--seconds 60] [--json]
     sensorless-impedance params-file
     sensorless-impedance observe BAG --observer NAME [--calibration FILE] --out BAG2
     sensorless-impedance calibrate BAG --out FILE.yaml [--level LEVEL]
@@ -51,9 +52,17 @@ def _cmd_analyze(args) -> int:
 
 
 def _cmd_benchmark(args) -> int:
+    if args.graph:
+        from .graph_benchmark import format_graph_benchmark, run_graph_benchmark
+
+        result = run_graph_benchmark(seconds=60.0 if args.seconds is None else args.seconds,
+                                     realtime_options=args.realtime_options,
+                                     bringup=not args.no_bringup, baseline=not args.no_baseline)
+        print(json.dumps(result, indent=2) if args.json else format_graph_benchmark(result))
+        return 0
     from .benchmark import format_benchmark, run_benchmark
 
-    result = run_benchmark(seconds=args.seconds)
+    result = run_benchmark(seconds=10.0 if args.seconds is None else args.seconds)
     print(json.dumps(result, indent=2) if args.json else format_benchmark(result))
     return 0
 
@@ -125,8 +134,20 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--out", default=None, help="folder for metrics.json and figures")
     a.set_defaults(func=_cmd_analyze)
     b = sub.add_parser("benchmark", help="time per 1 kHz step of each component, real-time factor")
-    b.add_argument("--seconds", type=float, default=10.0, help="simulated seconds to time")
+    b.add_argument("--seconds", type=float, default=None,
+                   help="simulated seconds to time (default 10); with --graph, wall seconds of "
+                        "each run (default 60)")
     b.add_argument("--json", action="store_true", help="print JSON")
+    b.add_argument("--graph", action="store_true",
+                   help="the 1 kHz deadline across processes: panda_sim (realtime), ekf_observer, "
+                        "impedance_controller, recorder as separate processes, then bringup, "
+                        "then a bare rclpy ping-pong baseline")
+    b.add_argument("--realtime-options", default="gc,fifo",
+                   help="with --graph: $SENSORLESS_IMPEDANCE_REALTIME of every process "
+                        "(comma-separated gc, fifo[:PRIO], cpu:N; '' for none)")
+    b.add_argument("--no-bringup", action="store_true", help="with --graph: skip the bringup run")
+    b.add_argument("--no-baseline", action="store_true",
+                   help="with --graph: skip the ping-pong baseline")
     b.set_defaults(func=_cmd_benchmark)
     f = sub.add_parser("params-file", help="print config/panda.yaml generated from the defaults")
     f.set_defaults(func=_cmd_params_file)

@@ -65,6 +65,12 @@ def _mode() -> ParamSpec:
                      choices=("lockstep", "realtime"))
 
 
+def _stats_file(what: str) -> ParamSpec:
+    return ParamSpec("stats_file", "",
+                     f"numpy .npz file written at shutdown with {what} (monotonic-clock ns, for "
+                     "`sensorless-impedance benchmark --graph`); '' for none", read_only=True)
+
+
 #: Every topic of the table a recorder records by default.
 RECORDED_TOPICS: tuple[str, ...] = (
     Topics.CLOCK, Topics.JOINT_STATES, Topics.EFFORT_COMMAND, Topics.REFERENCE,
@@ -76,6 +82,19 @@ RECORDED_TOPICS: tuple[str, ...] = (
       if kind != "momentum"),
 )
 
+def _nis_specs() -> tuple[ParamSpec, ...]:
+    """The EKF health monitor's (core.safety.EkfHealth)."""
+    return (
+        ParamSpec("nis_window", 100, "samples of the windowed NIS divergence test [samples]",
+                  10, 100000, read_only=True),
+        ParamSpec("nis_false_alarm", 1e-6, "false-alarm probability per window of the "
+                  "chi-square bound on the windowed NIS of a consistent filter [-]", 1e-15, 0.5,
+                  read_only=True),
+        ParamSpec("nis_scale", 3.0, "allowance for model mismatch: divergence is declared above "
+                  "this times the chi-square bound [-]", 1.0, 1e6, read_only=True),
+    )
+
+
 #: Parameters that exist only on a node (declared there), not in the core groups.
 NODE_ONLY_PARAMS: dict[str, tuple[ParamSpec, ...]] = {
     "impedance_controller": (
@@ -83,6 +102,39 @@ NODE_ONLY_PARAMS: dict[str, tuple[ParamSpec, ...]] = {
         ParamSpec("wrench_topic", Topics.estimate_wrench(OBSERVER_PREFIX["ekf"]),
                   "WrenchStamped topic of the external wrench estimate that closes the impedance "
                   "loop (base frame, at the TCP); '' for none (stiff position control)",
+                  read_only=True),
+        _stats_file("the controller's per-cycle times (joint state received, command "
+                    "published, wrench estimate received)"),
+        ParamSpec("stale_wrench_samples", 5,
+                  "a wrench estimate older than this many samples (1 ms each, of the joint "
+                  "states' time) is stale: the controller uses zero wrench (stiff position hold) "
+                  "[samples]", 1, 100000, read_only=True),
+        ParamSpec("wrench_ramp_time", 0.1,
+                  "time over which a wrench estimate that is valid again is ramped in [s]",
+                  0.0, 10.0, read_only=True),
+        ParamSpec("stale_joint_state_samples", 20,
+                  "no valid joint state for this many samples (1 ms each, of the node's clock, "
+                  "/clock with use_sim_time): the controller reports it is not commanding "
+                  "[samples]", 1, 100000, read_only=True),
+        ParamSpec("max_wrench_force", 150.0,
+                  "estimated force above which the controller yields no further (the wrench "
+                  "is scaled down to it) and reports (ISO/TS 15066 transient contact) [N]",
+                  1.0, 1e4),
+        ParamSpec("max_equilibrium_step", 0.1,
+                  "largest move of the equilibrium position taken at once [m]", 0.0, 10.0,
+                  read_only=True),
+        ParamSpec("max_equilibrium_rotation", 0.5,
+                  "largest rotation of the equilibrium taken at once [rad]", 0.0, 3.1416,
+                  read_only=True),
+        ParamSpec("equilibrium_policy", "refuse",
+                  "an equilibrium pose beyond max_equilibrium_step/rotation: 'refuse' it, or "
+                  "'approach' it at equilibrium_speed/angular_speed", read_only=True,
+                  choices=("refuse", "approach")),
+        ParamSpec("equilibrium_speed", 0.05,
+                  "speed of the equilibrium approaching a far target [m/s]", 1e-4, 2.0,
+                  read_only=True),
+        ParamSpec("equilibrium_angular_speed", 0.25,
+                  "angular speed of the equilibrium approaching a far target [rad/s]", 1e-4, 5.0,
                   read_only=True),
     ),
     "ekf_observer": (
@@ -93,11 +145,13 @@ NODE_ONLY_PARAMS: dict[str, tuple[ParamSpec, ...]] = {
                   "node whose kp, kd, ki the EKF's model follows (read at start, then from "
                   "/parameter_events); '' to use the default gains of core/params.py",
                   read_only=True),
+        *_nis_specs(),
     ),
     "ekf_commanded_torque_observer": (
         ParamSpec("observer", "ekf_commanded_torque", _OBSERVER_HELP, read_only=True,
                   choices=tuple(OBSERVER_PREFIX)),
         _mode(),
+        *_nis_specs(),
     ),
     "momentum_observer": (
         ParamSpec("observer", "momentum", _OBSERVER_HELP, read_only=True,
@@ -118,6 +172,12 @@ NODE_ONLY_PARAMS: dict[str, tuple[ParamSpec, ...]] = {
         ParamSpec("apply_wrench_duration", 0.0,
                   "how long a wrench received on /panda_sim/apply_wrench is applied [s]; 0: until "
                   "the next message", 0.0, 1e4),
+        ParamSpec("max_missed_cycles", 20,
+                  "realtime: consecutive cycles without a fresh command after which the plant "
+                  "raises communication_constraints_violation (brakes, ignores commands until "
+                  "~/error_recovery) [cycles]", 1, 1000000, read_only=True),
+        _stats_file("the per-cycle times of the plant (joint state published, command "
+                    "received, tick)"),
         StringListSpec("lockstep_observers", (OBSERVER_PREFIX["ekf"],),
                        "observers (topic prefixes) whose estimate of sample k the plant waits for "
                        "in lockstep before stepping; empty entries are ignored, [''] waits for "
@@ -138,6 +198,10 @@ NODE_ONLY_PARAMS: dict[str, tuple[ParamSpec, ...]] = {
                        "publisher's reliability and durability)", read_only=True),
         ParamSpec("compression", "zstd", "MCAP chunk compression", read_only=True,
                   choices=("zstd", "lz4", "none")),
+        ParamSpec("chunk_size", 768 * 1024,
+                  "uncompressed size at which an MCAP chunk is closed and written (after a "
+                  "SIGKILL the file is readable up to the last chunk written; smaller loses less) "
+                  "[bytes]", 1024, 1 << 30, read_only=True),
     ),
 }
 

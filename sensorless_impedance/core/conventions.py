@@ -78,6 +78,12 @@ class Topics:
         """Filter diagnostics of an observer, e.g. ``/ekf_observer/diagnostics``."""
         return f"/{prefix}/diagnostics"
 
+    @staticmethod
+    def health(prefix: str) -> str:
+        """Recoveries of an observer's filter (divergence, covariance repair), e.g.
+        ``/ekf_observer/health`` (diagnostic_msgs/DiagnosticStatus, one message per event)."""
+        return f"/{prefix}/health"
+
 
 #: Observer name -> topic prefix.
 OBSERVER_PREFIX = {"ekf": "ekf_observer", "momentum": "momentum_observer",

@@ -340,3 +340,32 @@ def commanded_transition(x, a, Binv, da_dq, da_dv, dfric, dt, F):
         for c in range(3 * N):
             F[N + r, c] += dt * F[r, c]
     return xn
+
+
+@njit(cache=True)
+def franka_limits(tau, tau_prev, tau_max, max_step):
+    """Franka's command limits: rate (tau_prev +- max_step), then magnitude (+-tau_max).
+
+    Returns (limited (7,), rate_limited, torque_limited): whether each limit changed any joint.
+    """
+    out = np.empty(tau.shape[0])
+    rate_hit = False
+    torque_hit = False
+    for i in range(tau.shape[0]):
+        v = tau[i]
+        lo = tau_prev[i] - max_step
+        hi = tau_prev[i] + max_step
+        if v < lo:
+            v = lo
+            rate_hit = True
+        elif v > hi:
+            v = hi
+            rate_hit = True
+        if v > tau_max[i]:
+            v = tau_max[i]
+            torque_hit = True
+        elif v < -tau_max[i]:
+            v = -tau_max[i]
+            torque_hit = True
+        out[i] = v
+    return out, rate_hit, torque_hit

@@ -29,9 +29,11 @@ import re
 import mujoco
 import numpy as np
 
-from .conventions import DT, JOINT_NAMES, N_JOINTS, TAU_MAX, TAU_RATE_MAX, TCP_FRAME
+from . import kernels
+from .conventions import (DT, FRICTION_P1, FRICTION_P2, FRICTION_P3, JOINT_NAMES, N_JOINTS,
+                          TAU_MAX, TAU_RATE_MAX, TCP_FRAME)
 from .params import PlantConfig
-from .robot_model import friction_torque, panda_description_dir, panda_urdf_text
+from .robot_model import FRICTION_OFFSET, panda_description_dir, panda_urdf_text
 
 ARM_BODIES = tuple(f"panda_link{i}" for i in range(1, 8)) + ("panda_hand", "panda_leftfinger",
                                                               "panda_rightfinger")
@@ -164,6 +166,11 @@ class PandaPlant:
         n = self._next_noise()
         return self.data.qpos + n[:N_JOINTS], self.data.qvel + n[N_JOINTS:], self.effort.copy()
 
+    def _friction(self, qd: np.ndarray) -> np.ndarray:
+        """The plant's friction torque model tau_f(qd) times friction_scale (7,) [Nm]."""
+        return kernels.gaz_friction(qd, FRICTION_P1, FRICTION_P2, FRICTION_P3, FRICTION_OFFSET,
+                                    self.config.friction_scale)
+
     def limit_command(self, tau_cmd: np.ndarray) -> np.ndarray:
         """Franka's limits, rate then magnitude; ValueError for a non-finite or wrong-length command."""
         tau = np.asarray(tau_cmd, dtype=float)
@@ -171,15 +178,25 @@ class PandaPlant:
             raise ValueError(f"torque command must be 7 finite values [Nm], got {tau_cmd!r}")
         if not self.config.torque_limits:
             return tau.copy()
-        step = TAU_RATE_MAX * self.dt
-        rate_limited = np.clip(tau, self.tau_applied - step, self.tau_applied + step)
-        out = np.clip(rate_limited, -TAU_MAX, TAU_MAX)
-        # Counters (cheap: one reduction each).
-        if float(np.abs(rate_limited - tau).max()) > 0.0:
-            self.n_rate_limited += 1
-        if float(np.abs(out - rate_limited).max()) > 0.0:
-            self.n_torque_limited += 1
+        out, rate_hit, torque_hit = kernels.franka_limits(tau, self.tau_applied, TAU_MAX,
+                                                          TAU_RATE_MAX * self.dt)
+        self.n_rate_limited += rate_hit
+        self.n_torque_limited += torque_hit
         return out
+
+    #: Brake gains per joint, franka_example_controllers' joint impedance: [Nm/rad], [Nm s/rad].
+    BRAKE_STIFFNESS = np.array([600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0])
+    BRAKE_DAMPING = np.array([50.0, 50.0, 50.0, 50.0, 30.0, 25.0, 15.0])
+
+    def brake_torque(self, q_hold: np.ndarray) -> np.ndarray:
+        """The torque (7,) [Nm] of a brake: a stiff, strongly damped hold of q_hold (7,) [rad],
+        K (q_hold - q) - D qd (+ g(q) where the plant does not compensate gravity itself), with
+        K, D = :attr:`BRAKE_STIFFNESS`, :attr:`BRAKE_DAMPING`."""
+        d = self.data
+        tau = self.BRAKE_STIFFNESS * (q_hold - d.qpos) - self.BRAKE_DAMPING * d.qvel
+        if not self.config.gravity_compensation:
+            tau += d.qfrc_bias - d.qfrc_gravcomp
+        return tau
 
     def step(self, tau_cmd: np.ndarray, wrench: np.ndarray) -> None:
         """Apply tau_cmd (7,) [Nm] and the external wrench (6,) at the TCP for one period."""
@@ -189,7 +206,7 @@ class PandaPlant:
         self.qfrc_ext[:] = 0.0
         p_tcp = d.xpos[self.tcp_body]
         mujoco.mj_applyFT(m, d, wrench[:3], wrench[3:], p_tcp, self.tcp_body, self.qfrc_ext)
-        d.qfrc_applied[:] = tau - friction_torque(d.qvel, self.config.friction_scale) + self.qfrc_ext
+        d.qfrc_applied[:] = tau - self._friction(d.qvel) + self.qfrc_ext
         mujoco.mj_step2(m, d)
         self.tau_applied[:] = tau
         self.effort[:] = tau + d.qfrc_gravcomp

@@ -91,7 +91,8 @@ def panda_urdf_text() -> str:
     return fixed
 
 
-_FRICTION_OFFSET = FRICTION_P1 / (1.0 + np.exp(-FRICTION_P2 * FRICTION_P3))
+#: p1 / (1 + exp(-p2 p3)): makes the Gaz friction zero at rest [Nm].
+FRICTION_OFFSET = FRICTION_P1 / (1.0 + np.exp(-FRICTION_P2 * FRICTION_P3))
 _LOWER = np.tril_indices(N_JOINTS, -1)
 
 
@@ -102,7 +103,7 @@ def friction_torque(qd: np.ndarray, scale: float | np.ndarray = 1.0) -> np.ndarr
     to ADD to the command to overcome friction.
     """
     return scale * (FRICTION_P1 / (1.0 + np.exp(-FRICTION_P2 * (qd + FRICTION_P3)))
-                    - _FRICTION_OFFSET)
+                    - FRICTION_OFFSET)
 
 
 def _symmetrize_upper(A: np.ndarray) -> np.ndarray:
@@ -181,7 +182,7 @@ class RobotModel:
         plus offset)."""
         if self.friction_model is not None:
             return self.friction_model.torque(qd)
-        return kernels.gaz_friction(qd, FRICTION_P1, FRICTION_P2, FRICTION_P3, _FRICTION_OFFSET,
+        return kernels.gaz_friction(qd, FRICTION_P1, FRICTION_P2, FRICTION_P3, FRICTION_OFFSET,
                                     self.friction_scale)
 
     def friction_jacobian_diag(self, qd: np.ndarray) -> np.ndarray:

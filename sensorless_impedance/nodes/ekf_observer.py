@@ -37,6 +37,7 @@ import array
 from collections import deque
 
 import numpy as np
+from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from geometry_msgs.msg import WrenchStamped
 from rcl_interfaces.msg import ParameterEvent
 from rclpy.clock import Clock, ClockType
@@ -62,10 +63,11 @@ from sensorless_impedance.core.momentum_observer import MomentumObserver, moment
 from sensorless_impedance.core.observers import CompensationResidual, observer_model
 from sensorless_impedance.core.params import CONTROLLER_SPECS, make_config
 from sensorless_impedance.core.robot_model import RobotModel
+from sensorless_impedance.core.safety import EkfHealth, JointStateGate
 
 from . import qos
 from .parameters import ParameterSet, descriptor
-from .runtime import parse_args, run
+from .runtime import parse_args, run, stamp_to_ns
 
 NODE = "ekf_observer"
 #: config/panda.yaml section (= topic prefix) and core group of each observer kind.
@@ -126,6 +128,8 @@ class ObserverNode(Node):
         self._refs: deque[np.ndarray] = deque()
         self._first = True
         self.cycles = 0
+        #: Checks of the joint states (refusals counted by reason).
+        self.gate = JointStateGate(need_effort=kind != "ekf")
 
         self.ekf: PaperEKF | None = None
         self.ekf_commanded: CommandedTorqueEKF | None = None
@@ -171,6 +175,11 @@ class ObserverNode(Node):
             self._gains_request = None
 
     def _setup_diagnostics(self, stream) -> None:
+        opts = self.params.active.node
+        #: The filter's health monitor (core.safety.EkfHealth).
+        self.health = EkfHealth(opts["nis_window"], opts["nis_false_alarm"], opts["nis_scale"])
+        self._pub_health = self.create_publisher(DiagnosticStatus, Topics.health(self.prefix),
+                                                 qos.LOW_RATE)
         self._pub_diag = self.create_publisher(Float64MultiArray,
                                                Topics.diagnostics(self.prefix), stream)
         self.published[Topics.diagnostics(self.prefix)] = 0
@@ -257,9 +266,16 @@ class ObserverNode(Node):
         self._try_process()
 
     def _on_joint_state(self, msg: JointState) -> None:
+        sample = self.gate.check(msg.name, msg.position, msg.velocity, msg.effort,
+                                 stamp_to_ns(msg.header.stamp))
+        if sample is None:
+            self.get_logger().warning(
+                f"joint state refused ({sum(self.gate.rejected.values())} so far), keeping the "
+                f"last valid state: {self.gate.last_reason}", throttle_duration_sec=1.0)
+            return
         if self.mode == "realtime" and self._js:
             self._js.clear()  # never process behind time
-        self._js.append(msg)
+        self._js.append((msg, *sample))
         self._try_process()
 
     # --- the loop -------------------------------------------------------------------------
@@ -290,26 +306,24 @@ class ObserverNode(Node):
         elif settings is not None:
             self.momentum.set_gain(settings.core.k_o)
 
-    def _process(self, msg: JointState, u_prev: np.ndarray | None) -> None:
-        if len(msg.position) != N_JOINTS or len(msg.velocity) != N_JOINTS \
-                or len(msg.effort) != N_JOINTS:
-            self.get_logger().warning("joint state without 7 positions, velocities and efforts: "
-                                      "ignored", throttle_duration_sec=1.0)
-            return
+    def _process(self, sample, u_prev: np.ndarray | None) -> None:
+        msg, q, qd, effort = sample  # validated, in URDF order (JointStateGate)
         self._stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
         self._apply_pending()
         self._last_stamp_ns = self._stamp_ns
-        q = _as_array(msg.position)
-        qd = _as_array(msg.velocity)
         if self.ekf is not None:
-            tau = self.ekf.step(qd, q, u_prev)
+            self.ekf.step(qd, q, u_prev)
+            self._check_health(self.ekf, qd, q)
+            tau = self.ekf.tau_ext
             if self._correction is not None:
                 tau = tau - self._correction(q, qd)
         elif self.ekf_commanded is not None:
-            tau = self.ekf_commanded.step(qd, q, _as_array(msg.effort))
+            self.ekf_commanded.step(qd, q, effort)
+            self._check_health(self.ekf_commanded, qd, q)
+            tau = self.ekf_commanded.tau_ext
         else:
             p, beta = momentum_terms(self.model, q, qd)
-            tau = self.momentum.step(p, beta, _as_array(msg.effort))
+            tau = self.momentum.step(p, beta, effort)
         self._first = False
         h = jacobian_transpose_pinv(self.model.jacobian(q)) @ tau
         self.cycles += 1
@@ -332,6 +346,22 @@ class ObserverNode(Node):
                                    float(np.linalg.norm(y[N_JOINTS:])), float(kf.nis)]
             self._pub_diag.publish(self._diag_msg)
             self.published[Topics.diagnostics(self.prefix)] += 1
+
+    def _check_health(self, kf, qd: np.ndarray, q: np.ndarray) -> None:
+        """After the filter's step: recover it if it diverged or its covariance went bad, and
+        say so (throttled log, one DiagnosticStatus on the health topic per recovery)."""
+        reason = self.health.check(kf, qd, q)
+        if reason is None:
+            return
+        self.get_logger().warning(reason, throttle_duration_sec=1.0)
+        h = self.health
+        status = DiagnosticStatus(level=DiagnosticStatus.WARN, name=self.get_name(),
+                                  message=reason, hardware_id=self.prefix)
+        status.values = [KeyValue(key="stamp_ns", value=str(self._stamp_ns)),
+                         KeyValue(key="divergences", value=str(h.divergences)),
+                         KeyValue(key="repairs", value=str(h.repairs)),
+                         KeyValue(key="resets", value=str(h.resets))]
+        self._pub_health.publish(status)
 
     @property
     def pid_gains(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

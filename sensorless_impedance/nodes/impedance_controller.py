@@ -34,8 +34,14 @@ from std_msgs.msg import Float64MultiArray
 
 from sensorless_impedance.core.config_file import node_specs
 from sensorless_impedance.core.controller import ImpedanceController
-from sensorless_impedance.core.conventions import BASE_FRAME, DT, N_JOINTS, Topics
+from sensorless_impedance.core.conventions import BASE_FRAME, DT, Topics
 from sensorless_impedance.core.robot_model import RobotModel
+from sensorless_impedance.core.safety import (
+    EquilibriumLimiter,
+    JointStateGate,
+    WrenchGate,
+    limit_wrench,
+)
 from sensorless_impedance.core.rotations import (
     matrix_from_quaternion_xyzw,
     quaternion_xyzw_from_matrix,
@@ -43,9 +49,10 @@ from sensorless_impedance.core.rotations import (
 
 from . import qos
 from .parameters import ParameterSet, Settings
-from .runtime import parse_args, run, set_stamp, stamp_to_ns
+from .runtime import TimingLog, parse_args, run, set_stamp, stamp_to_ns
 
 NODE = "impedance_controller"
+_STALE_CHECK_S = 0.01  # period of the stale joint state check, on the node's clock [s]
 
 
 def check_impedance_stability(settings: Settings, dt: float = DT) -> None:
@@ -71,11 +78,6 @@ def check_impedance_stability(settings: Settings, dt: float = DT) -> None:
 
 def _f64(values: np.ndarray) -> array.array:
     return array.array("d", np.ascontiguousarray(values, dtype=float).tobytes())
-
-
-def _as_array(values) -> np.ndarray:
-    return np.frombuffer(values, dtype=float) if isinstance(values, array.array) \
-        else np.asarray(values, dtype=float)
 
 
 class ImpedanceControllerNode(Node):
@@ -117,23 +119,81 @@ class ImpedanceControllerNode(Node):
         self.config_applied_at_ns: int | None = None
         self.refused_poses = 0
         self.last_refusal = ""
+        #: Checks of the joint states and of the wrench estimate (core.safety).
+        self.gate = JointStateGate()
+        opts = settings.node
+        self.wrench_gate = WrenchGate(opts["stale_wrench_samples"], opts["wrench_ramp_time"])
+        #: Why the controller is not commanding ('' while it is).
+        self.stop_reason = ""
+        self._last_js_ns: int | None = None
+        self._stale_ns = int(round(opts["stale_joint_state_samples"] * DT * 1e9))
+        self.create_timer(_STALE_CHECK_S, self._check_stale)
+        self.limiter = EquilibriumLimiter(
+            opts["max_equilibrium_step"], opts["max_equilibrium_rotation"],
+            opts["equilibrium_policy"], opts["equilibrium_speed"],
+            opts["equilibrium_angular_speed"])
+        #: Samples whose wrench estimate was above ``max_wrench_force`` (scaled down), and why.
+        self.wrench_limited = 0
+        self.wrench_limit_reason: str | None = None
         self.published = {Topics.EFFORT_COMMAND: 0, Topics.REFERENCE: 0, Topics.CURRENT_POSE: 0}
+        #: Per-cycle times for the graph benchmark (None without ``stats_file``), keyed by stamp.
+        self.timing = TimingLog(settings.node["stats_file"],
+                                ("js_recv", "cmd_pub", "wrench_recv")) \
+            if settings.node["stats_file"] else None
 
     # --- inputs ---------------------------------------------------------------------------
     def _on_wrench(self, msg: WrenchStamped) -> None:
+        if self.timing is not None:
+            self.timing.add("wrench_recv", stamp_to_ns(msg.header.stamp))
         f, m = msg.wrench.force, msg.wrench.torque
         self._wrenches.append((stamp_to_ns(msg.header.stamp),
                                np.array((f.x, f.y, f.z, m.x, m.y, m.z))))
         self._try_process()
 
     def _wrench_for(self, stamp_ns: int) -> np.ndarray:
-        """The newest estimate stamped at or before ``stamp_ns`` (zero if none)."""
-        for stamp, h in reversed(self._wrenches):
-            if stamp <= stamp_ns:
-                return h
-        return self._zero
+        """The wrench for the impedance law at ``stamp_ns``: the newest estimate stamped at or
+        before it, through the WrenchGate (zero while missing, stale or invalid, then ramped)."""
+        newest = next(((s, h) for s, h in reversed(self._wrenches) if s <= stamp_ns),
+                      (None, None))
+        was = self.wrench_gate.fallback
+        h = self.wrench_gate(newest[1], newest[0], stamp_ns)
+        if self.wrench_gate.fallback and not was:
+            self.get_logger().warning(f"{self.wrench_gate.reason}: zero wrench (stiff position "
+                                      "hold) until valid estimates are back",
+                                      throttle_duration_sec=1.0)
+        elif was and not self.wrench_gate.fallback:
+            self.get_logger().info("wrench estimate back: compliant again",
+                                   throttle_duration_sec=1.0)
+        return h
+
+    def _check_stale(self) -> None:
+        """On the node's clock (the plant's /clock with use_sim_time): no valid joint state
+        received for ``stale_joint_state_samples`` samples -> say that (and why) no command is
+        sent."""
+        last = self._last_js_ns
+        if last is None or self.stop_reason:
+            return
+        age = self.get_clock().now().nanoseconds - last
+        if age > self._stale_ns:
+            self.stop_reason = (f"no valid joint state for {age * 1e-6:g} ms: not commanding "
+                                "(commands resume with the next valid joint state)")
+            self.get_logger().error(self.stop_reason)
 
     def _on_joint_state(self, msg: JointState) -> None:
+        if self.timing is not None:
+            self.timing.add("js_recv", stamp_to_ns(msg.header.stamp))
+        sample = self.gate.check(msg.name, msg.position, msg.velocity, msg.effort,
+                                 stamp_to_ns(msg.header.stamp))
+        if sample is None:
+            self.get_logger().warning(
+                f"joint state refused ({sum(self.gate.rejected.values())} so far), keeping the "
+                f"last valid state: {self.gate.last_reason}", throttle_duration_sec=1.0)
+            return
+        self._last_js_ns = self.get_clock().now().nanoseconds  # when it came, on our clock
+        if self.stop_reason:
+            self.get_logger().info("joint states are back: commanding again")
+            self.stop_reason = ""
+        msg = (msg, sample[0], sample[1])
         if self._pending_js is not None and self.mode == "lockstep":
             self.get_logger().warning("joint state received before the previous one was "
                                       "processed: dropping the older", throttle_duration_sec=1.0)
@@ -160,7 +220,7 @@ class ImpedanceControllerNode(Node):
             self._refuse_pose(str(e))
             return
         self._pending_equilibrium = (position, R)
-        self.get_logger().info(f"equilibrium moves to p = {position.round(4).tolist()} m")
+        self.get_logger().info(f"equilibrium target p = {position.round(4).tolist()} m")
 
     # --- the loop -------------------------------------------------------------------------
     def _try_process(self) -> None:
@@ -174,14 +234,9 @@ class ImpedanceControllerNode(Node):
         self._pending_js = None
         self._process(msg)
 
-    def _process(self, msg: JointState) -> None:
-        if len(msg.position) != N_JOINTS or len(msg.velocity) != N_JOINTS:
-            self.get_logger().warning("joint state without 7 positions and velocities: ignored",
-                                      throttle_duration_sec=1.0)
-            return
+    def _process(self, sample) -> None:
+        msg, q, qd = sample  # validated, in URDF order (JointStateGate)
         stamp_ns = stamp_to_ns(msg.header.stamp)
-        q = _as_array(msg.position)
-        qd = _as_array(msg.velocity)
         # A change applies from the first joint state stamped after the (simulated) time it was
         # accepted at, which /parameter_events announces: so the EKF knows the sample too.
         accepted = self.params.pending_accepted_ns
@@ -195,15 +250,27 @@ class ImpedanceControllerNode(Node):
         if self._pending_equilibrium is not None:
             p_d, R_d = self._pending_equilibrium
             self._pending_equilibrium = None
-            self.controller.set_equilibrium(p_d, R_d)
+            imp = self.controller.impedance
+            reason = self.limiter.request(imp.p_d, imp.R_d, p_d, R_d)
+            if reason is not None:
+                self._refuse_pose(reason)
+        if self.limiter.approaching:
+            imp = self.controller.impedance
+            self.controller.set_equilibrium(*self.limiter.next(imp.p_d, imp.R_d))
         h = (self._zero if first or not self.wrench_topic
              else self._wrench_for(self._prev_stamp_ns))
+        h, self.wrench_limit_reason = limit_wrench(h, self.params.active.node["max_wrench_force"])
+        if self.wrench_limit_reason is not None:
+            self.wrench_limited += 1
+            self.get_logger().warning(self.wrench_limit_reason, throttle_duration_sec=1.0)
         tau = self.controller.step(q, qd, h)
         self._prev_stamp_ns = stamp_ns
         self.cycles += 1
 
         self._cmd_msg.data = _f64(tau)
         self._pub_cmd.publish(self._cmd_msg)
+        if self.timing is not None:
+            self.timing.add("cmd_pub", stamp_ns)
         self._ref_msg.data = _f64(self.controller.reference())
         self._pub_ref.publish(self._ref_msg)
         p, R = self.model.forward_kinematics(q)
@@ -215,6 +282,12 @@ class ImpedanceControllerNode(Node):
         self._pub_pose.publish(pose)
         for topic in self.published:
             self.published[topic] += 1
+
+    def destroy_node(self) -> None:
+        if self.timing is not None:
+            self.timing.save()
+            self.timing = None
+        super().destroy_node()
 
 
 def main(argv=None) -> int:

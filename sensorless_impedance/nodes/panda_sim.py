@@ -19,7 +19,15 @@ Modes (parameter ``mode``):
   command. A cycle is fresh if a command arrived since the last joint state; cycles without one
   are counted as missing, extra commands in a cycle as late. Every 100 cycles the share of the
   last 100 that were fresh (Franka's control_command_success_rate) is published as a
-  std_msgs/Float64 on /panda_sim/control_command_success_rate.
+  std_msgs/Float64 on /panda_sim/control_command_success_rate. With ``autostart`` the timer starts
+  once the controller is connected. As a Panda does, after ``max_missed_cycles`` consecutive
+  cycles without a fresh command (counted from the first command) the plant raises the
+  communication_constraints_violation reflex: it brakes (holds the position of that moment
+  with high damping, :meth:`PandaPlant.brake_torque`), ignores commands, logs the error and
+  publishes it on /panda_sim/status (std_msgs/String, reliable, transient-local: 'ok' or
+  'communication_constraints_violation: ...'), and resumes (holding the torque it applied last
+  until the next command) only after a std_srvs/Trigger call of /panda_sim/error_recovery.
+  With ``stats_file`` the per-cycle times (monotonic clock) are saved there at shutdown.
 """
 
 from __future__ import annotations
@@ -35,7 +43,7 @@ from rclpy.node import Node
 from rclpy.task import Future
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64, Float64MultiArray
+from std_msgs.msg import Float64, Float64MultiArray, String
 from std_srvs.srv import Trigger
 
 from sensorless_impedance.core.config_file import node_specs
@@ -43,17 +51,17 @@ from sensorless_impedance.core.conventions import (
     BASE_FRAME,
     DT,
     JOINT_NAMES,
-    N_JOINTS,
     Q_READY,
     Topics,
 )
 from sensorless_impedance.core.operator import ScriptedOperator, load_scenario
 from sensorless_impedance.core.params import make_config
 from sensorless_impedance.core.plant import PandaPlant
+from sensorless_impedance.core.safety import command_fault
 
 from . import qos
 from .parameters import ParameterSet, Settings
-from .runtime import parse_args, run, set_stamp, stamp_to_ns
+from .runtime import TimingLog, parse_args, run, set_stamp, stamp_to_ns
 
 NODE = "panda_sim"
 #: Window of the control command success rate [cycles].
@@ -132,6 +140,24 @@ class PandaSim(Node):
         self.late_commands = 0
         self._commands_in_cycle = 0
         self._fresh = deque(maxlen=SUCCESS_WINDOW)
+        #: Realtime deadline: consecutive cycles without a command (counted once armed by a
+        #: first command), the active reflex (None, or its message) and commands it ignored.
+        self.max_missed_cycles = opts["max_missed_cycles"]
+        self.consecutive_missed = 0
+        self._armed = False
+        self.reflex: str | None = None
+        self.ignored_commands = 0
+        self._q_hold = self.plant.q.copy()
+        #: Per-cycle times for the graph benchmark (None without ``stats_file``).
+        self.timing = TimingLog(opts["stats_file"],
+                                ("js_pub", "tick", "commands", "cmd_recv", "reflex"),
+                                self.n_steps + 1 if self.n_steps is not None else None) \
+            if opts["stats_file"] else None
+        #: Commands refused (non-finite, wrong length; the previous one held) and the last reason.
+        self.rejected_commands = 0
+        self.last_command_fault = ""
+        self._saturated_reported = 0
+        self._saturation_log_k = 0  # sample from which saturation may be logged again
 
         wall = Clock(clock_type=ClockType.STEADY_TIME)
         self._start_timer = None
@@ -140,9 +166,10 @@ class PandaSim(Node):
             self._pub_status = self.create_publisher(Float64, Topics.CONTROL_SUCCESS_RATE,
                                                      qos.LOW_RATE)
             self._rt_timer = self.create_timer(DT, self._on_tick, clock=wall, autostart=False)
-            if opts["autostart"]:
-                self.start()
-        elif opts["autostart"]:
+            self._pub_error = self.create_publisher(String, "~/status", qos.STATUS)
+            self.create_service(Trigger, "~/error_recovery", self._on_error_recovery)
+            self._publish_status("ok")
+        if opts["autostart"]:
             self._start_timer = self.create_timer(_START_POLL_S, self._poll_start, clock=wall)
         self.get_logger().info(
             f"{self.mode}, scenario {name}, "
@@ -195,14 +222,23 @@ class PandaSim(Node):
 
     # --- inputs ---------------------------------------------------------------------------
     def _on_command(self, msg: Float64MultiArray) -> None:
-        if len(msg.data) != N_JOINTS:
-            self.get_logger().warning(
-                f"ignoring a command of {len(msg.data)} values (expected {N_JOINTS})",
-                throttle_duration_sec=1.0)
-            return
         tau = np.frombuffer(msg.data, dtype=float) if isinstance(msg.data, array.array) \
             else np.asarray(msg.data, dtype=float)
+        reason = command_fault(tau)
+        if reason is not None:
+            # Refused: the plant holds the torque it applies now (the previous command).
+            self.rejected_commands += 1
+            self.last_command_fault = reason
+            self.get_logger().warning(f"command refused ({self.rejected_commands} so far), "
+                                      f"holding the previous one: {reason}",
+                                      throttle_duration_sec=1.0)
+            tau = self.plant.tau_applied
         if self.mode == "realtime":
+            if self.timing is not None:
+                self.timing.add("cmd_recv", self.k)
+            if self.reflex is not None:
+                self.ignored_commands += 1
+                return
             self._tau = tau.copy()
             self._commands_in_cycle += 1
             return
@@ -246,12 +282,21 @@ class PandaSim(Node):
     def _on_tick(self) -> None:
         n = self._commands_in_cycle
         self._commands_in_cycle = 0
+        if self.timing is not None:
+            self.timing.add("tick", self.k)
+            self.timing.add("commands", self.k, n)
         self._fresh.append(n > 0)
         if n == 0:
             self.missing_commands += 1
+            self.consecutive_missed += self._armed
         else:
             self.late_commands += n - 1
-        self._advance(self._tau)
+            self.consecutive_missed = 0
+            self._armed = True
+        if self.reflex is None and self.consecutive_missed >= self.max_missed_cycles:
+            self._raise_reflex()
+        self._advance(self._tau if self.reflex is None
+                      else self.plant.brake_torque(self._q_hold))
         if self.k % SUCCESS_WINDOW == 0:
             rate = Float64()
             rate.data = sum(self._fresh) / len(self._fresh)
@@ -269,6 +314,15 @@ class PandaSim(Node):
         if t < self._applied_until:
             h += self._applied
         self.plant.step(tau, h)
+        saturated = self.plant.n_rate_limited + self.plant.n_torque_limited
+        # At most once per 1000 samples: a logger call costs ~170 us here even when throttled
+        # (rclpy inspects the caller's frame for the throttle), a good part of the 1 kHz period.
+        if saturated != self._saturated_reported and self.k >= self._saturation_log_k:
+            self._saturated_reported = saturated
+            self._saturation_log_k = self.k + 1000
+            self.get_logger().warning(
+                f"commands saturated: {self.plant.n_rate_limited} at the torque-rate limit, "
+                f"{self.plant.n_torque_limited} at the torque limit", throttle_duration_sec=1.0)
         if self.params.active.node["publish_ground_truth"]:
             m = self._truth_tau_msg
             set_stamp(m.header.stamp, self._stamp_ns)
@@ -302,8 +356,46 @@ class PandaSim(Node):
         m.velocity = _f64(qd)
         m.effort = _f64(effort)
         self._pub_js.publish(m)
+        if self.timing is not None:
+            self.timing.add("js_pub", self.k)
         self.published[Topics.CLOCK] += 1
         self.published[Topics.JOINT_STATES] += 1
+
+    # --- the deadline reflex (realtime) ---------------------------------------------------
+    def _publish_status(self, text: str) -> None:
+        msg = String()
+        msg.data = text
+        self._pub_error.publish(msg)
+
+    def _raise_reflex(self) -> None:
+        self.reflex = (f"communication_constraints_violation: {self.consecutive_missed} "
+                       f"consecutive cycles without a command at t = {self.k * DT:.3f} s; "
+                       "braking, commands ignored until ~/error_recovery")
+        self._q_hold = self.plant.q.copy()
+        if self.timing is not None:
+            self.timing.add("reflex", self.k)
+        self.get_logger().error(self.reflex)
+        self._publish_status(self.reflex)
+
+    def _on_error_recovery(self, request, response):
+        response.success = True
+        if self.reflex is None:
+            response.message = "no error to recover from"
+            return response
+        response.message = f"recovered from {self.reflex.split(':')[0]}"
+        self.reflex = None
+        self.consecutive_missed = 0
+        self._armed = False  # re-armed by the next command
+        self._tau = self.plant.tau_applied.copy()  # hold the brake's torque until then
+        self.get_logger().info(f"error recovery: {response.message}")
+        self._publish_status("ok")
+        return response
+
+    def destroy_node(self) -> None:
+        if self.timing is not None:
+            self.timing.save()
+            self.timing = None
+        super().destroy_node()
 
     def _finish(self) -> None:
         self.done = True

@@ -52,6 +52,14 @@ LOW_RATE = QoSProfile(
     reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.VOLATILE,
 )
+#: The plant's state (/panda_sim/status: 'ok' or the active reflex): the last one kept for late
+#: joiners.
+STATUS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
 #: /parameter_events, as rclpy publishes it.
 PARAMETER_EVENTS = qos_profile_parameter_events
 

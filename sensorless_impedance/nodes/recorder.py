@@ -67,7 +67,10 @@ class Recorder(Node):
         opts = self.params.active.node
         self.topics = tuple(dict.fromkeys(opts["topics"]))
         directory = Path(output) if output else Path(opts["output"] or default_bag_name())
-        self.bag = BagWriter(directory, compression=opts["compression"])
+        self.bag = BagWriter(directory, compression=opts["compression"],
+                             chunk_size=opts["chunk_size"])
+        #: Messages received but not written per topic (malformed, or the write failed).
+        self.failed: dict[str, int] = {}
         self.subscribed: dict[str, str] = {}
         self._skipped: set[str] = set()
         self._subs = []
@@ -117,19 +120,28 @@ class Recorder(Node):
         try:
             n = cdr.message_length(msg_type, data)
         except ValueError as e:
-            self.get_logger().error(f"{topic}: malformed message not recorded: {e}",
-                                    throttle_duration_sec=1.0)
+            self._failed(topic, f"malformed message: {e}")
             return
         if n != len(data):
             data = data[:n]
-        self.bag.write(topic, data, self.get_clock().now().nanoseconds)
+        try:
+            self.bag.write(topic, data, self.get_clock().now().nanoseconds)
+        except OSError as e:  # disk full, I/O error: counted and reported, never raised
+            self._failed(topic, f"write failed: {e}")
+
+    def _failed(self, topic: str, reason: str) -> None:
+        self.failed[topic] = self.failed.get(topic, 0) + 1
+        self.get_logger().error(f"{topic}: message not recorded ({self.failed[topic]} so far): "
+                                f"{reason}", throttle_duration_sec=1.0)
 
     def close(self) -> None:
         """Close the bag (idempotent)."""
         if not self.bag.closed:
             self.bag.close()
             self.get_logger().info(f"closed {self.bag.directory}: "
-                                   f"{sum(self.bag.counts.values())} messages")
+                                   f"{sum(self.bag.counts.values())} messages"
+                                   + (f", {sum(self.failed.values())} not recorded "
+                                      f"({self.failed})" if self.failed else ""))
 
     def destroy_node(self):
         self.close()

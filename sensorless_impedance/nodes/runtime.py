@@ -5,25 +5,36 @@ loop about 8x faster than the ``SingleThreadedExecutor``: 59 against 473 us for 
 command round trip measured here); ``SENSORLESS_IMPEDANCE_EXECUTOR=single`` selects the
 ``SingleThreadedExecutor`` instead, which is also the fallback where the EventsExecutor is missing.
 The ``MultiThreadedExecutor`` is not used (reports of hangs and CPU burn at high rates).
+
+``$SENSORLESS_IMPEDANCE_REALTIME`` (comma-separated; unset: none) tunes a process for the 1 kHz
+loop once its nodes are built: ``gc`` (``gc.collect(); gc.freeze(); gc.disable()``: no collector
+pauses in the loop; the nodes allocate no reference cycles in their callbacks), ``fifo`` or
+``fifo:PRIORITY`` (SCHED_FIFO, default priority 10), ``cpu:N`` (pin to CPU N). What the OS refuses
+is reported on stderr and skipped (clean fallback to the default scheduler).
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 import sys
 import textwrap
 import time
 from collections.abc import Callable, Sequence
 
+import numpy as np
 import rclpy
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.utilities import remove_ros_args
 
 from sensorless_impedance.core.config_file import node_specs
 
 EXECUTOR_ENV = "SENSORLESS_IMPEDANCE_EXECUTOR"
+REALTIME_ENV = "SENSORLESS_IMPEDANCE_REALTIME"
 _SPIN_TIMEOUT_S = 0.1  # longest wait of one spin_once [s]
 _DRAIN_S = 0.5  # wall time spent delivering the last messages after a run is finished [s]
 
@@ -38,6 +49,68 @@ def make_executor(context=None):
         else:
             return EventsExecutor(context=context)
     return SingleThreadedExecutor(context=context)
+
+
+def apply_realtime_options(spec: str | None = None,
+                           only: tuple[str, ...] = ("gc", "fifo", "cpu")) -> list[str]:
+    """Apply the options ``only`` of ``$SENSORLESS_IMPEDANCE_REALTIME`` (or ``spec``) to this
+    process; the options that took effect (a refused one is reported on stderr and skipped).
+
+    The scheduler options act on the calling thread and on the threads it creates later: apply
+    them before ``rclpy.init`` so that the middleware's threads (Fast DDS's receive threads)
+    inherit them; ``gc`` once the nodes are built.
+    """
+    spec = os.environ.get(REALTIME_ENV, "") if spec is None else spec
+    done = []
+    for option in filter(None, (o.strip() for o in spec.split(","))):
+        name, _, value = option.partition(":")
+        if name not in only and name in ("gc", "fifo", "cpu"):
+            continue
+        try:
+            if name == "gc":
+                gc.collect()
+                gc.freeze()
+                gc.disable()
+            elif name == "fifo":
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(value or 10)))
+            elif name == "cpu":
+                os.sched_setaffinity(0, {int(value)})
+            else:
+                raise ValueError("unknown option (known: gc, fifo[:PRIORITY], cpu:N)")
+        except (OSError, ValueError) as e:
+            print(f"{REALTIME_ENV}: {option!r} not applied: {e}", file=sys.stderr)
+            continue
+        done.append(option)
+    return done
+
+
+class TimingLog:
+    """Per-event times for the graph benchmark: named series of (key, value) int64 rows,
+    preallocated (no allocation per event), saved as a numpy .npz at shutdown.
+
+    ``add(series, key)`` stores (key, time.monotonic_ns()) — the monotonic clock is the same in
+    every process of the machine, so the files of several processes can be joined —, and
+    ``add(series, key, value)`` stores (key, value). Rows beyond ``capacity`` are dropped.
+    """
+
+    def __init__(self, path: str, series: Sequence[str], capacity: int | None = None):
+        self.path = path
+        capacity = 600_000 if capacity is None else capacity  # 10 min at 1 kHz
+        # np.zeros: pages are touched only as rows are written.
+        self._rows = {s: np.zeros((capacity, 2), dtype=np.int64) for s in series}
+        self._n = dict.fromkeys(series, 0)
+        self._now = time.monotonic_ns
+
+    def add(self, series: str, key: int, value: int | None = None) -> None:
+        i = self._n[series]
+        rows = self._rows[series]
+        if i < len(rows):
+            rows[i, 0] = key
+            rows[i, 1] = self._now() if value is None else value
+            self._n[series] = i + 1
+
+    def save(self) -> None:
+        np.savez(self.path, **{s: r[:self._n[s]] for s, r in self._rows.items()})
 
 
 def parameters_help(node: str) -> str:
@@ -64,7 +137,12 @@ def parse_args(prog: str, description: str, argv: Sequence[str] | None,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     if add_arguments is not None:
         add_arguments(parser)
-    return parser.parse_args(remove_ros_args(argv)[1:])
+    try:
+        non_ros = remove_ros_args(argv)
+    except _rclpy.RCLInvalidROSArgsError as e:  # e.g. a params file that does not parse
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+    return parser.parse_args(non_ros[1:])
 
 
 def run(make_nodes: Callable[[], list[Node]], argv: Sequence[str] | None = None) -> int:
@@ -73,10 +151,12 @@ def run(make_nodes: Callable[[], list[Node]], argv: Sequence[str] | None = None)
 
     Returns the process exit code: 0, or 2 when a node refuses its configuration.
     """
+    apply_realtime_options(only=("fifo", "cpu"))  # inherited by the middleware's threads
     rclpy.init(args=list(sys.argv if argv is None else argv))
     nodes: list[Node] = []
     try:
         nodes = make_nodes()
+        apply_realtime_options(only=("gc",))
         executor = make_executor()
         for node in nodes:
             executor.add_node(node)
@@ -92,8 +172,9 @@ def run(make_nodes: Callable[[], list[Node]], argv: Sequence[str] | None = None)
         return 0
     except (KeyboardInterrupt, ExternalShutdownException):
         return 0
-    except (ValueError, FileNotFoundError) as e:
-        if not nodes:  # a node refused its configuration
+    except (ValueError, FileNotFoundError, ParameterException,
+            _rclpy.RCLInvalidROSArgsError) as e:
+        if not nodes:  # a node refused its configuration (rclpy's checks or ours)
             print(f"error: {e}", file=sys.stderr)
             return 2
         if rclpy.ok():

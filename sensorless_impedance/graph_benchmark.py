@@ -1,0 +1,472 @@
+"""The 1 kHz deadline across processes, measured: ``sensorless-impedance benchmark --graph``.
+
+Three runs on this machine, one after the other, each with a ROS_DOMAIN_ID of its own (unique on
+the machine, held with a lock file as the tests do) and discovery confined to localhost:
+
+1. the graph: panda_sim (``mode: realtime``), ekf_observer, impedance_controller and the recorder,
+   each a separate process (the installed console scripts, as ``ros2 run`` starts them);
+2. ``bringup``: the same nodes (without the momentum observer) in one process;
+3. the baseline: a bare rclpy ping-pong between two processes (``python -m
+   sensorless_impedance.graph_benchmark ping|pong``): a JointState sent at 1 kHz from a steady timer, answered at once with a
+   Float64MultiArray; the EventsExecutor and the realtime QoS, as the graph uses.
+
+Every figure comes from the processes' own timestamps (``time.monotonic_ns``, one clock for all
+the processes of the machine), written at shutdown to ``stats_file`` (.npz, see
+:class:`~sensorless_impedance.nodes.runtime.TimingLog`):
+
+- plant cycle period: the differences of the 1 kHz timer's callback times;
+- state-to-command latency of sample k: the plant's receipt of the command the controller
+  published for joint state k (the first receipt after its publication: commands arrive in
+  order) minus the plant's publication of joint state k; a joint state the controller never
+  answered (dropped by the best-effort stream) counts in ``unanswered``;
+- late cycles: cycles (from the first command on) in which no command arrived; the success rate
+  is the share of fresh cycles in every sliding window of 100 cycles (min and mean);
+- observer latency: the controller's receipt of the EKF's wrench estimate stamped k minus the
+  plant's publication of joint state k;
+- CPU share of each process over the run (``/proc/PID/stat`` utime + stime, one core = 1.0).
+
+Nothing here asserts a time.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import math
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+NS_PER_SAMPLE = 1_000_000  # stamp of sample k = k * 1 ms [ns]
+WINDOW = 100  # cycles of the success-rate window
+MAX_MISSED = 20  # consecutive missing cycles that make a Panda (and panda_sim) stop [cycles]
+#: SCHED_FIFO priority of each process with the ``fifo`` option: the plant first, then the
+#: controller, then the EKF; the recorder stays on the default scheduler.
+FIFO_PRIORITY = {"panda_sim": 30, "bringup": 30, "impedance_controller": 20, "ekf_observer": 10,
+                 "ping": 30, "pong": 20}
+_DOMAIN_IDS = range(100, 30, -1)  # from the top: the tests hand out 30.. upwards
+_CLK_TCK = os.sysconf("SC_CLK_TCK")
+_LOST_NS = 10_000_000  # a command received more than 10 ms after its publication: lost [ns]
+_START_TIMEOUT_S = 120.0  # wall time for the processes to start and connect [s]
+
+
+# --- statistics ---------------------------------------------------------------------------
+def _pcts(ns: np.ndarray, qs=(50, 99, 99.9)) -> dict:
+    """Percentiles and max of times in ns, in us (nan when empty)."""
+    us = np.asarray(ns, dtype=float) / 1e3
+    out = {f"p{q:g}".replace(".", ""): (float(np.percentile(us, q)) if us.size else math.nan)
+           for q in qs}
+    out["max"] = float(us.max()) if us.size else math.nan
+    out["n"] = int(us.size)
+    return out
+
+
+def _publication_times(js_pub: np.ndarray) -> np.ndarray:
+    """t[k] = publication time of joint state k [ns] (-1 where unknown)."""
+    k = js_pub[:, 0]
+    t = np.full(int(k.max()) + 1 if k.size else 0, -1, dtype=np.int64)
+    t[k] = js_pub[:, 1]
+    return t
+
+
+def _reflexes(fresh: np.ndarray, max_missed: int = MAX_MISSED) -> int:
+    """Runs of at least ``max_missed`` consecutive cycles without a command."""
+    edges = np.diff(np.concatenate(([1], fresh.astype(np.int8), [1])))
+    starts, ends = np.flatnonzero(edges == -1), np.flatnonzero(edges == 1)
+    return int(((ends - starts) >= max_missed).sum())
+
+
+def plant_figures(plant) -> dict:
+    """Cycle period and late cycles from the plant's timing file (a mapping of arrays)."""
+    tick = plant["tick"][:, 1]
+    n_cmd = plant["commands"][:, 1]
+    fresh_any = np.flatnonzero(n_cmd > 0)
+    fresh = (n_cmd[fresh_any[0]:] > 0) if fresh_any.size else np.zeros(0, bool)
+    if fresh.size >= WINDOW:
+        c = np.concatenate(([0], np.cumsum(fresh)))
+        rates = (c[WINDOW:] - c[:-WINDOW]) / WINDOW
+    else:
+        rates = np.array([fresh.mean()]) if fresh.size else np.array([math.nan])
+    return {
+        "cycles": int(fresh.size),
+        "period_us": _pcts(np.diff(tick), (50, 99)),
+        "late_cycle_ratio": float(1.0 - fresh.mean()) if fresh.size else math.nan,
+        "min_success_rate": float(rates.min()),
+        "mean_success_rate": float(rates.mean()),
+        "tick_window_ns": (int(tick[0]), int(tick[-1])) if tick.size else (0, 0),
+        # runs of >= MAX_MISSED missing cycles: communication_constraints_violation reflexes a
+        # Panda would raise (the benchmark's plant has the reflex off to measure the whole run)
+        "reflexes": _reflexes(fresh),
+    }
+
+
+def loop_figures(plant, controller) -> dict:
+    """State-to-command and observer latencies from the plant's and the controller's files."""
+    pub = _publication_times(plant["js_pub"])
+    recv = np.sort(plant["cmd_recv"][:, 1])
+    cmd = controller["cmd_pub"]
+    k = cmd[:, 0] // NS_PER_SAMPLE
+    ok = (k < pub.size)
+    k, t_cmd = k[ok], cmd[ok, 1]
+    i = np.searchsorted(recv, t_cmd)
+    got = i < recv.size
+    r = recv[np.minimum(i, recv.size - 1)]
+    got &= (r - t_cmd < _LOST_NS) & (pub[k] >= 0)
+    latency = r[got] - pub[k[got]]
+    w = controller["wrench_recv"]
+    wk = w[:, 0] // NS_PER_SAMPLE
+    _, first = np.unique(wk, return_index=True)  # the first receipt of each stamp
+    wk, wt = wk[first], w[first, 1]
+    wok = (wk < pub.size) & (pub[np.minimum(wk, pub.size - 1)] >= 0)
+    n_js = int((pub >= 0).sum())
+    return {
+        "latency_us": _pcts(latency),
+        "unanswered": n_js - int(got.sum()),
+        "joint_states": n_js,
+        "observer_latency_us": _pcts(wt[wok] - pub[wk[wok]], (50, 99)),
+    }
+
+
+def ping_figures(rtt_ns: np.ndarray) -> dict:
+    return {"latency_us": _pcts(rtt_ns)}
+
+
+# --- processes ----------------------------------------------------------------------------
+class _Domain:
+    """A ROS_DOMAIN_ID held (lock file) while the benchmark runs."""
+
+    def __enter__(self) -> int:
+        folder = Path(tempfile.gettempdir()) / "sensorless_impedance_ros_domains"
+        folder.mkdir(exist_ok=True)
+        for domain in _DOMAIN_IDS:
+            lock = open(folder / f"{domain}.lock", "w")  # noqa: SIM115 (held until exit)
+            try:
+                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                lock.close()
+                continue
+            self._lock = lock
+            return domain
+        raise RuntimeError(f"no free ROS domain id in {_DOMAIN_IDS}")
+
+    def __exit__(self, *exc) -> None:
+        self._lock.close()
+
+
+def _cpu_ticks(pid: int) -> int | None:
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return int(fields[11]) + int(fields[12])  # utime, stime (fields 14, 15 of stat)
+
+
+class _Processes:
+    """Started processes, their CPU ticks sampled over time, stopped with SIGINT at the end."""
+
+    def __init__(self, env: dict, logs: Path):
+        self.env, self.logs = env, logs
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.samples: list[tuple[int, dict[str, int]]] = []
+
+    def start(self, name: str, argv: list[str]) -> subprocess.Popen:
+        log = (self.logs / f"{name}.log").open("w")
+        env = dict(self.env)
+        env["SENSORLESS_IMPEDANCE_REALTIME"] = _process_options(env.get(
+            "SENSORLESS_IMPEDANCE_REALTIME", ""), name)
+        p = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=env)
+        self.procs[name] = p
+        return p
+
+    def sample(self) -> None:
+        now = time.monotonic_ns()
+        ticks = {n: t for n, p in self.procs.items() if (t := _cpu_ticks(p.pid)) is not None}
+        self.samples.append((now, ticks))
+
+    def wait(self, name: str, timeout_s: float, period_s: float = 0.1) -> bool:
+        """Sample the CPU ticks until process ``name`` ends (True) or the timeout (False)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            self.sample()
+            if self.procs[name].poll() is not None:
+                return True
+            if any(p.poll() not in (None, 0) for p in self.procs.values()):
+                return False
+            time.sleep(period_s)
+        return False
+
+    def cpu_share(self, window_ns: tuple[int, int]) -> dict[str, float]:
+        """CPU time / wall time of each process over the samples inside ``window_ns``."""
+        inside = [s for s in self.samples if window_ns[0] <= s[0] <= window_ns[1]]
+        if len(inside) < 2:
+            inside = self.samples[-2:]
+        (t0, a), (t1, b) = inside[0], inside[-1]
+        wall = max(t1 - t0, 1) / 1e9
+        return {n: (b[n] - a[n]) / _CLK_TCK / wall for n in a if n in b}
+
+    def stop(self) -> None:
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        for p in self.procs.values():
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(timeout=10)
+
+
+def _process_options(options: str, name: str) -> str:
+    """The options of one process: ``fifo`` becomes ``fifo:PRIORITY`` of
+    :data:`FIFO_PRIORITY` (dropped for a process not listed there)."""
+    out = []
+    for o in filter(None, (o.strip() for o in options.split(","))):
+        if o == "fifo":
+            if name not in FIFO_PRIORITY:
+                continue
+            o = f"fifo:{FIFO_PRIORITY[name]}"
+        out.append(o)
+    return ",".join(out)
+
+
+def _exe(name: str) -> str:
+    exe = Path(sys.executable).parent / name
+    if not exe.is_file():
+        raise FileNotFoundError(f"{exe} is not installed (bash scripts/setup_venv.sh installs it)")
+    return str(exe)
+
+
+def _env(domain: int, realtime_options: str) -> dict:
+    env = os.environ.copy()
+    env["ROS_DOMAIN_ID"] = str(domain)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env["SENSORLESS_IMPEDANCE_REALTIME"] = realtime_options
+    return env
+
+
+def _params_file() -> str:
+    from .core.resources import config_dir
+
+    return str(config_dir() / "panda.yaml")
+
+
+def _run_graph(tmp: Path, seconds: float, scenario: str, rt: str, one_process: bool) -> dict:
+    tag = "bringup" if one_process else "graph"
+    folder = tmp / tag
+    folder.mkdir()
+    plant_stats, ctrl_stats = folder / "plant.npz", folder / "controller.npz"
+    with _Domain() as domain:
+        procs = _Processes(_env(domain, rt), folder)
+        base = ["--ros-args", "--params-file", _params_file()]
+        plant_p = ["mode:=realtime", f"scenario:={scenario}", f"duration:={seconds}",
+                   "exit_when_done:=true", f"stats_file:={plant_stats}",
+                   "max_missed_cycles:=1000000"]
+        ctrl_p = ["mode:=realtime", f"stats_file:={ctrl_stats}"]
+        try:
+            if one_process:
+                argv = [_exe("bringup"), "--no-momentum", "--record", str(folder / "bag"), *base]
+                for node, ps in (("panda_sim", plant_p), ("impedance_controller", ctrl_p),
+                                 ("ekf_observer", ["mode:=realtime"])):
+                    for p in ps:
+                        argv += ["-p", f"{node}:{p}"]
+                procs.start("bringup", argv)
+                main = "bringup"
+            else:
+                procs.start("recorder", [_exe("recorder"), *base, "-p",
+                                         f"output:={folder / 'bag'}"])
+                procs.start("ekf_observer", [_exe("ekf_observer"), *base, "-p", "mode:=realtime"])
+                procs.start("impedance_controller",
+                            [_exe("impedance_controller"), *base,
+                             *(a for p in ctrl_p for a in ("-p", p))])
+                procs.start("panda_sim", [_exe("panda_sim"), *base,
+                                          *(a for p in plant_p for a in ("-p", p))])
+                main = "panda_sim"
+            if not procs.wait(main, _START_TIMEOUT_S + seconds):
+                raise RuntimeError(f"{tag}: {main} did not finish (logs in {folder})")
+        finally:
+            procs.stop()
+    if not plant_stats.is_file() or not ctrl_stats.is_file():
+        raise RuntimeError(f"{tag}: no timing files written (logs in {folder})")
+    with np.load(plant_stats) as plant, np.load(ctrl_stats) as ctrl:
+        figs = plant_figures(plant)
+        figs.update(loop_figures(plant, ctrl))
+    figs["cpu_share"] = procs.cpu_share(figs.pop("tick_window_ns"))
+    return figs
+
+
+def _run_baseline(tmp: Path, seconds: float, rt: str) -> dict:
+    folder = tmp / "baseline"
+    folder.mkdir()
+    out = folder / "ping.npz"
+    with _Domain() as domain:
+        procs = _Processes(_env(domain, rt), folder)
+        mod = [sys.executable, "-m", "sensorless_impedance.graph_benchmark"]
+        try:
+            procs.start("pong", [*mod, "pong"])
+            procs.start("ping", [*mod, "ping", "--seconds", str(seconds), "--out", str(out)])
+            if not procs.wait("ping", _START_TIMEOUT_S + seconds):
+                raise RuntimeError(f"baseline: ping did not finish (logs in {folder})")
+        finally:
+            procs.stop()
+    with np.load(out) as data:
+        figs = ping_figures(data["rtt"])
+        window = (int(data["window"][0]), int(data["window"][1]))
+    figs["cpu_share"] = procs.cpu_share(window)
+    return figs
+
+
+def run_graph_benchmark(seconds: float = 60.0, scenario: str = "paper",
+                        realtime_options: str = "gc,fifo", bringup: bool = True,
+                        baseline: bool = True) -> dict:
+    """Run the graph, bringup and the baseline for ``seconds`` of wall time each; the figures.
+
+    ``realtime_options``: ``$SENSORLESS_IMPEDANCE_REALTIME`` of every process (see
+    :func:`~sensorless_impedance.nodes.runtime.apply_realtime_options`).
+    """
+    if not seconds > 0.0:
+        raise ValueError(f"seconds must be positive, got {seconds!r}")
+    with tempfile.TemporaryDirectory(prefix="graph_benchmark_") as tmp:
+        tmp = Path(tmp)
+        runs = {"graph": _run_graph(tmp, seconds, scenario, realtime_options, False)}
+        if bringup:
+            runs["bringup"] = _run_graph(tmp, seconds, scenario, realtime_options, True)
+        if baseline:
+            runs["baseline"] = _run_baseline(tmp, seconds, realtime_options)
+    g = runs["graph"]
+    nan = math.nan
+    return {
+        "seconds": seconds,
+        "realtime_options": realtime_options,
+        "latency_p50_us": g["latency_us"]["p50"],
+        "latency_p99_us": g["latency_us"]["p99"],
+        "latency_p999_us": g["latency_us"]["p999"],
+        "late_cycle_ratio": g["late_cycle_ratio"],
+        "min_success_rate": g["min_success_rate"],
+        "baseline_latency_p99_us": runs.get("baseline", {}).get("latency_us", {}).get("p99", nan),
+        "bringup_latency_p99_us": runs.get("bringup", {}).get("latency_us", {}).get("p99", nan),
+        "runs": runs,
+    }
+
+
+def format_graph_benchmark(r: dict) -> str:
+    lines = [f"{r['seconds']:g} s per run, realtime options {r['realtime_options'] or 'none'!r}"]
+    for name, f in r["runs"].items():
+        lat = f["latency_us"]
+        lines.append(f"{name}:")
+        if "period_us" in f:
+            p = f["period_us"]
+            lines.append(f"  plant cycle period       p50 {p['p50']:8.1f}  p99 {p['p99']:8.1f}  "
+                         f"max {p['max']:8.1f} us ({f['cycles']} cycles)")
+        label = "state-to-command latency" if "period_us" in f else "ping-pong round trip    "
+        lines.append(f"  {label} p50 {lat['p50']:8.1f}  p99 {lat['p99']:8.1f}  "
+                     f"p99.9 {lat['p999']:8.1f}  max {lat['max']:8.1f} us")
+        if "period_us" in f:
+            lines.append(f"  late cycles {100 * f['late_cycle_ratio']:.3f} %, success rate over "
+                         f"{WINDOW}-cycle windows min {f['min_success_rate']:.2f} mean "
+                         f"{f['mean_success_rate']:.4f}; {f['unanswered']} of "
+                         f"{f['joint_states']} joint states unanswered; "
+                         f"{f['reflexes']} runs of >= {MAX_MISSED} missing cycles (reflexes)")
+            o = f["observer_latency_us"]
+            lines.append(f"  observer latency         p50 {o['p50']:8.1f}  p99 {o['p99']:8.1f} us")
+        lines.append("  CPU share (1 = one core): " + ", ".join(
+            f"{n} {v:.2f}" for n, v in f["cpu_share"].items()))
+    return "\n".join(lines)
+
+
+# --- the baseline's two processes ---------------------------------------------------------
+def _ping_pong(argv: list[str] | None = None) -> int:
+    import argparse
+
+    import rclpy
+    from rclpy.clock import Clock, ClockType
+    from rclpy.executors import ExternalShutdownException
+    from rclpy.task import Future
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray
+
+    from .core.conventions import JOINT_NAMES
+    from .nodes import qos
+    from .nodes.runtime import apply_realtime_options, make_executor
+
+    parser = argparse.ArgumentParser(prog="graph_benchmark", description="the bare baseline")
+    parser.add_argument("role", choices=("ping", "pong"))
+    parser.add_argument("--seconds", type=float, default=10.0)
+    parser.add_argument("--out", default="ping.npz")
+    args = parser.parse_args(argv)
+    stream = qos.REALTIME_STREAM
+    apply_realtime_options(only=("fifo", "cpu"))
+    rclpy.init()
+    node = rclpy.create_node(f"baseline_{args.role}")
+    n = int(round(args.seconds * 1000))
+    sent = np.zeros(n, dtype=np.int64)
+    rtt = np.zeros(n, dtype=np.int64)
+    got = np.zeros(n, dtype=bool)
+    state = {"i": 0, "t0": 0, "t1": 0}
+    js = JointState()
+    js.name = list(JOINT_NAMES)
+    js.position = js.velocity = js.effort = [0.0] * 7
+    reply = Float64MultiArray()
+    reply.data = [0.0] * 7
+    done = Future()
+    if args.role == "pong":
+        pub = node.create_publisher(Float64MultiArray, "/baseline/reply", stream)
+
+        def on_state(msg):
+            reply.data[0] = float(msg.header.stamp.nanosec)
+            pub.publish(reply)
+
+        node.create_subscription(JointState, "/baseline/state", on_state, stream)
+    else:
+        pub = node.create_publisher(JointState, "/baseline/state", stream)
+
+        def on_reply(msg):
+            i = int(msg.data[0])
+            if 0 <= i < n and not got[i]:
+                rtt[i] = time.monotonic_ns() - sent[i]
+                got[i] = True
+
+        node.create_subscription(Float64MultiArray, "/baseline/reply", on_reply, stream)
+
+        def on_tick():
+            if pub.get_subscription_count() == 0 and state["i"] == 0:
+                return  # not connected yet
+            i = state["i"]
+            if i >= n:
+                state["t1"] = time.monotonic_ns()
+                done.set_result(True)
+                timer.cancel()
+                return
+            if i == 0:
+                state["t0"] = time.monotonic_ns()
+            js.header.stamp.nanosec = i
+            sent[i] = time.monotonic_ns()
+            pub.publish(js)
+            state["i"] = i + 1
+
+        timer = node.create_timer(0.001, on_tick, clock=Clock(clock_type=ClockType.STEADY_TIME))
+    apply_realtime_options(only=("gc",))
+    executor = make_executor()
+    executor.add_node(node)
+    try:
+        while rclpy.ok() and not done.done():
+            executor.spin_once(timeout_sec=0.1)
+        deadline = time.monotonic() + 0.2  # the last replies
+        while rclpy.ok() and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.01)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if args.role == "ping":
+            np.savez(args.out, rtt=rtt[got], window=np.array([state["t0"], state["t1"]]))
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(_ping_pong())

@@ -1,0 +1,654 @@
+"""Faults: every bad input gets a defined answer (README, table "Faults"). Each graph test runs in
+lockstep on one executor, with small test nodes standing in for the plant, the controller or the
+observer where the fault is theirs to make."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from sensorless_impedance.core.conventions import DT, JOINT_NAMES, Q_READY, TAU_MAX, TAU_RATE_MAX
+from sensorless_impedance.core.params import make_config
+from sensorless_impedance.core.robot_model import RobotModel
+from sensorless_impedance.core.rotations import log_so3
+from sensorless_impedance.core.safety import (
+    EkfHealth,
+    EquilibriumLimiter,
+    JointStateGate,
+    WrenchGate,
+    command_fault,
+    is_spd,
+    joint_limit_fault,
+    limit_wrench,
+)
+
+NS = int(round(DT * 1e9))
+
+
+# --------------------------------------------------------------------------------------------
+# Core checks (no ROS)
+# --------------------------------------------------------------------------------------------
+
+def test_command_fault_reasons():
+    assert command_fault(np.zeros(7)) is None
+    assert "wrong length" in command_fault(np.zeros(6))
+    assert "not finite" in command_fault(np.array([0, 0, math.nan, 0, 0, 0, 0.0]))
+    assert "not finite" in command_fault(np.array([0, 0, 0, 0, 0, 0, math.inf]))
+
+
+def test_joint_state_gate_maps_by_name_and_refuses_with_a_reason():
+    gate = JointStateGate(need_effort=True)
+    q = Q_READY + 0.01 * np.arange(7)
+    qd = 0.1 * np.arange(7)
+    tau = np.arange(7.0)
+    names = list(JOINT_NAMES)
+    out = gate.check(names, q, qd, tau, 0)
+    np.testing.assert_array_equal(out[0], q)
+    perm = [3, 0, 6, 1, 5, 2, 4]
+    out = gate.check([names[i] for i in perm], q[perm], qd[perm], tau[perm], NS)
+    for got, want in zip(out, (q, qd, tau)):
+        np.testing.assert_array_equal(got, want)
+    assert gate.check(names, q, qd, tau, NS) is None and "not after" in gate.last_reason
+    assert gate.check(names, q[:6], qd, tau, 2 * NS) is None and "6 positions" in gate.last_reason
+    assert gate.check(names, q, qd, [], 2 * NS) is None  # the observer needs the effort
+    assert gate.check(names[:6] + ["panda_joint8"], q, qd, tau, 2 * NS) is None
+    assert "panda_joint7" in gate.last_reason and "panda_joint8" in gate.last_reason
+    assert gate.check([], q, qd, tau, 2 * NS) is None and "no joint names" in gate.last_reason
+    bad = q.copy()
+    bad[2] = math.nan
+    assert gate.check(names, bad, qd, tau, 2 * NS) is None and "not finite" in gate.last_reason
+    assert dict(gate.rejected) == {"stamp": 1, "length": 2, "names": 2, "finite": 1}
+    assert gate.last_stamp_ns == NS  # the last valid sample is kept
+    assert JointStateGate().check(names, q, qd, [], 0) is not None  # the controller does not
+
+
+def test_wrench_gate_falls_back_on_stale_or_invalid_and_ramps_back():
+    gate = WrenchGate(stale_samples=5, ramp_time=0.01)
+    h = np.array([10.0, 0, 0, 0, 0, 0])
+    assert gate(h, 0, 5 * NS) is h and not gate.fallback
+    assert not gate(h, 0, 6 * NS).any() and "old" in gate.reason  # stale
+    assert not gate(np.full(6, math.nan), 7 * NS, 7 * NS).any() and "finite" in gate.reason
+    ramp = [gate(h, k * NS, k * NS)[0] for k in range(8, 20)]
+    np.testing.assert_allclose(ramp[:10], np.arange(1, 11))  # 10 samples to full
+    assert ramp[-1] == 10.0 and not gate.fallback and gate.fallbacks == 1
+
+
+def _ekf():
+    from sensorless_impedance.core.ekf import PaperEKF
+
+    cfg = make_config("controller")
+    ekf = PaperEKF(RobotModel(), make_config("ekf"), (cfg.kp, cfg.kd, cfg.ki), DT)
+    ekf.step(np.zeros(7), Q_READY, None)
+    return ekf
+
+
+def test_ekf_health_resets_a_diverged_filter_and_repairs_a_bad_covariance():
+    ekf = _ekf()
+    health = EkfHealth(window=10, false_alarm=1e-6, scale=3.0)
+    assert health.bound == pytest.approx(3.0 * 234.6, rel=1e-3)  # chi2(140) quantile x 3
+    ekf.x[21:] = 5.0
+    for _ in range(9):
+        ekf.nis = 20.0  # a consistent-enough filter: no alarm
+        assert health.check(ekf, np.zeros(7), Q_READY) is None
+    ekf.nis = 1e4
+    reason = health.check(ekf, np.zeros(7), Q_READY)
+    assert "divergence" in reason and health.divergences == 1
+    assert not ekf.tau_ext.any() and is_spd(ekf.P)
+    ekf.P[0, 1] += 1.0  # not symmetric (and indefinite)
+    assert "repaired" in health.check(ekf, np.zeros(7), Q_READY) and is_spd(ekf.P)
+    ekf.update_ok = False
+    assert "S not positive-definite" in health.check(ekf, np.zeros(7), Q_READY)
+    ekf.update_ok = True
+    ekf.P[3, 3] = math.nan
+    assert "reset" in health.check(ekf, np.zeros(7), Q_READY)
+    assert is_spd(ekf.P) and health.resets == 1 and health.repairs == 2
+
+
+def test_equilibrium_limiter_refuses_or_approaches_far_targets():
+    from sensorless_impedance.core.rotations import rot_z
+
+    R0, p0 = np.eye(3), np.zeros(3)
+    refuse = EquilibriumLimiter(0.1, 0.5, "refuse")
+    assert refuse.request(p0, R0, np.array([0.05, 0, 0]), R0) is None
+    p, R = refuse.next(p0, R0)
+    assert p[0] == 0.05 and not refuse.approaching  # within the step: at once
+    assert "0.3 m" in refuse.request(p0, R0, np.array([0.3, 0, 0]), R0)
+    assert "rad" in refuse.request(p0, R0, p0, rot_z(1.0))
+    assert refuse.next(p0, R0) is None
+    approach = EquilibriumLimiter(0.1, 0.5, "approach", speed=0.05, angular_speed=0.25)
+    assert approach.request(p0, R0, np.array([0.3, 0, 0]), rot_z(1.0)) is None
+    path = []
+    p, R = p0, R0
+    while approach.approaching:
+        p_next, R_next = approach.next(p, R)
+        path.append((np.linalg.norm(p_next - p), np.linalg.norm(log_so3(R.T @ R_next))))
+        p, R = p_next, R_next
+    steps = np.array(path)
+    assert steps[:, 0].max() <= 0.05 * DT + 1e-15 and steps[:, 1].max() <= 0.25 * DT + 1e-12
+    assert len(path) == pytest.approx(6000, abs=2)  # 0.3 m at 0.05 m/s (1 rad takes 4 s)
+    np.testing.assert_allclose(p, [0.3, 0, 0])
+    np.testing.assert_allclose(R, rot_z(1.0), atol=1e-12)
+
+
+def test_joint_limit_fault_names_the_joint_and_the_libfranka_reflex():
+    from sensorless_impedance.core.conventions import Q_MAX, QD_MAX
+
+    assert joint_limit_fault(Q_READY, np.zeros(7)) is None
+    q = Q_READY.copy()
+    q[3] = Q_MAX[3] + 0.01
+    assert joint_limit_fault(q, np.zeros(7)).startswith(
+        "joint_position_limits_violation: joint 4")
+    assert joint_limit_fault(Q_READY, np.zeros(7), margin=1.0) is not None  # near a limit
+    qd = np.zeros(7)
+    qd[5] = -1.01 * QD_MAX[5]
+    assert joint_limit_fault(Q_READY, qd).startswith("joint_velocity_violation: joint 6")
+
+
+def test_limit_wrench_scales_down_to_the_force_limit():
+    h = np.array([0.0, 0.0, -100.0, 1.0, 0.0, 0.0])
+    out, reason = limit_wrench(h, 150.0)
+    assert out is h and reason is None
+    out, reason = limit_wrench(3 * h, 150.0)
+    assert np.linalg.norm(out[:3]) == pytest.approx(150.0) and "300 N above" in reason
+
+
+# --------------------------------------------------------------------------------------------
+# Graph tests
+# --------------------------------------------------------------------------------------------
+
+rclpy = pytest.importorskip("rclpy")
+
+from rclpy.node import Node  # noqa: E402
+from rosgraph_msgs.msg import Clock as ClockMsg  # noqa: E402
+from rosgraph_utils import Probe, spin_until, stacked  # noqa: E402
+from sensor_msgs.msg import JointState  # noqa: E402
+from std_msgs.msg import Float64MultiArray  # noqa: E402
+from geometry_msgs.msg import PoseStamped, WrenchStamped  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+
+from sensorless_impedance.core.conventions import Topics  # noqa: E402
+from sensorless_impedance.core.controller import ImpedanceController  # noqa: E402
+from sensorless_impedance.nodes import qos  # noqa: E402
+from sensorless_impedance.nodes.bringup import make_graph, sim_time  # noqa: E402
+from sensorless_impedance.nodes.ekf_observer import ObserverNode  # noqa: E402
+from sensorless_impedance.nodes.impedance_controller import ImpedanceControllerNode  # noqa: E402
+from sensorless_impedance.nodes.panda_sim import PandaSim  # noqa: E402
+from sensorless_impedance.nodes.runtime import set_stamp  # noqa: E402
+
+STREAM = qos.LOCKSTEP_STREAM
+
+
+def _params(**values):
+    return [Parameter(k, value=v) for k, v in values.items()]
+
+
+class FaultyController(Node):
+    """Answers each joint state k with ``commands(k)`` (any list of floats)."""
+
+    def __init__(self, context, commands):
+        super().__init__("faulty_controller", context=context)
+        self.commands = commands
+        self.k = 0
+        self.js = []
+        self._pub = self.create_publisher(Float64MultiArray, Topics.EFFORT_COMMAND, STREAM)
+        self.create_subscription(JointState, Topics.JOINT_STATES, self._on_js, STREAM)
+
+    def _on_js(self, msg):
+        self.js.append((np.array(msg.position), np.array(msg.velocity), np.array(msg.effort)))
+        out = Float64MultiArray()
+        out.data = [float(v) for v in self.commands(self.k)]
+        self.k += 1
+        self._pub.publish(out)
+
+
+def test_bad_commands_are_held_or_saturated_and_never_applied(ros_context, executor, nodes):
+    n = 200
+    nan7, big = [math.nan] * 7, [1000.0, -1000.0, 0, 0, 50.0, 0, 0]
+
+    def commands(k):
+        return {10: nan7, 11: [0.0] * 6, 12: [math.inf] + [0.0] * 6, 13: [0.0] * 8}.get(
+            k, big if 50 <= k < 150 else [0.0] * 7)
+
+    sim = PandaSim(context=ros_context, parameter_overrides=_params(
+        scenario="none", duration=n * DT, lockstep_observers=[""]))
+    applied = []
+    step = sim.plant.step
+
+    def recording_step(tau, h):
+        step(tau, h)
+        applied.append(sim.plant.tau_applied.copy())
+
+    sim.plant.step = recording_step
+    fake = FaultyController(ros_context, commands)
+    nodes.add(sim, fake)
+    assert spin_until(executor, lambda: sim.done, timeout_s=60.0), f"stuck at {sim.k}"
+    applied = np.array(applied)
+    assert len(applied) == n and np.all(np.isfinite(applied))
+    assert sim.rejected_commands == 4 and "wrong length" in sim.last_command_fault
+    for k in (10, 11, 12, 13):  # refused: the previous torque is held
+        np.testing.assert_array_equal(applied[k], applied[k - 1])
+    assert np.all(np.abs(applied) <= TAU_MAX + 1e-12)
+    assert np.all(np.abs(np.diff(applied, axis=0)) <= TAU_RATE_MAX * DT + 1e-9)
+    np.testing.assert_allclose(np.abs(applied[140, [0, 1, 4]]), [87.0, 87.0, 12.0])
+    assert sim.plant.n_torque_limited > 0 and sim.plant.n_rate_limited > 0
+    assert all(np.all(np.isfinite(np.concatenate(js))) for js in fake.js)
+
+
+class FakePlant(Node):
+    """Publishes /clock and /joint_states as the test says."""
+
+    def __init__(self, context):
+        super().__init__("fake_plant", context=context)
+        self.pub_js = self.create_publisher(JointState, Topics.JOINT_STATES, STREAM)
+        self.pub_clock = self.create_publisher(ClockMsg, Topics.CLOCK, STREAM)
+        self.commands = []
+        self.create_subscription(Float64MultiArray, Topics.EFFORT_COMMAND,
+                                 lambda m: self.commands.append(np.array(m.data)), STREAM)
+
+    def clock(self, k):
+        msg = ClockMsg()
+        set_stamp(msg.clock, k * NS)
+        self.pub_clock.publish(msg)
+
+    def joint_state(self, k, q, qd, effort=None, names=JOINT_NAMES):
+        msg = JointState()
+        set_stamp(msg.header.stamp, k * NS)
+        msg.name = list(names)
+        msg.position = [float(v) for v in q]
+        msg.velocity = [float(v) for v in qd]
+        msg.effort = [float(v) for v in (np.zeros(len(q)) if effort is None else effort)]
+        self.pub_js.publish(msg)
+
+
+def test_bad_joint_states_are_refused_and_reordered_names_mapped(ros_context, executor, nodes):
+    controller = ImpedanceControllerNode(context=ros_context,
+                                         parameter_overrides=_params(wrench_topic=""))
+    observer = ObserverNode("momentum_observer", context=ros_context)
+    plant = FakePlant(ros_context)
+    nodes.add(controller, observer, plant)
+    assert spin_until(executor, lambda: plant.pub_js.get_subscription_count() >= 2,
+                      timeout_s=10.0)
+    q0, qd0 = Q_READY.copy(), np.zeros(7)
+    q1 = Q_READY + 0.01 * np.arange(1, 8)
+    qd1 = 0.05 * np.arange(1, 8)
+    nan = q1.copy()
+    nan[3] = math.nan
+    perm = [6, 2, 0, 4, 1, 5, 3]
+    plant.joint_state(0, q0, qd0)
+    plant.joint_state(1, nan, qd1)                                        # not finite
+    plant.joint_state(1, q1[:6], qd1, np.zeros(7))                        # wrong length
+    plant.joint_state(1, q1, qd1, names=JOINT_NAMES[:6] + ("joint_x",))   # wrong names
+    plant.joint_state(1, q1, qd1, names=())                               # no names
+    plant.joint_state(1, q1[perm], qd1[perm], names=[JOINT_NAMES[i] for i in perm])  # mapped
+    plant.joint_state(0, q0, qd0)                                         # stamp backwards
+    expected = {"finite": 1, "length": 1, "names": 2, "stamp": 1}
+    assert spin_until(executor, lambda: dict(controller.gate.rejected) == expected
+                      and dict(observer.gate.rejected) == expected
+                      and len(plant.commands) == 2, timeout_s=10.0), \
+        (controller.gate.rejected, observer.gate.rejected)
+    assert controller.cycles == 2 and observer.cycles == 2
+    # The reordered sample gives the command of the same state in URDF order.
+    core = ImpedanceController(RobotModel(), make_config("controller"), DT)
+    core.reset(q0)
+    core.step(q0, qd0, np.zeros(6))
+    np.testing.assert_array_equal(plant.commands[1], core.step(q1, qd1, np.zeros(6)))
+
+
+def test_stale_joint_states_stop_the_commands_with_a_reason(ros_context, executor, nodes):
+    controller = ImpedanceControllerNode(context=ros_context, parameter_overrides=sim_time()
+                                         + _params(wrench_topic=""))
+    plant = FakePlant(ros_context)
+    nodes.add(controller, plant)
+    assert spin_until(executor, lambda: plant.pub_js.get_subscription_count() >= 1,
+                      timeout_s=10.0)
+    for k in range(100):  # joint states stop at sample 30; the clock goes on
+        plant.clock(k)
+        if k < 30:
+            plant.joint_state(k, Q_READY, np.zeros(7))
+            assert spin_until(executor, lambda: len(plant.commands) == k + 1, timeout_s=10.0)
+        else:
+            executor.spin_once(timeout_sec=0.001)
+    assert spin_until(executor, lambda: bool(controller.stop_reason), timeout_s=10.0)
+    assert "no valid joint state" in controller.stop_reason
+    assert len(plant.commands) == 30
+    plant.joint_state(100, Q_READY, np.zeros(7))  # back: commanding again
+    assert spin_until(executor, lambda: len(plant.commands) == 31, timeout_s=10.0)
+    assert controller.stop_reason == ""
+
+
+class FakeObserver(Node):
+    """Publishes, for each joint state k, the wrench ``wrench(k)`` stamped k."""
+
+    def __init__(self, context, wrench):
+        super().__init__("fake_observer", context=context)
+        self.wrench = wrench
+        self._pub = self.create_publisher(WrenchStamped, "/fake_observer/wrench", STREAM)
+        self.create_subscription(JointState, Topics.JOINT_STATES, self._on_js, STREAM)
+
+    def _on_js(self, msg):
+        h = self.wrench(int(round((msg.header.stamp.sec * 1e9 + msg.header.stamp.nanosec) / NS)))
+        out = WrenchStamped()
+        out.header.stamp = msg.header.stamp
+        f, m = out.wrench.force, out.wrench.torque
+        f.x, f.y, f.z, m.x, m.y, m.z = (float(v) for v in h)
+        self._pub.publish(out)
+
+
+def test_invalid_wrench_estimate_holds_position_and_ramps_back(ros_context, executor, nodes):
+    n = 1200
+    push = np.array([0.0, 0.0, -20.0, 0.0, 0.0, 0.0])
+
+    def wrench(k):
+        return np.full(6, math.nan) if 400 <= k < 700 else push
+
+    sim = PandaSim(context=ros_context, parameter_overrides=_params(
+        scenario="none", duration=n * DT, lockstep_observers=[""]))
+    controller = ImpedanceControllerNode(context=ros_context, parameter_overrides=sim_time()
+                                         + _params(wrench_topic="/fake_observer/wrench"))
+    fake = FakeObserver(ros_context, wrench)
+    cmds = []
+    controller.create_subscription(Float64MultiArray, Topics.EFFORT_COMMAND,
+                                   lambda m: cmds.append(np.array(m.data)), STREAM)
+    poses = []
+    controller.create_subscription(PoseStamped, Topics.CURRENT_POSE,
+                                   lambda m: poses.append(m.pose.position.z), STREAM)
+    nodes.add(sim, controller, fake)
+    assert spin_until(executor, lambda: sim.done and len(cmds) == n and len(poses) == n,
+                      timeout_s=60.0), sim.k
+    gate = controller.wrench_gate
+    assert gate.fallbacks == 1 and not gate.fallback and gate.reason == ""
+    z = np.array(poses)
+    k_z = make_config("controller").stiffness[2]
+    z0 = z[:5].mean()
+    # Compliant (yields F/K), stiff hold while the estimate is invalid, compliant again.
+    assert z[300:400].mean() - z0 == pytest.approx(-20.0 / k_z, rel=0.05)
+    assert abs(z[650:700].mean() - z0) <= 0.1 * 20.0 / k_z
+    assert z[1000:1200].mean() - z0 == pytest.approx(-20.0 / k_z, rel=0.05)
+    step = np.abs(np.diff(np.array(cmds), axis=0)).max(axis=1)
+    # Back to compliance (from sample 701, ramped over 0.1 s) without a jump in the command.
+    assert step[695:900].max() <= 2.0 * step[300:400].max() + 0.05, step[695:900].max()
+
+
+def test_diverged_ekf_is_reset_reported_and_recovers(ros_context, executor, nodes):
+    """A corrupted filter (tau_ext 200 Nm off) is flagged by the NIS test, reset, reported on
+    /ekf_observer/health, and tracks again; a corrupted covariance is repaired, never used."""
+    from diagnostic_msgs.msg import DiagnosticStatus
+
+    graph = make_graph(context=ros_context, momentum=False,
+                       overrides={"panda_sim": {"scenario": "none", "duration": 1.5}})
+    sim, controller, ekf = graph
+    probe = Probe(ros_context)
+    statuses = []
+    probe.create_subscription(DiagnosticStatus, Topics.health("ekf_observer"), statuses.append,
+                              qos.LOW_RATE)
+    nodes.add(*graph, probe)
+    assert spin_until(executor, lambda: ekf.cycles >= 300, timeout_s=60.0)
+    ekf.ekf.x[21:] += 200.0  # the fault: a diverged tau_ext
+    k_fault = ekf.cycles
+    assert spin_until(executor, lambda: ekf.health.divergences >= 1, timeout_s=30.0)
+    assert ekf.cycles - k_fault <= ekf.health.window + 1
+    ekf.ekf.P[0, 1] += 1.0  # the fault: a covariance that is not symmetric
+    assert spin_until(executor, lambda: ekf.health.repairs >= 1, timeout_s=30.0)
+    assert is_spd(ekf.ekf.P)
+    assert spin_until(executor, lambda: sim.done and len(statuses) >= 2, timeout_s=60.0)
+    assert statuses[0].level == DiagnosticStatus.WARN and "divergence" in statuses[0].message
+    assert any("repaired" in s.message for s in statuses)
+    assert spin_until(executor, lambda: probe.complete(sim.k), timeout_s=10.0)
+    _, est = stacked(probe.est_tau["ekf_observer"])
+    _, truth = stacked(probe.truth_tau)
+    assert np.all(np.isfinite(est))
+    assert np.abs(est[-200:] - truth[-200:]).max() < 1.0  # tracking again
+
+
+# --------------------------------------------------------------------------------------------
+# Start-up: a bad parameter or file ends the process with code 2 and a message naming it
+# --------------------------------------------------------------------------------------------
+
+BAD_FILES = {
+    "out_of_range": ("impedance_controller", "impedance_controller", "k_pc: 100.0",
+                     "k_pc out of range"),
+    "wrong_type": ("impedance_controller", "impedance_controller", 'k_pc: "fast"', "'k_pc'"),
+    "wrong_length": ("impedance_controller", "impedance_controller", "stiffness: [1.0, 2.0]",
+                     "stiffness: expected 6 values"),
+    "not_positive_definite": ("ekf_observer", "ekf_observer",
+                              "measurement_noise_position: [0.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]",
+                              "measurement_noise_position[0]: 0.0 is below the minimum"),
+    "does_not_parse": ("impedance_controller", "impedance_controller", "k_pc: [1.0\n  x: : :",
+                       "near line 3"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_FILES))
+def test_bad_params_file_exits_non_zero_naming_the_parameter(case, ros_domain, tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script, node, line, message = BAD_FILES[case]
+    exe = Path(sys.executable).parent / script
+    if not exe.is_file():
+        pytest.skip(f"{exe} is not installed")
+    path = tmp_path / "bad.yaml"
+    path.write_text(f"{node}:\n  ros__parameters:\n    {line}\n")
+    out = subprocess.run([str(exe), "--ros-args", "--params-file", str(path)],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2, out.stderr
+    assert message in out.stderr and "Traceback" not in out.stderr, out.stderr
+
+
+def test_bad_scenario_field_exits_non_zero_naming_the_line(ros_domain, tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    exe = Path(sys.executable).parent / "panda_sim"
+    if not exe.is_file():
+        pytest.skip(f"{exe} is not installed")
+    path = tmp_path / "scenario.yaml"
+    path.write_text("name: bad\nduration: 1.0\nspeed: 3\n")
+    out = subprocess.run([str(exe), "--ros-args", "-p", f"scenario:={path}"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2, out.stderr
+    assert f"{path}:3: speed: unknown key" in out.stderr, out.stderr
+
+
+def _pose_msg(p, R):
+    from sensorless_impedance.core.rotations import quaternion_xyzw_from_matrix
+
+    msg = PoseStamped()
+    msg.header.frame_id = "panda_link0"
+    msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (float(v) for v in p)
+    o = msg.pose.orientation
+    o.x, o.y, o.z, o.w = (float(v) for v in quaternion_xyzw_from_matrix(R))
+    return msg
+
+
+@pytest.mark.parametrize("policy", ["refuse", "approach"])
+def test_far_equilibrium_is_refused_or_approached_at_bounded_speed(policy, ros_context,
+                                                                   executor, nodes):
+    n = 1500
+    sim = PandaSim(context=ros_context, parameter_overrides=_params(
+        scenario="none", duration=n * DT, lockstep_observers=[""]))
+    controller = ImpedanceControllerNode(context=ros_context, parameter_overrides=sim_time()
+                                         + _params(wrench_topic="", equilibrium_policy=policy,
+                                                   equilibrium_speed=0.1))
+    poses = []
+    controller.create_subscription(PoseStamped, Topics.CURRENT_POSE,
+                                   lambda m: poses.append(m.pose.position.z), STREAM)
+    pub = controller.create_publisher(PoseStamped, Topics.EQUILIBRIUM_POSE, qos.LOW_RATE)
+    nodes.add(sim, controller)
+    assert spin_until(executor, lambda: sim.k >= 100, timeout_s=30.0)
+    imp = controller.controller.impedance
+    p0, R0 = imp.p_d.copy(), imp.R_d.copy()
+    degenerate = _pose_msg(p0, R0)
+    degenerate.pose.orientation.w = degenerate.pose.orientation.x = 0.0
+    degenerate.pose.orientation.y = degenerate.pose.orientation.z = 0.0
+    pub.publish(degenerate)
+    assert spin_until(executor, lambda: controller.refused_poses == 1, timeout_s=10.0)
+    assert "not a unit quaternion" in controller.last_refusal
+    pub.publish(_pose_msg(p0 + [0.0, 0.0, 0.05], R0))  # 5 cm up: within the step
+    assert spin_until(executor, lambda: imp.p_d[2] > p0[2] + 0.049, timeout_s=10.0)
+    p1 = imp.p_d.copy()
+    moves = []
+    set_equilibrium = controller.controller.set_equilibrium
+    controller.controller.set_equilibrium = lambda p, R: (moves.append(p.copy()),
+                                                          set_equilibrium(p, R))
+    k = len(poses)
+    pub.publish(_pose_msg(p1 - [0.0, 0.0, 0.15], R0))  # 15 cm down: beyond the 0.1 m step
+    assert spin_until(executor, lambda: sim.done, timeout_s=60.0)
+    if policy == "refuse":
+        assert controller.refused_poses == 2 and "0.15 m" in controller.last_refusal
+        np.testing.assert_array_equal(controller.controller.impedance.p_d, p1)
+    else:
+        assert controller.refused_poses == 1
+        # The equilibrium descends at 0.1 m/s (0.1 mm per sample) and the TCP follows it.
+        z_d = np.array([p[2] for p in moves])
+        np.testing.assert_allclose(np.diff(z_d), -0.1 * DT, rtol=1e-9)
+        assert z_d[-1] < p1[2] - 0.1 and len(z_d) >= len(poses) - k - 2
+        assert np.mean(poses[-50:]) == pytest.approx(z_d[-1], abs=0.025)  # lags ~D/K x speed
+
+
+def test_estimated_force_above_the_limit_stops_yielding(ros_context, executor, nodes):
+    n = 2000
+    push = np.array([0.0, 0.0, -400.0, 0.0, 0.0, 0.0])  # ramped in over 0.8 s from sample 100
+    sim = PandaSim(context=ros_context, parameter_overrides=_params(
+        scenario="none", duration=n * DT, lockstep_observers=[""]))
+    controller = ImpedanceControllerNode(context=ros_context, parameter_overrides=sim_time()
+                                         + _params(wrench_topic="/fake_observer/wrench"))
+    fake = FakeObserver(ros_context, lambda k: push * min(1.0, max(0.0, (k - 100) / 800)))
+    poses = []
+    controller.create_subscription(PoseStamped, Topics.CURRENT_POSE,
+                                   lambda m: poses.append(m.pose.position.z), STREAM)
+    nodes.add(sim, controller, fake)
+    assert spin_until(executor, lambda: sim.done and len(poses) == n, timeout_s=60.0)
+    assert controller.wrench_limited == pytest.approx(n - 400, abs=3)
+    assert "above the limit 150 N" in controller.wrench_limit_reason
+    k_z = make_config("controller").stiffness[2]
+    z = np.array(poses)
+    # The compliant frame yields 150 N / K, not 400 N / K (the limit is crossed at sample 400).
+    assert z[1400:].mean() - z[:100].mean() == pytest.approx(-150.0 / k_z, rel=0.05)
+
+
+# --------------------------------------------------------------------------------------------
+# Recording: a SIGKILLed writer leaves an .mcap readable up to its last chunk on disk
+# --------------------------------------------------------------------------------------------
+
+_KILLED_WRITER = """
+import sys, time
+from sensorless_impedance.core.bag import BagWriter
+from sensorless_impedance.core.cdr import MsgType, encode_clock
+bag = BagWriter(sys.argv[1], chunk_size=4096)
+bag.add_topic("/clock", MsgType.CLOCK)
+for k in range(5000):
+    bag.write("/clock", encode_clock(k * 1000000), k * 1000000)
+print("written", flush=True)
+time.sleep(60)
+"""
+
+
+def test_bag_of_a_killed_writer_is_readable_up_to_the_last_chunk(tmp_path):
+    import signal
+    import subprocess
+    import sys
+
+    from mcap.records import Message
+    from mcap.stream_reader import StreamReader
+
+    from sensorless_impedance.core.cdr import decode_clock
+
+    bag = tmp_path / "bag"
+    p = subprocess.Popen([sys.executable, "-c", _KILLED_WRITER, str(bag)],
+                         stdout=subprocess.PIPE, text=True)
+    try:
+        assert p.stdout.readline().strip() == "written"
+    finally:
+        p.send_signal(signal.SIGKILL)
+        p.wait(timeout=10)
+    (path,) = bag.glob("*.mcap")
+    stamps = []
+    with open(path, "rb") as f:
+        with pytest.raises(Exception) as truncated:  # noqa: PT011 (mcap's EndOfFile)
+            for record in StreamReader(f).records:
+                if isinstance(record, Message):
+                    stamps.append(decode_clock(bytes(record.data)))
+    assert type(truncated.value).__name__ == "EndOfFile"  # no summary, no footer: cut short
+    # Every complete chunk is read: the messages are a prefix of what was written, all but the
+    # last chunk or two (in the writer's buffers when it was killed).
+    assert len(stamps) >= 4500
+    assert stamps == [k * 1000000 for k in range(len(stamps))]
+
+
+def test_recorder_killed_leaves_a_bag_readable_up_to_the_last_chunk(ros_domain, tmp_path):
+    """bringup with the recorder (4 KiB chunks) SIGKILLed mid-run: mcap's stream reader reads
+    the joint states of every chunk that reached the disk, in order."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    from mcap.records import Channel, Message
+    from mcap.stream_reader import StreamReader
+
+    from sensorless_impedance.core.cdr import decode_joint_state
+    from sensorless_impedance.core.resources import config_dir
+
+    exe = Path(sys.executable).parent / "bringup"
+    if not exe.is_file():
+        pytest.skip(f"{exe} is not installed")
+    bag = tmp_path / "bag"
+    p = subprocess.Popen([str(exe), "--no-momentum", "--record", str(bag), "--ros-args",
+                          "--params-file", str(config_dir() / "panda.yaml"),
+                          "-p", "panda_sim:scenario:=none", "-p", "recorder:chunk_size:=4096"],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                         env=os.environ.copy())
+    try:
+        deadline = time.monotonic() + 60.0
+        path = bag / "bag_0.mcap"
+        while not (path.exists() and path.stat().st_size > 300_000):
+            assert p.poll() is None and time.monotonic() < deadline, "the bag does not grow"
+            time.sleep(0.05)
+    finally:
+        p.send_signal(signal.SIGKILL)
+        p.wait(timeout=10)
+    channels, stamps = {}, []
+    with open(path, "rb") as f:
+        try:
+            for record in StreamReader(f).records:
+                if isinstance(record, Channel):
+                    channels[record.id] = record.topic
+                elif isinstance(record, Message) and channels[record.channel_id] == \
+                        Topics.JOINT_STATES:
+                    stamps.append(decode_joint_state(bytes(record.data)).stamp_ns)
+        except Exception as e:  # noqa: BLE001 (the file ends mid-record: where it was killed)
+            assert type(e).__name__ == "EndOfFile", e
+    assert len(stamps) > 100
+    assert stamps == [k * NS for k in range(len(stamps))]
+
+
+def test_recorder_reports_messages_it_could_not_write(ros_context, executor, nodes, tmp_path):
+    from sensorless_impedance.nodes.recorder import Recorder
+
+    sim = PandaSim(context=ros_context, parameter_overrides=_params(
+        scenario="none", duration=300 * DT, lockstep_observers=[""]))
+    fake = FaultyController(ros_context, lambda k: [0.0] * 7)
+    recorder = Recorder(context=ros_context, output=tmp_path / "bag",
+                        parameter_overrides=_params(topics=[Topics.JOINT_STATES]))
+    write = recorder.bag.write
+    calls = []
+
+    def failing_write(topic, data, t_ns):
+        calls.append(t_ns)
+        if len(calls) % 10 == 0:
+            raise OSError(28, "No space left on device")
+        write(topic, data, t_ns)
+
+    recorder.bag.write = failing_write
+    nodes.add(sim, fake, recorder)
+    assert spin_until(executor, lambda: sim.done and len(calls) == 300, timeout_s=60.0)
+    assert recorder.failed == {Topics.JOINT_STATES: 30}
+    assert recorder.counts[Topics.JOINT_STATES] == 270
+    recorder.close()

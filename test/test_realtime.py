@@ -1,0 +1,167 @@
+"""Realtime mode: the communication_constraints_violation reflex (driven cycle by cycle, so
+nothing depends on the machine's speed: the controller is paused by not spinning it, the clock is
+not), the timing log, and the graph benchmark's report (keys and sane values; no timed
+assertion)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rclpy")
+
+from rosgraph_utils import spin_until  # noqa: E402
+from std_msgs.msg import Float64MultiArray, String  # noqa: E402
+from std_srvs.srv import Trigger  # noqa: E402
+
+from sensorless_impedance.graph_benchmark import _reflexes, loop_figures, plant_figures  # noqa: E402
+from sensorless_impedance.nodes import qos  # noqa: E402
+from sensorless_impedance.nodes.impedance_controller import ImpedanceControllerNode  # noqa: E402
+from sensorless_impedance.nodes.panda_sim import PandaSim  # noqa: E402
+from sensorless_impedance.nodes.runtime import TimingLog, make_executor  # noqa: E402
+
+MAX_MISSED = 5  # [cycles]
+
+
+@pytest.fixture
+def loop(ros_context, executor, tmp_path):
+    """panda_sim (realtime, ticked by the test) on ``executor``; the controller on its own
+    executor (paused: not spun); a probe node with the status topic and a command publisher."""
+    from rclpy.parameter import Parameter
+
+    sim = PandaSim(context=ros_context, parameter_overrides=[
+        Parameter("mode", value="realtime"), Parameter("scenario", value="none"),
+        Parameter("autostart", value=False), Parameter("max_missed_cycles", value=MAX_MISSED),
+        Parameter("stats_file", value=str(tmp_path / "plant.npz"))])
+    ctrl = ImpedanceControllerNode(context=ros_context, parameter_overrides=[
+        Parameter("mode", value="realtime"), Parameter("wrench_topic", value="")])
+    ctrl_executor = make_executor(ros_context)
+    ctrl_executor.add_node(ctrl)
+    probe = __import__("rclpy").create_node("reflex_probe", context=ros_context)
+    status: list[str] = []
+    probe.create_subscription(String, "/panda_sim/status", lambda m: status.append(m.data),
+                              qos.STATUS)
+    cmd_pub = probe.create_publisher(Float64MultiArray, "/effort_command", qos.REALTIME_STREAM)
+    recovery = probe.create_client(Trigger, "/panda_sim/error_recovery")
+    executor.add_node(sim)
+    executor.add_node(probe)
+    yield sim, ctrl, ctrl_executor, status, cmd_pub, recovery
+    ctrl_executor.shutdown()
+    for node in (probe, ctrl, sim):
+        node.destroy_node()
+
+
+def _cycle(sim, executor, ctrl_executor=None, timeout_s=10.0) -> bool:
+    """One realtime cycle, as the 1 kHz timer runs it; with ``ctrl_executor``, first spin the
+    controller and the plant until the command for the sample published last is in."""
+    if ctrl_executor is not None:
+        def fresh():
+            ctrl_executor.spin_once(timeout_sec=0.001)
+            return sim._commands_in_cycle > 0
+        if not spin_until(executor, fresh, timeout_s=timeout_s, step_s=0.001):
+            return False
+    sim._on_tick()
+    return True
+
+
+def test_the_reflex_brakes_ignores_commands_and_needs_recovery(loop, executor):
+    sim, ctrl, ctrl_executor, status, cmd_pub, recovery = loop
+    assert spin_until(executor, lambda: status == ["ok"], timeout_s=30.0)
+    assert spin_until(executor, lambda: sim._connected() and cmd_pub.get_subscription_count(),
+                      timeout_s=30.0)
+    sim.start()
+    sim._rt_timer.cancel()  # the test ticks the plant itself (the timer never fires unspun)
+    for _ in range(50):  # the closed loop, every cycle fresh
+        assert _cycle(sim, executor, ctrl_executor)
+    assert sim.reflex is None and sim.consecutive_missed == 0 and ctrl.cycles >= 50
+
+    # Pause the controller: no command any more. The reflex comes at the MAX_MISSED-th miss.
+    for i in range(MAX_MISSED):
+        assert sim.reflex is None, f"reflex after {i} misses"
+        _cycle(sim, executor)
+    assert sim.reflex is not None and sim.reflex.startswith("communication_constraints_violation")
+    assert spin_until(executor, lambda: len(status) == 2, timeout_s=10.0)
+    assert status[-1] == sim.reflex
+
+    # Braking: the arm holds the position of the reflex, and commands are ignored.
+    q_hold = sim.plant.q.copy()
+    push = Float64MultiArray()
+    push.data = [20.0] * 7  # [Nm]: would move the arm a lot in 0.5 s
+    for _ in range(500):
+        cmd_pub.publish(push)
+        executor.spin_once(timeout_sec=0.001)
+        _cycle(sim, executor)
+    assert sim.ignored_commands > 0
+    assert np.abs(sim.plant.q - q_hold).max() < 0.01  # [rad]
+    assert np.abs(sim.plant.qd).max() < 0.05  # [rad/s]
+
+    # Recovery; the controller runs again and the cycles are fresh.
+    future = recovery.call_async(Trigger.Request())
+    assert spin_until(executor, future.done, timeout_s=10.0)
+    assert future.result().success
+    assert sim.reflex is None
+    assert spin_until(executor, lambda: status[-1] == "ok", timeout_s=10.0)
+    n = sim.k
+    for _ in range(20):
+        assert _cycle(sim, executor, ctrl_executor)
+    assert sim.reflex is None and sim.consecutive_missed == 0 and sim.k == n + 20
+    sim.timing.save()  # as destroy_node() does
+    data = np.load(sim.params.active.node["stats_file"])
+    assert len(data["reflex"]) == 1 and len(data["tick"]) == sim.k
+
+
+def test_timing_log_keeps_rows_up_to_its_capacity(tmp_path):
+    log = TimingLog(str(tmp_path / "t.npz"), ("a", "b"), capacity=3)
+    for k in range(5):
+        log.add("a", k)
+    log.add("b", 7, 42)
+    log.save()
+    data = np.load(tmp_path / "t.npz")
+    assert data["a"][:, 0].tolist() == [0, 1, 2]
+    assert np.all(np.diff(data["a"][:, 1]) >= 0)
+    assert data["b"].tolist() == [[7, 42]]
+
+
+def test_figures_from_synthetic_timing_files():
+    n = 1000
+    k = np.arange(n)
+    pub = 1_000_000_000 + k * 1_000_000
+    n_cmd = np.ones(n, dtype=np.int64)
+    n_cmd[500:530] = 0  # one run of 30 missing cycles
+    plant = {"tick": np.c_[k, pub - 10_000], "commands": np.c_[k, n_cmd],
+             "js_pub": np.c_[k, pub], "cmd_recv": np.c_[k, pub + 300_000],
+             "reflex": np.zeros((0, 2), dtype=np.int64)}
+    ctrl = {"cmd_pub": np.c_[k * 1_000_000, pub + 200_000],
+            "wrench_recv": np.c_[k * 1_000_000, pub + 150_000]}
+    f = plant_figures(plant)
+    assert f["late_cycle_ratio"] == pytest.approx(30 / n)
+    assert f["min_success_rate"] == pytest.approx(0.7)
+    assert f["reflexes"] == 1 and _reflexes(np.ones(10, bool)) == 0
+    assert f["period_us"]["p50"] == pytest.approx(1000.0)
+    g = loop_figures(plant, ctrl)
+    assert g["latency_us"]["p99"] == pytest.approx(300.0)
+    assert g["observer_latency_us"]["p50"] == pytest.approx(150.0)
+    assert g["unanswered"] == 0
+
+
+def test_graph_benchmark_reports_finite_figures(tmp_path):
+    exe = os.path.join(os.path.dirname(sys.executable), "sensorless-impedance")
+    if not os.path.isfile(exe):
+        pytest.skip(f"{exe} is not installed")
+    out = subprocess.run([exe, "benchmark", "--graph", "--seconds", "2", "--json"],
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    r = json.loads(out.stdout)
+    for key in ("latency_p50_us", "latency_p99_us", "latency_p999_us",
+                "baseline_latency_p99_us", "bringup_latency_p99_us"):
+        assert math.isfinite(r[key]) and r[key] > 0.0, key
+    for key in ("late_cycle_ratio", "min_success_rate"):
+        assert 0.0 <= r[key] <= 1.0, key
+    for run in r["runs"].values():
+        assert run["cpu_share"] and all(v >= 0.0 for v in run["cpu_share"].values())
