@@ -115,64 +115,58 @@ CONTROLLER_SPECS: tuple[ParamSpec, ...] = (
               read_only=True),
 )
 
-EKF_SPECS: tuple[ParamSpec, ...] = (
+# Observer-model parameters every observer has.
+_OBSERVER_MODEL_SPECS: tuple[ParamSpec, ...] = (
+    ParamSpec("armature", _vec(0.0),
+              "rotor inertia in the observer's model [kg m^2]", 0.0, 10.0, 7, read_only=True),
+    ParamSpec("calibration", "",
+              "calibration file (YAML, see core/calibration.py) applied to the observer's model, "
+              "or empty for the nominal model [path]", read_only=True),
+)
+
+
+def _ekf_specs(process_noise_torque: ParamSpec, tau_ext_default, with_integral: bool
+               ) -> tuple[ParamSpec, ...]:
+    """The covariance parameters of an EKF on [qd, q, (int q,) tau_ext] measured by [qd, q]."""
+    integral = (ParamSpec("process_noise_integral", _vec(1e-16),
+                          "Q block of int q: variance per step [(rad s)^2]", 1e-24, 1.0, 7),)
+    return (
+        process_noise_torque,
+        ParamSpec("process_noise_velocity", _vec(1e-10),
+                  "Q block of qd: variance per 1 ms step [(rad/s)^2]", 1e-16, 1.0, 7),
+        ParamSpec("process_noise_position", _vec(1e-12),
+                  "Q block of q: variance per step [rad^2]", 1e-20, 1.0, 7),
+        *(integral if with_integral else ()),
+        ParamSpec("process_noise_tau_ext", _vec(tau_ext_default),
+                  "Q block of tau_ext (random walk): variance per step [Nm^2]", 1e-12, 1e4, 7),
+        ParamSpec("measurement_noise_velocity", _vec(1e-6),
+                  "R block of measured qd: variance [(rad/s)^2]", 1e-16, 1.0, 7),
+        ParamSpec("measurement_noise_position", _vec(1e-8),
+                  "R block of measured q: variance [rad^2]", 1e-20, 1.0, 7),
+        ParamSpec("initial_covariance_tau_ext", 1.0,
+                  "initial variance of the tau_ext state [Nm^2]", 1e-12, 1e6),
+        *_OBSERVER_MODEL_SPECS,
+    )
+
+
+EKF_SPECS: tuple[ParamSpec, ...] = _ekf_specs(
     ParamSpec("process_noise_torque", _vec([2.2e-4, 4.8e-4, 4.6e-4, 5e-4, 4e-5, 1.6e-5, 6.6e-6]),
               "variance per step of the unmodelled joint torque [Nm^2], entering the state "
               "through d f / d tau (dt B(q)^-1 on qd). Default: 2% of the PID's response to "
               "the default measurement noise, Kp^2 sigma_q^2 + Kd^2 sigma_qd^2 (tuned on the "
               "paper scenario)", 0.0, 1e4, 7),
-    ParamSpec("process_noise_velocity", _vec(1e-10),
-              "Q block of qd: variance per 1 ms step [(rad/s)^2]", 1e-16, 1.0, 7),
-    ParamSpec("process_noise_position", _vec(1e-12),
-              "Q block of q: variance per step [rad^2]", 1e-20, 1.0, 7),
-    ParamSpec("process_noise_integral", _vec(1e-16),
-              "Q block of int q: variance per step [(rad s)^2]", 1e-24, 1.0, 7),
-    ParamSpec("process_noise_tau_ext", _vec([8e-4, 1.5e-3, 8e-4, 8e-4, 3e-4, 3e-4, 3e-4]),
-              "Q block of tau_ext (random walk): variance per step [Nm^2]", 1e-12, 1e4, 7),
-    ParamSpec("measurement_noise_velocity", _vec(1e-6),
-              "R block of measured qd: variance [(rad/s)^2]", 1e-16, 1.0, 7),
-    ParamSpec("measurement_noise_position", _vec(1e-8),
-              "R block of measured q: variance [rad^2]", 1e-20, 1.0, 7),
-    ParamSpec("initial_covariance_tau_ext", 1.0,
-              "initial variance of the tau_ext state [Nm^2]", 1e-12, 1e6),
-    ParamSpec("armature", _vec(0.0),
-              "rotor inertia in the observer's model [kg m^2]", 0.0, 10.0, 7, read_only=True),
-    ParamSpec("calibration", "",
-              "calibration file (YAML, see core/calibration.py) applied to the observer's model, "
-              "or empty for the nominal model [path]", read_only=True),
-)
+    [8e-4, 1.5e-3, 8e-4, 8e-4, 3e-4, 3e-4, 3e-4], with_integral=True)
 
-EKF_COMMANDED_SPECS: tuple[ParamSpec, ...] = (
+EKF_COMMANDED_SPECS: tuple[ParamSpec, ...] = _ekf_specs(
     ParamSpec("process_noise_torque", _vec(0.0),
               "variance per step of an unmodelled joint torque entering like the input [Nm^2] "
               "(through dt B(q)^-1 on qd; the input is the applied torque itself, so 0 by default)",
               0.0, 1e4, 7),
-    ParamSpec("process_noise_velocity", _vec(1e-10),
-              "Q block of qd: variance per 1 ms step [(rad/s)^2]", 1e-16, 1.0, 7),
-    ParamSpec("process_noise_position", _vec(1e-12),
-              "Q block of q: variance per step [rad^2]", 1e-20, 1.0, 7),
-    ParamSpec("process_noise_tau_ext", _vec([6e-4, 6e-4, 6e-4, 6e-4, 3e-4, 3e-4, 3e-4]),
-              "Q block of tau_ext (random walk): variance per step [Nm^2]", 1e-12, 1e4, 7),
-    ParamSpec("measurement_noise_velocity", _vec(1e-6),
-              "R block of measured qd: variance [(rad/s)^2]", 1e-16, 1.0, 7),
-    ParamSpec("measurement_noise_position", _vec(1e-8),
-              "R block of measured q: variance [rad^2]", 1e-20, 1.0, 7),
-    ParamSpec("initial_covariance_tau_ext", 1.0,
-              "initial variance of the tau_ext state [Nm^2]", 1e-12, 1e6),
-    ParamSpec("armature", _vec(0.0),
-              "rotor inertia in the observer's model [kg m^2]", 0.0, 10.0, 7, read_only=True),
-    ParamSpec("calibration", "",
-              "calibration file (YAML, see core/calibration.py) applied to the observer's model, "
-              "or empty for the nominal model [path]", read_only=True),
-)
+    [6e-4, 6e-4, 6e-4, 6e-4, 3e-4, 3e-4, 3e-4], with_integral=False)
 
 MOMENTUM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("k_o", _vec(50.0), "momentum observer gain K_O per joint [1/s]", 0.1, 1000.0, 7),
-    ParamSpec("armature", _vec(0.0),
-              "rotor inertia in the observer's model [kg m^2]", 0.0, 10.0, 7, read_only=True),
-    ParamSpec("calibration", "",
-              "calibration file (YAML, see core/calibration.py) applied to the observer's model, "
-              "or empty for the nominal model [path]", read_only=True),
+    *_OBSERVER_MODEL_SPECS,
 )
 
 PLANT_SPECS: tuple[ParamSpec, ...] = (
