@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import shutil
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -140,8 +139,3 @@ def run_experiment(scenario: str = "paper", *, duration: float | None = None, se
     }
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics
-
-
-def ekf_settings_with(settings: RunSettings, **ekf_values) -> RunSettings:
-    """A copy of settings with some EKF parameters changed (for studies)."""
-    return replace(settings, ekf=make_config("ekf", ekf_values, base=settings.ekf))

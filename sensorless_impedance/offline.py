@@ -87,6 +87,17 @@ def _period(stamp_ns: np.ndarray) -> float:
     return float(np.median(d)) * 1e-9
 
 
+def _joint_state_input(bag, what: str):
+    """(series, q, qd, effort (N, 7), stamp_ns (N,), median period [s]) of a bag's /joint_states;
+    ValueError naming the topic if it is missing, empty or not increasing."""
+    js = bag.topics.get(Topics.JOINT_STATES)
+    if not isinstance(js, JointStateSeries) or len(js.stamp_ns) == 0:
+        raise ValueError(f"bag: no {Topics.JOINT_STATES} (sensor_msgs/JointState) {what}")
+    q, qd, effort = joint_arrays(js)
+    stamp = np.asarray(js.stamp_ns, dtype=np.int64)
+    return js, q, qd, effort, stamp, _period(stamp)
+
+
 def _observer_config(group: str, config: dict, params: dict, calibration: str | None):
     """The observer's config: the bag's values where present, else the params file's."""
     values = dict(params.get(group, {}))
@@ -120,12 +131,7 @@ def estimate(bag, observer: str, *, calibration: str | None = None,
         raise ValueError(f"observer: {observer!r} is not one of {list(OBSERVERS)}")
     if isinstance(bag, (str, Path)):
         bag = read_bag(bag)
-    js = bag.topics.get(Topics.JOINT_STATES)
-    if not isinstance(js, JointStateSeries) or len(js.stamp_ns) == 0:
-        raise ValueError(f"bag: no {Topics.JOINT_STATES} (sensor_msgs/JointState) to replay")
-    q, qd, effort = joint_arrays(js)
-    stamp = np.asarray(js.stamp_ns, dtype=np.int64)
-    dt = _period(stamp)
+    js, q, qd, effort, stamp, dt = _joint_state_input(bag, "to replay")
     notes = []
     jitter = np.abs(np.diff(stamp) * 1e-9 - dt).max()
     if jitter > 0.05 * dt:
@@ -285,12 +291,7 @@ def calibrate_bag(bag_path: str | Path, out: str | Path, *, level: str = "auto",
     from .experiment import default_params_file
 
     bag = read_bag(bag_path)
-    js = bag.topics.get(Topics.JOINT_STATES)
-    if not isinstance(js, JointStateSeries) or len(js.stamp_ns) == 0:
-        raise ValueError(f"bag: no {Topics.JOINT_STATES} to calibrate from")
-    q, qd, effort = joint_arrays(js)
-    stamp = np.asarray(js.stamp_ns, dtype=np.int64)
-    _period(stamp)
+    _, q, qd, effort, stamp, _ = _joint_state_input(bag, "to calibrate from")
     notes = []
     truth = bag.topics.get(Topics.TRUTH_TORQUES)
     if isinstance(truth, JointStateSeries) and len(truth.stamp_ns):

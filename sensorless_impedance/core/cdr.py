@@ -371,6 +371,16 @@ def _f64_bytes(values: ArrayLike, n: int, what: str) -> bytes:
     return data.tobytes()
 
 
+def _header_tail(frame_id: str) -> bytes:
+    """The bytes after the stamp of a header followed by float64 data: frame_id, then the
+    padding to 8-byte alignment."""
+    b = _Builder()
+    b.stamp(0)
+    b.string(frame_id, "frame_id")
+    b.align(8)
+    return bytes(b.body[_STAMP.size:])
+
+
 class JointStateEncoder:
     """sensor_msgs/msg/JointState with fixed names and frame.
 
@@ -457,11 +467,7 @@ class WrenchStampedEncoder:
 
     def __init__(self, frame_id: str) -> None:
         self.frame_id = frame_id
-        b = _Builder()
-        b.stamp(0)
-        b.string(frame_id, "frame_id")
-        b.align(8)
-        self._tail = bytes(b.body[_STAMP.size:])
+        self._tail = _header_tail(frame_id)
 
     def encode(self, stamp_ns: int, force: ArrayLike, torque: ArrayLike) -> bytes:
         """One message: ``stamp_ns`` [ns], ``force`` (3,) [N], ``torque`` (3,) [Nm]."""
@@ -485,11 +491,7 @@ class PoseStampedEncoder:
 
     def __init__(self, frame_id: str) -> None:
         self.frame_id = frame_id
-        b = _Builder()
-        b.stamp(0)
-        b.string(frame_id, "frame_id")
-        b.align(8)
-        self._tail = bytes(b.body[_STAMP.size:])
+        self._tail = _header_tail(frame_id)
 
     def encode(
         self, stamp_ns: int, position: ArrayLike, orientation_xyzw: ArrayLike

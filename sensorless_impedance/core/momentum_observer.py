@@ -70,8 +70,3 @@ class MomentumObserver:
             np.multiply(self.k_o, p - self.p0 - self.integral, out=self.r)
         self._beta_prev[:] = beta
         return self.r
-
-    def step_state(self, q: np.ndarray, qd: np.ndarray, tau_m: np.ndarray) -> np.ndarray:
-        """Convenience: compute the terms from (q, qd) and step."""
-        p, beta = momentum_terms(self.model, q, qd)
-        return self.step(p, beta, tau_m)

@@ -147,6 +147,20 @@ class _Checker:
             raise self.error(where, f"must be a finite number, got {value!r}")
         return float(value)
 
+    def timing(self, raw: dict, where: tuple) -> tuple[float, float, float]:
+        """(start, duration, ramp) [s] of a timed entry: start >= 0, duration > 0, ramp >= 0
+        (the caller bounds the ramp by the duration, with its own message)."""
+        start = self.number(raw["start"], where + ("start",))
+        duration = self.number(raw["duration"], where + ("duration",))
+        ramp = self.number(raw["ramp"], where + ("ramp",))
+        if start < 0.0:
+            raise self.error(where + ("start",), f"must be >= 0, got {start}")
+        if duration <= 0.0:
+            raise self.error(where + ("duration",), f"must be > 0, got {duration}")
+        if ramp < 0.0:
+            raise self.error(where + ("ramp",), f"must be >= 0, got {ramp}")
+        return start, duration, ramp
+
     def vector(self, value: Any, n: int, where: tuple) -> tuple[float, ...]:
         ok = (isinstance(value, (list, tuple, np.ndarray)) and len(value) == n
               and all(_is_finite_number(v) for v in value))
@@ -213,15 +227,7 @@ def _parse_event(raw: Any, i: int, check: _Checker, scenario_duration: float) ->
         raise check.error(where + ("kind",),
                           f"unknown kind {kind!r} (allowed: {', '.join(EVENT_KINDS)})")
     vector = check.vector(raw["vector"], 3, where + ("vector",))
-    start = check.number(raw["start"], where + ("start",))
-    duration = check.number(raw["duration"], where + ("duration",))
-    ramp = check.number(raw["ramp"], where + ("ramp",))
-    if start < 0.0:
-        raise check.error(where + ("start",), f"must be >= 0, got {start}")
-    if duration <= 0.0:
-        raise check.error(where + ("duration",), f"must be > 0, got {duration}")
-    if ramp < 0.0:
-        raise check.error(where + ("ramp",), f"must be >= 0, got {ramp}")
+    start, duration, ramp = check.timing(raw, where)
     if ramp > duration / 2:
         raise check.error(where + ("ramp",),
                           f"{ramp} s is longer than half the duration ({duration} s / 2)")

@@ -146,14 +146,8 @@ def parse_joint_trajectory(raw, check, scenario_duration: float, q0) -> MultiSin
     freqs = tuple(check.number(f, where + ("frequencies", i)) for i, f in enumerate(freqs))
     if any(f <= 0.0 for f in freqs):
         raise check.error(where + ("frequencies",), f"must be > 0 [Hz], got {list(freqs)}")
-    start = check.number(raw["start"], where + ("start",))
-    duration = check.number(raw["duration"], where + ("duration",))
-    ramp = check.number(raw["ramp"], where + ("ramp",))
-    if start < 0.0:
-        raise check.error(where + ("start",), f"must be >= 0, got {start}")
-    if duration <= 0.0:
-        raise check.error(where + ("duration",), f"must be > 0, got {duration}")
-    if ramp < 0.0 or ramp > duration / 2:
+    start, duration, ramp = check.timing(raw, where)
+    if ramp > duration / 2:
         raise check.error(where + ("ramp",), f"must be in [0, duration / 2 = {duration / 2}], "
                                              f"got {ramp}")
     if start + duration > scenario_duration + 1e-9:
