@@ -45,6 +45,10 @@ impedance_controller:
     stale_joint_state_samples: 20
     # estimated force above which the controller yields no further (the wrench is scaled down to it) and reports (ISO/TS 15066 transient contact) [N]
     max_wrench_force: 150.0
+    # fastest change of the estimated force the controller follows (a faster step is followed as a ramp at this rate); 0: no bound. Default: 50x the fastest scripted push (~100 N/s) and 2x the fastest sample-to-sample change of any observer's estimate in the scenarios (~2200 N/s, noise included) [N/s] (read-only)
+    max_wrench_force_rate: 5000.0
+    # fastest change of the estimated torque about the TCP the controller follows; 0: no bound. Default: ~3x the fastest change of any observer's estimate in the scenarios (~350 Nm/s, noise included) [Nm/s] (read-only)
+    max_wrench_torque_rate: 1000.0
     # largest move of the equilibrium position taken at once [m] (read-only)
     max_equilibrium_step: 0.1
     # largest rotation of the equilibrium taken at once [rad] (read-only)
@@ -86,6 +90,8 @@ ekf_observer:
     mode: "lockstep"
     # node whose kp, kd, ki the EKF's model follows (read at start, then from /parameter_events); '' to use the default gains of core/params.py (read-only)
     controller_node: "/impedance_controller"
+    # realtime mode: process joint state k when the controller's reference of k arrives (it is published right after the command for k) instead of at once, so that in one process (bringup sets it) the filter never runs between a joint state and its command; the estimate comes later by the controller's cycle time. Ignored in lockstep (read-only)
+    process_on_reference: false
     # samples of the windowed NIS divergence test [samples] (read-only)
     nis_window: 100
     # false-alarm probability per window of the chi-square bound on the windowed NIS of a consistent filter [-] (read-only)
@@ -179,6 +185,8 @@ panda_sim:
     apply_wrench_duration: 0.0
     # realtime: consecutive cycles without a fresh command after which the plant raises communication_constraints_violation (brakes, ignores commands until ~/error_recovery) [cycles] (read-only)
     max_missed_cycles: 20
+    # distance inside libfranka's joint position limits at which the plant raises joint_position_limits_violation (brakes, ignores commands until ~/error_recovery; joint_velocity_violation above the velocity limits); 0: at the limits, as a Panda [rad] (read-only)
+    joint_limit_margin: 0.0
     # numpy .npz file written at shutdown with the per-cycle times of the plant (joint state published, command received, tick) (monotonic-clock ns, for `sensorless-impedance benchmark --graph`); '' for none (read-only)
     stats_file: ""
     # observers (topic prefixes) whose estimate of sample k the plant waits for in lockstep before stepping; empty entries are ignored, [''] waits for none (read-only)
@@ -200,3 +208,5 @@ recorder:
     compression: "zstd"
     # uncompressed size at which an MCAP chunk is closed and written (after a SIGKILL the file is readable up to the last chunk written; smaller loses less) [bytes] (read-only)
     chunk_size: 786432
+    # messages received and not yet written that the recorder holds (the default: 10 s of the graph's ~10 kHz, ~45 MB); when it is full new messages are dropped, counted per topic and reported [messages] (read-only)
+    queue_capacity: 100000

@@ -57,7 +57,10 @@ def _cmd_benchmark(args) -> int:
 
         result = run_graph_benchmark(seconds=60.0 if args.seconds is None else args.seconds,
                                      realtime_options=args.realtime_options,
-                                     bringup=not args.no_bringup, baseline=not args.no_baseline)
+                                     bringup=not args.no_bringup, baseline=not args.no_baseline,
+                                     sim_time=args.sim_time, keep=args.keep,
+                                     record=not args.no_recorder,
+                                     lockstep=not args.no_lockstep)
         print(json.dumps(result, indent=2) if args.json else format_graph_benchmark(result))
         return 0
     from .benchmark import format_benchmark, run_benchmark
@@ -148,6 +151,16 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--no-bringup", action="store_true", help="with --graph: skip the bringup run")
     b.add_argument("--no-baseline", action="store_true",
                    help="with --graph: skip the ping-pong baseline")
+    b.add_argument("--sim-time", action="store_true",
+                   help="with --graph: the nodes follow the plant's /clock (use_sim_time true, "
+                        "one more 1 kHz subscription per node); default: the wall clock, as "
+                        "on a robot")
+    b.add_argument("--no-lockstep", action="store_true",
+                   help="with --graph: skip the lockstep real-time-factor run")
+    b.add_argument("--no-recorder", action="store_true",
+                   help="with --graph: without the recorder (what recording costs)")
+    b.add_argument("--keep", default=None, metavar="DIR",
+                   help="with --graph: keep each run's timing files (.npz), logs and bag in DIR")
     b.set_defaults(func=_cmd_benchmark)
     f = sub.add_parser("params-file", help="print config/panda.yaml generated from the defaults")
     f.set_defaults(func=_cmd_params_file)

@@ -1,14 +1,22 @@
 """The 1 kHz deadline across processes, measured: ``sensorless-impedance benchmark --graph``.
 
-Three runs on this machine, one after the other, each with a ROS_DOMAIN_ID of its own (unique on
-the machine, held with a lock file as the tests do) and discovery confined to localhost:
+Four runs on this machine, one after the other, each with a ROS_DOMAIN_ID of its own (unique on
+the machine, held with a lock file as the tests do) and discovery confined to localhost. In the
+realtime runs the nodes use the wall clock (``use_sim_time`` false, as on a robot; ``sim_time``
+makes them follow the plant's /clock):
 
 1. the graph: panda_sim (``mode: realtime``), ekf_observer, impedance_controller and the recorder,
    each a separate process (the installed console scripts, as ``ros2 run`` starts them);
-2. ``bringup``: the same nodes (without the momentum observer) in one process;
+2. ``bringup``: the same nodes (without the momentum observer) in one process, the recorder in
+   its own (in the loop's process the recorder's ~10 kHz of callbacks and bag writes would
+   compete with the loop for the Python interpreter lock);
 3. the baseline: a bare rclpy ping-pong between two processes (``python -m
-   sensorless_impedance.graph_benchmark ping|pong``): a JointState sent at 1 kHz from a steady timer, answered at once with a
-   Float64MultiArray; the EventsExecutor and the realtime QoS, as the graph uses.
+   sensorless_impedance.graph_benchmark ping|pong``): a JointState sent at 1 kHz from a steady
+   timer, answered at once with a Float64MultiArray; the EventsExecutor and the realtime QoS,
+   as the graph uses;
+4. lockstep through DDS: panda_sim, impedance_controller and ekf_observer as three processes in
+   ``mode: lockstep`` (every sample waits for its command and estimate), 10 s simulated: the
+   real-time factor from the plant's joint-state publication times.
 
 Every figure comes from the processes' own timestamps (``time.monotonic_ns``, one clock for all
 the processes of the machine), written at shutdown to ``stats_file`` (.npz, see
@@ -255,7 +263,8 @@ def _params_file() -> str:
     return str(config_dir() / "panda.yaml")
 
 
-def _run_graph(tmp: Path, seconds: float, scenario: str, rt: str, one_process: bool) -> dict:
+def _run_graph(tmp: Path, seconds: float, scenario: str, rt: str, one_process: bool,
+               sim_time: bool = False, record: bool = True) -> dict:
     tag = "bringup" if one_process else "graph"
     folder = tmp / tag
     folder.mkdir()
@@ -263,23 +272,29 @@ def _run_graph(tmp: Path, seconds: float, scenario: str, rt: str, one_process: b
     with _Domain() as domain:
         procs = _Processes(_env(domain, rt), folder)
         base = ["--ros-args", "--params-file", _params_file()]
+        clock = f"use_sim_time:={'true' if sim_time else 'false'}"
         plant_p = ["mode:=realtime", f"scenario:={scenario}", f"duration:={seconds}",
                    "exit_when_done:=true", f"stats_file:={plant_stats}",
                    "max_missed_cycles:=1000000"]
-        ctrl_p = ["mode:=realtime", f"stats_file:={ctrl_stats}"]
+        ctrl_p = ["mode:=realtime", f"stats_file:={ctrl_stats}", clock]
+        ekf_p = ["mode:=realtime", clock]
         try:
+            # The recorder is its own process in both runs: in the loop's process its ~10 kHz
+            # of callbacks and bag writes would compete with the loop for the interpreter lock.
+            if record:
+                procs.start("recorder", [_exe("recorder"), *base, "-p",
+                                         f"output:={folder / 'bag'}", "-p", clock])
             if one_process:
-                argv = [_exe("bringup"), "--no-momentum", "--record", str(folder / "bag"), *base]
+                argv = [_exe("bringup"), "--no-momentum", *base]
                 for node, ps in (("panda_sim", plant_p), ("impedance_controller", ctrl_p),
-                                 ("ekf_observer", ["mode:=realtime"])):
+                                 ("ekf_observer", ekf_p)):
                     for p in ps:
                         argv += ["-p", f"{node}:{p}"]
                 procs.start("bringup", argv)
                 main = "bringup"
             else:
-                procs.start("recorder", [_exe("recorder"), *base, "-p",
-                                         f"output:={folder / 'bag'}"])
-                procs.start("ekf_observer", [_exe("ekf_observer"), *base, "-p", "mode:=realtime"])
+                procs.start("ekf_observer", [_exe("ekf_observer"), *base,
+                                             *(a for p in ekf_p for a in ("-p", p))])
                 procs.start("impedance_controller",
                             [_exe("impedance_controller"), *base,
                              *(a for p in ctrl_p for a in ("-p", p))])
@@ -296,6 +311,43 @@ def _run_graph(tmp: Path, seconds: float, scenario: str, rt: str, one_process: b
         figs = plant_figures(plant)
         figs.update(loop_figures(plant, ctrl))
     figs["cpu_share"] = procs.cpu_share(figs.pop("tick_window_ns"))
+    return figs
+
+
+def lockstep_figures(plant) -> dict:
+    """Real-time factor of a lockstep run from the plant's joint-state publication times."""
+    t = plant["js_pub"][:, 1]
+    wall = (t[-1] - t[0]) / 1e9 if t.size > 1 else math.nan
+    simulated = (t.size - 1) * NS_PER_SAMPLE / 1e9
+    steps = np.diff(t) / 1e3
+    return {"samples": int(t.size), "simulated_s": simulated, "wall_s": wall,
+            "real_time_factor": simulated / wall if wall > 0 else math.nan,
+            "sample_period_us": _pcts(np.diff(t), (50, 99)) if steps.size else _pcts([])}
+
+
+def _run_lockstep(tmp: Path, seconds: float, scenario: str, rt: str) -> dict:
+    """panda_sim (lockstep, waiting for the EKF's estimate of each sample), ekf_observer and
+    impedance_controller as three processes; ``seconds`` of simulated time."""
+    folder = tmp / "lockstep"
+    folder.mkdir()
+    plant_stats = folder / "plant.npz"
+    with _Domain() as domain:
+        procs = _Processes(_env(domain, rt), folder)
+        base = ["--ros-args", "--params-file", _params_file()]
+        try:
+            procs.start("ekf_observer", [_exe("ekf_observer"), *base])
+            procs.start("impedance_controller", [_exe("impedance_controller"), *base])
+            procs.start("panda_sim", [_exe("panda_sim"), *base, "-p", f"scenario:={scenario}",
+                                      "-p", f"duration:={seconds}", "-p", "exit_when_done:=true",
+                                      "-p", f"stats_file:={plant_stats}"])
+            if not procs.wait("panda_sim", _START_TIMEOUT_S + 20 * seconds):
+                raise RuntimeError(f"lockstep: panda_sim did not finish (logs in {folder})")
+        finally:
+            procs.stop()
+    with np.load(plant_stats) as plant:
+        figs = lockstep_figures(plant)
+        t = plant["js_pub"][:, 1]
+    figs["cpu_share"] = procs.cpu_share((int(t[0]), int(t[-1])))
     return figs
 
 
@@ -322,26 +374,43 @@ def _run_baseline(tmp: Path, seconds: float, rt: str) -> dict:
 
 def run_graph_benchmark(seconds: float = 60.0, scenario: str = "paper",
                         realtime_options: str = "gc,fifo", bringup: bool = True,
-                        baseline: bool = True) -> dict:
+                        baseline: bool = True, sim_time: bool = False,
+                        keep: str | Path | None = None, record: bool = True,
+                        lockstep: bool = True) -> dict:
     """Run the graph, bringup and the baseline for ``seconds`` of wall time each; the figures.
 
     ``realtime_options``: ``$SENSORLESS_IMPEDANCE_REALTIME`` of every process (see
-    :func:`~sensorless_impedance.nodes.runtime.apply_realtime_options`).
+    :func:`~sensorless_impedance.nodes.runtime.apply_realtime_options`). ``sim_time``: the
+    nodes other than the plant follow its /clock (``use_sim_time``); by default they use the
+    wall clock, as they would on a robot (realtime mode runs on the wall clock anyway).
+    ``keep``: a folder that keeps each run's timing files, logs and bag (default: deleted).
+    ``record``: run the recorder (off: to measure what recording costs). ``lockstep``: also
+    run the three nodes in lockstep mode as separate processes for ``min(seconds, 10)``
+    simulated seconds and report its real-time factor.
     """
     if not seconds > 0.0:
         raise ValueError(f"seconds must be positive, got {seconds!r}")
     with tempfile.TemporaryDirectory(prefix="graph_benchmark_") as tmp:
         tmp = Path(tmp)
-        runs = {"graph": _run_graph(tmp, seconds, scenario, realtime_options, False)}
+        if keep is not None:
+            tmp = Path(keep)
+            tmp.mkdir(parents=True, exist_ok=True)
+        runs = {"graph": _run_graph(tmp, seconds, scenario, realtime_options, False, sim_time,
+                                    record)}
         if bringup:
-            runs["bringup"] = _run_graph(tmp, seconds, scenario, realtime_options, True)
+            runs["bringup"] = _run_graph(tmp, seconds, scenario, realtime_options, True,
+                                         sim_time, record)
         if baseline:
             runs["baseline"] = _run_baseline(tmp, seconds, realtime_options)
+        if lockstep:
+            runs["lockstep"] = _run_lockstep(tmp, min(seconds, 10.0), scenario, realtime_options)
     g = runs["graph"]
     nan = math.nan
     return {
         "seconds": seconds,
         "realtime_options": realtime_options,
+        "sim_time": sim_time,
+        "record": record,
         "latency_p50_us": g["latency_us"]["p50"],
         "latency_p99_us": g["latency_us"]["p99"],
         "latency_p999_us": g["latency_us"]["p999"],
@@ -349,13 +418,25 @@ def run_graph_benchmark(seconds: float = 60.0, scenario: str = "paper",
         "min_success_rate": g["min_success_rate"],
         "baseline_latency_p99_us": runs.get("baseline", {}).get("latency_us", {}).get("p99", nan),
         "bringup_latency_p99_us": runs.get("bringup", {}).get("latency_us", {}).get("p99", nan),
+        "lockstep_real_time_factor": runs.get("lockstep", {}).get("real_time_factor", nan),
         "runs": runs,
     }
 
 
 def format_graph_benchmark(r: dict) -> str:
-    lines = [f"{r['seconds']:g} s per run, realtime options {r['realtime_options'] or 'none'!r}"]
+    lines = [f"{r['seconds']:g} s per run, realtime options {r['realtime_options'] or 'none'!r}, "
+             f"{'sim time (/clock)' if r.get('sim_time') else 'wall clock'} in the nodes"
+             + ("" if r.get("record", True) else ", no recorder")]
     for name, f in r["runs"].items():
+        if name == "lockstep":
+            p = f["sample_period_us"]
+            lines.append("lockstep (3 processes, through DDS):")
+            lines.append(f"  {f['simulated_s']:g} s simulated in {f['wall_s']:.2f} s: real-time "
+                         f"factor {f['real_time_factor']:.2f}; sample period p50 {p['p50']:.1f} "
+                         f"p99 {p['p99']:.1f} us")
+            lines.append("  CPU share (1 = one core): " + ", ".join(
+                f"{n} {v:.2f}" for n, v in f["cpu_share"].items()))
+            continue
         lat = f["latency_us"]
         lines.append(f"{name}:")
         if "period_us" in f:

@@ -16,8 +16,10 @@ from sensorless_impedance.core.rotations import log_so3
 from sensorless_impedance.core.safety import (
     EkfHealth,
     EquilibriumLimiter,
+    JointLimitMonitor,
     JointStateGate,
     WrenchGate,
+    WrenchRateLimiter,
     command_fault,
     is_spd,
     joint_limit_fault,
@@ -154,6 +156,114 @@ def test_limit_wrench_scales_down_to_the_force_limit():
     assert np.linalg.norm(out[:3]) == pytest.approx(150.0) and "300 N above" in reason
 
 
+#: The paper's joint PID gains (Kp, Kd, Ki), the package's defaults.
+PAPER_PID = ([1000.0, 1500.0, 1500.0, 1500.0, 400.0, 200.0, 150.0],
+             [32.0, 40.0, 30.0, 45.0, 20.0, 20.0, 10.0],
+             [15.0, 15.0, 20.0, 40.0, 40.0, 30.0, 40.0])
+
+
+def test_pid_stability_check_passes_the_paper_gains_and_names_an_unstable_joint():
+    from sensorless_impedance.core.position_controller import (
+        check_pid_stability,
+        joint_inertia_range,
+        pid_loop_spectral_radius,
+    )
+
+    low, high = joint_inertia_range()
+    assert np.all(low > 0.0) and np.all(high >= low)
+    assert low[6] < 0.01  # joint 7 moves the hand only: ~0.0067 kg m^2
+    kp, kd, ki = (np.array(g) for g in PAPER_PID)
+    check_pid_stability(kp, kd, ki, low, high, DT)
+    # Joint 7's derivative gain past dt kd / b = 2: refused, naming the joint and its gains.
+    bad_kd = kd.copy()
+    bad_kd[6] = 2.5 * low[6] / DT
+    with pytest.raises(ValueError, match=r"joint 7 \(panda_joint7\): kp 150, kd 16.7"):
+        check_pid_stability(kp, bad_kd, ki, low, high, DT)
+    # An integral gain the proportional and derivative ones cannot carry on joint 1's largest
+    # inertia (the continuous-time bound is ki < kp kd / b).
+    bad_ki = ki.copy()
+    bad_ki[0] = 2.0 * kp[0] * kd[0] / high[0]
+    with pytest.raises(ValueError, match=r"joint 1 .*ki 17568.7 .*inertia b = 3.643"):
+        check_pid_stability(kp, kd, bad_ki, low, high, DT)
+    bad_kp = kp.copy()
+    bad_kp[2] = -1.0
+    with pytest.raises(ValueError, match="kp: joint 3 has a negative gain"):
+        check_pid_stability(bad_kp, kd, ki, low, high, DT)
+    # The root test agrees with Jury's conditions of the PD loop (ki = 0), z^2 - (2 - a - c) z
+    # + 1 - a with a = dt kd / b, c = dt^2 kp / b: stable iff 0 < a < 2 and c < 4 - 2 a.
+    rng = np.random.default_rng(0)
+    for a, c in rng.uniform([0.01, 0.0], [2.5, 4.0], size=(200, 2)):
+        jury = a < 2.0 and c < 4.0 - 2.0 * a
+        if min(abs(a - 2.0), abs(c - 4.0 + 2.0 * a)) > 1e-6:
+            assert (pid_loop_spectral_radius(c / DT ** 2, a / DT, 0.0, 1.0, DT) < 1.0) == jury
+
+
+def test_wrench_rate_limiter_ramps_a_step_and_passes_a_push_exactly():
+    rate = WrenchRateLimiter(max_force_rate=5000.0, max_torque_rate=1000.0)
+    # A person's push (25 N over a 0.5 s raised-cosine ramp) with estimator-like noise passes
+    # unchanged: the very arrays, never limited.
+    rng = np.random.default_rng(0)
+    k = np.arange(600)
+    push = 25.0 * 0.5 * (1.0 - np.cos(np.pi * np.minimum(k / 500.0, 1.0)))
+    for f in push:
+        h = np.array([0.0, 0.0, -f, 0.0, 0.0, 0.0]) + rng.normal(0.0, [0.5] * 3 + [0.05] * 3)
+        out, reason = rate(h)
+        assert out is h and reason is None
+    assert rate.limited_samples == 0
+    # A 400 N step (scaled to 150 N first) is followed at 5 N and 1 Nm per 1 ms sample, in the
+    # step's direction; then exactly.
+    rate = WrenchRateLimiter(5000.0, 1000.0)
+    step = np.array([0.0, 300.0, -400.0, 0.0, 0.0, 20.0])
+    limited, _ = limit_wrench(step, 150.0)
+    outs = []
+    for _ in range(40):
+        out, reason = rate(limited)
+        outs.append(out.copy())
+    outs = np.array(outs)
+    dv = np.diff(np.vstack([np.zeros(6), outs]), axis=0)
+    assert np.linalg.norm(dv[:, :3], axis=1).max() == pytest.approx(5.0)
+    assert np.linalg.norm(dv[:, 3:], axis=1).max() <= 1.0 + 1e-12
+    direction = limited[:3] / np.linalg.norm(limited[:3])
+    np.testing.assert_allclose(outs[9, :3], 10 * 5.0 * direction)
+    np.testing.assert_array_equal(outs[-1], limited)  # 150 N reached at the 30th sample,
+    assert reason is None and rate.episodes == 1 and rate.limited_samples == 29  # a last 5 N
+    assert "force changing at" in rate.reason and "5000 N/s" in rate.reason
+    off = WrenchRateLimiter(0.0, 0.0)  # 0: no bound
+    assert off(limited)[0] is limited and off.limited_samples == 0
+    with pytest.raises(ValueError, match="rates must be"):
+        WrenchRateLimiter(-1.0, 0.0)
+
+
+def test_joint_limit_monitor_trips_and_lets_a_recovered_joint_back_in_only():
+    from sensorless_impedance.core.conventions import Q_MAX, Q_MIN, QD_MAX
+
+    monitor = JointLimitMonitor(margin=0.0)
+    zero = np.zeros(7)
+    assert monitor.check(Q_READY, zero) is None
+    q = Q_READY.copy()
+    q[6] = Q_MAX[6] + 0.01
+    assert monitor.check(q, zero) == joint_limit_fault(q, zero)
+    assert monitor.check(q, zero).startswith("joint_position_limits_violation: joint 7")
+    q[6], q[3] = Q_READY[6], Q_MIN[3] - 0.02
+    assert monitor.check(q, zero).startswith("joint_position_limits_violation: joint 4")
+    qd = zero.copy()
+    qd[1] = 1.01 * QD_MAX[1]
+    assert monitor.check(Q_READY, qd).startswith("joint_velocity_violation: joint 2")
+    assert JointLimitMonitor(margin=0.1).check(
+        np.where(np.arange(7) == 6, Q_MAX - 0.05, Q_READY), zero) is not None
+    # Recovered at q (joint 4 0.02 rad past its lower limit): it may stay, not go further out
+    # (by more than the 1 mrad slack), and once back inside the nominal limit is in force.
+    monitor.recover(q)
+    assert monitor.check(q, zero) is None
+    further = q.copy()
+    further[3] -= 0.002
+    assert "further out" in monitor.check(further, zero)
+    inside = q.copy()
+    inside[3] = Q_MIN[3] + 0.05
+    assert monitor.check(inside, zero) is None
+    assert monitor.low[3] == Q_MIN[3] and monitor.check(q, zero) is not None
+
+
 # --------------------------------------------------------------------------------------------
 # Graph tests
 # --------------------------------------------------------------------------------------------
@@ -221,6 +331,9 @@ def test_bad_commands_are_held_or_saturated_and_never_applied(ros_context, execu
         applied.append(sim.plant.tau_applied.copy())
 
     sim.plant.step = recording_step
+    # The saturated commands spin joint 5 past its velocity limit within ~50 ms: the limit
+    # reflex (its own test below) would brake and ignore the commands this test is about.
+    sim.joint_limits.check = lambda q, qd: None
     fake = FaultyController(ros_context, commands)
     nodes.add(sim, fake)
     assert spin_until(executor, lambda: sim.done, timeout_s=60.0), f"stuck at {sim.k}"
@@ -281,9 +394,10 @@ def test_bad_joint_states_are_refused_and_reordered_names_mapped(ros_context, ex
     plant.joint_state(1, q1[:6], qd1, np.zeros(7))                        # wrong length
     plant.joint_state(1, q1, qd1, names=JOINT_NAMES[:6] + ("joint_x",))   # wrong names
     plant.joint_state(1, q1, qd1, names=())                               # no names
+    plant.pub_js.publish(b"\x00\x01\x00\x00\x40\x42\x0f")                  # truncated CDR
     plant.joint_state(1, q1[perm], qd1[perm], names=[JOINT_NAMES[i] for i in perm])  # mapped
     plant.joint_state(0, q0, qd0)                                         # stamp backwards
-    expected = {"finite": 1, "length": 1, "names": 2, "stamp": 1}
+    expected = {"finite": 1, "length": 1, "names": 2, "stamp": 1, "malformed": 1}
     assert spin_until(executor, lambda: dict(controller.gate.rejected) == expected
                       and dict(observer.gate.rejected) == expected
                       and len(plant.commands) == 2, timeout_s=10.0), \
@@ -417,6 +531,9 @@ BAD_FILES = {
                               "measurement_noise_position[0]: 0.0 is below the minimum"),
     "does_not_parse": ("impedance_controller", "impedance_controller", "k_pc: [1.0\n  x: : :",
                        "near line 3"),
+    "unstable_pid": ("impedance_controller", "impedance_controller",
+                     "kd: [32.0, 40.0, 30.0, 45.0, 20.0, 20.0, 30.0]",
+                     "joint PID of joint 7 (panda_joint7): kp 150, kd 30, ki 40"),
 }
 
 
@@ -529,6 +646,211 @@ def test_estimated_force_above_the_limit_stops_yielding(ros_context, executor, n
     z = np.array(poses)
     # The compliant frame yields 150 N / K, not 400 N / K (the limit is crossed at sample 400).
     assert z[1400:].mean() - z[:100].mean() == pytest.approx(-150.0 / k_z, rel=0.05)
+
+
+def test_unstable_pid_gains_are_refused_at_run_time_naming_the_joint(ros_context, executor,
+                                                                     nodes):
+    from rclpy.parameter_client import AsyncParameterClient
+
+    controller = ImpedanceControllerNode(context=ros_context,
+                                         parameter_overrides=_params(wrench_topic=""))
+    probe = Node("pid_probe", context=ros_context)
+    nodes.add(controller, probe)
+    client = AsyncParameterClient(probe, "impedance_controller")
+    assert spin_until(executor, client.services_are_ready, timeout_s=10.0)
+    kp, kd, ki = PAPER_PID
+    unstable = [  # (values, the joint and gains named)
+        ({"kd": kd[:6] + [30.0]}, "joint 7 (panda_joint7): kp 150, kd 30, ki 40"),  # dt kd/b 4.5
+        # ki above kp kd / b on joint 1's largest inertia (3.6 kg m^2): one change of two gains.
+        ({"kp": [10.0] + kp[1:], "ki": [1000.0] + ki[1:]},
+         "joint 1 (panda_joint1): kp 10, kd 32, ki 1000"),
+    ]
+    for values, named in unstable:
+        future = client.set_parameters_atomically(
+            [Parameter(k, value=v) for k, v in values.items()])
+        assert spin_until(executor, future.done, timeout_s=10.0)
+        result = future.result().result
+        assert not result.successful, values
+        assert f"joint PID of {named} make the 1000 Hz position loop unstable" in result.reason, \
+            result.reason
+    # The old values stay, and the paper's gains (in force) are accepted.
+    for name, value in zip(("kp", "kd", "ki"), PAPER_PID):
+        assert list(controller.get_parameter(name).value) == value
+        assert list(getattr(controller.params.active.core, name)) == value
+    future = client.set_parameters([Parameter("kd", value=kd[:6] + [12.0])])
+    assert spin_until(executor, future.done, timeout_s=10.0)
+    assert future.result().results[0].successful
+
+
+class LimitPusher(Node):
+    """A joint PD controller (the plant compensates gravity) answering joint state k with
+    ``torque(k, q, qd)``; it keeps joint state ``pause_at`` unanswered (the lockstep plant waits)
+    until :meth:`release`."""
+
+    KP = np.array([600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 20.0])  # [Nm/rad]
+    KD = np.array([50.0, 50.0, 50.0, 50.0, 30.0, 25.0, 2.0])  # [Nm s/rad]
+
+    def __init__(self, context, torque, pause_at=None):
+        super().__init__("limit_pusher", context=context)
+        self.torque, self.pause_at = torque, pause_at
+        self.k = 0
+        self.paused = None
+        self._pub = self.create_publisher(Float64MultiArray, Topics.EFFORT_COMMAND, STREAM)
+        self.create_subscription(JointState, Topics.JOINT_STATES, self._on_js, STREAM)
+
+    @staticmethod
+    def pd(target, q, qd):
+        return LimitPusher.KP * (target - q) - LimitPusher.KD * qd
+
+    def _on_js(self, msg):
+        sample = (self.k, np.array(msg.position), np.array(msg.velocity))
+        self.k += 1
+        if sample[0] == self.pause_at:
+            self.paused = sample
+            return
+        self._answer(*sample)
+
+    def _answer(self, k, q, qd):
+        out = Float64MultiArray()
+        out.data = [float(v) for v in self.torque(k, q, qd)]
+        self._pub.publish(out)
+
+    def release(self):
+        sample, self.paused = self.paused, None
+        self._answer(*sample)
+
+
+@pytest.mark.parametrize("limit", ["position", "velocity"])
+def test_joint_limit_reflex_brakes_reports_and_needs_recovery(limit, ros_context, executor,
+                                                              nodes, tmp_path):
+    """Joint 7 driven into its position limit (at 0.5 rad/s) or past its velocity limit (a
+    1.5 Nm step): the plant raises the reflex, brakes and ignores the commands that go on
+    pushing, reports it on /panda_sim/status, and after ~/error_recovery follows the commands
+    again (here: back to the start)."""
+    from std_msgs.msg import String
+    from std_srvs.srv import Trigger
+
+    from sensorless_impedance.core.conventions import Q_MAX, QD_MAX
+
+    n, pause_at = 1500, 1000
+    q0 = Q_READY.copy()
+    if limit == "position":
+        q0[6] = 2.6  # [rad], 0.3 rad from the limit
+    scenario = tmp_path / "limit.yaml"
+    scenario.write_text(f"name: limit\nduration: {n * DT}\nevents: []\n"
+                        f"initial_configuration: {q0.tolist()}\n")
+    recovered = [False]
+
+    def torque(k, q, qd):
+        target = q0.copy()
+        if recovered[0]:
+            return LimitPusher.pd(target, q, qd)  # back to the start
+        if limit == "position":
+            target[6] = min(q0[6] + 0.5 * k * DT, Q_MAX[6] + 0.3)
+            return LimitPusher.pd(target, q, qd)
+        tau = LimitPusher.pd(target, q, qd)
+        tau[6] = 1.5  # [Nm]: joint 7 (0.0067 kg m^2) passes 2.61 rad/s within ~15 ms
+        return tau
+
+    sim = PandaSim(context=ros_context, parameter_overrides=_params(
+        scenario=str(scenario), lockstep_observers=[""], gravity_compensation=True,
+        autostart=False))
+    pusher = LimitPusher(ros_context, torque, pause_at=pause_at)
+    probe = Node("reflex_probe", context=ros_context)
+    status = []
+    probe.create_subscription(String, "/panda_sim/status", lambda m: status.append(m.data),
+                              qos.STATUS)
+    recovery = probe.create_client(Trigger, "/panda_sim/error_recovery")
+    states, step = [], sim.plant.step
+
+    def recording_step(tau, h):
+        step(tau, h)
+        states.append((sim.plant.q.copy(), sim.plant.qd.copy(), sim.reflex is not None))
+
+    sim.plant.step = recording_step
+    nodes.add(sim, pusher, probe)
+    # /panda_sim/status keeps only its last message: start once the probe has the first.
+    assert spin_until(executor, lambda: status == ["ok"] and sim._connected(), timeout_s=10.0)
+    sim.start()
+    assert spin_until(executor, lambda: pusher.paused is not None, timeout_s=60.0), sim.k
+    assert spin_until(executor, lambda: len(status) == 2, timeout_s=10.0), status
+    reflex = sim.reflex
+    name = "joint_position_limits_violation" if limit == "position" \
+        else "joint_velocity_violation"
+    assert status == ["ok", reflex] and reflex.startswith(f"{name}: joint 7 at ")
+    assert "braking, commands ignored until ~/error_recovery" in reflex
+    q = np.array([s[0] for s in states])
+    qd = np.array([s[1] for s in states])
+    braking = np.array([s[2] for s in states])
+    k_reflex = int(np.argmax(braking))  # the first step taken with the brake
+    assert not braking[:k_reflex].any() and braking[k_reflex:].all()
+    assert sim.ignored_commands == pause_at - k_reflex  # every command since, consumed
+    if limit == "position":
+        assert 0.4 < k_reflex * DT < 0.8  # 0.3 rad at 0.5 rad/s, plus the PD's lag
+        assert q[:, 6].max() - Q_MAX[6] < 2e-3  # [rad]: nothing moves further past the limit
+    else:
+        assert k_reflex < 30 and np.abs(q[:, 6] - q0[6]).max() < 0.1
+        assert np.abs(qd[k_reflex - 1, 6]) > QD_MAX[6]
+    # Held: still at the brake's position, at rest, while the pusher keeps pushing.
+    q_hold = q[k_reflex - 1]
+    assert np.abs(q[k_reflex + 200:] - q_hold).max() < 0.01  # [rad]
+    assert np.abs(qd[-100:]).max() < 1e-3  # [rad/s]
+
+    future = recovery.call_async(Trigger.Request())
+    assert spin_until(executor, future.done, timeout_s=10.0)
+    assert future.result().success and name in future.result().message
+    assert sim.reflex is None
+    recovered[0] = True
+    pusher.release()
+    assert spin_until(executor, lambda: sim.done and status[-1] == "ok", timeout_s=60.0)
+    assert len(status) == 3 and sim.reflex is None
+    q = np.array([s[0] for s in states])
+    np.testing.assert_allclose(q[-1], q0, atol=0.01)  # followed the commands back in
+    assert np.all(q[:, 6] <= Q_MAX[6] + 2e-3)
+
+
+@pytest.mark.parametrize("bounded", [True, False])
+def test_wrench_step_is_followed_at_a_bounded_rate(bounded, ros_context, executor, nodes):
+    """A 400 N step of the estimate after a person's push: with the rate bound (default) the TCP
+    yields the force limit's 150 N / K and no further; without it (rates 0) the arm jumps. The
+    push before it, noise included, reaches the impedance law unchanged, bit for bit."""
+    n, k_step = 1600, 1000
+    rng = np.random.default_rng(0)
+    noise = rng.normal(0.0, [0.5] * 3 + [0.05] * 3, size=(n, 6))  # [N, Nm], estimator-like
+
+    def wrench(k):
+        s = min(1.0, max(0.0, (k - 100) / 300))  # 25 N push, 0.3 s raised-cosine onset
+        push = np.array([0.0, 0.0, -25.0, 0.0, 0.0, 0.0]) * 0.5 * (1.0 - np.cos(np.pi * s))
+        step = np.array([0.0, 0.0, -400.0, 0.0, 0.0, 0.0]) * (k >= k_step)
+        return push + step + noise[k]
+
+    sim = PandaSim(context=ros_context, parameter_overrides=_params(
+        scenario="none", duration=n * DT, lockstep_observers=[""]))
+    off = {} if bounded else {"max_wrench_force_rate": 0.0, "max_wrench_torque_rate": 0.0}
+    controller = ImpedanceControllerNode(context=ros_context, parameter_overrides=sim_time()
+                                         + _params(wrench_topic="/fake_observer/wrench", **off))
+    fake = FakeObserver(ros_context, wrench)
+    used, z = [], []  # the wrench the impedance law got, the TCP height
+    core_step = controller.controller.step
+    controller.controller.step = lambda q, qd, h: (used.append(h.copy()), core_step(q, qd, h))[1]
+    controller.create_subscription(PoseStamped, Topics.CURRENT_POSE,
+                                   lambda m: z.append(m.pose.position.z), STREAM)
+    nodes.add(sim, controller, fake)
+    assert spin_until(executor, lambda: sim.done and len(z) == n, timeout_s=60.0), sim.k
+    used, z = np.array(used), np.array(z)
+    # The push (k <= k_step uses the estimate of k - 1 < k_step): unchanged.
+    np.testing.assert_array_equal(used[1:k_step + 1], [wrench(k) for k in range(k_step)])
+    rate = controller.wrench_rate_limiter
+    k_z = make_config("controller").stiffness[2]
+    yielded = z[k_step - 100:k_step].mean() - z[k_step:].min()  # [m] from the 25 N push on
+    if bounded:
+        assert rate.episodes == 1 and rate.limited_samples < 40  # 125 N more at 5 N a sample
+        assert "5000 N/s" in rate.reason
+        assert np.abs(np.diff(used[:, :3], axis=0)).max() <= 5.0 + 1e-9  # [N] per sample
+        assert yielded == pytest.approx((150.0 - 25.0) / k_z, rel=0.1)  # to the limit: no jump
+    else:
+        assert rate.limited_samples == 0
+        assert yielded > 3.0 * (150.0 - 25.0) / k_z, yielded  # the arm jumps
 
 
 # --------------------------------------------------------------------------------------------

@@ -165,3 +165,80 @@ def test_graph_benchmark_reports_finite_figures(tmp_path):
         assert 0.0 <= r[key] <= 1.0, key
     for run in r["runs"].values():
         assert run["cpu_share"] and all(v >= 0.0 for v in run["cpu_share"].values())
+
+
+def _free_motion(seconds: float):
+    """The core plant under the core controller in free motion, no observer: per sample the
+    joint state (CDR bytes, the plant's) and the controller's reference (CDR bytes)."""
+    from sensorless_impedance.core import cdr
+    from sensorless_impedance.core.controller import ImpedanceController
+    from sensorless_impedance.core.conventions import DT, JOINT_NAMES, Q_READY
+    from sensorless_impedance.core.params import make_config
+    from sensorless_impedance.core.plant import PandaPlant
+    from sensorless_impedance.core.robot_model import RobotModel
+
+    plant = PandaPlant(make_config("plant"), DT)
+    plant.reset(np.array(Q_READY))
+    ctrl = ImpedanceController(RobotModel(), make_config("controller"), DT)
+    js_enc, ref_enc = cdr.JointStateEncoder(JOINT_NAMES), cdr.Float64MultiArrayEncoder(21)
+    for k in range(int(round(seconds / DT))):
+        q, qd, effort = plant.measure()
+        if k == 0:
+            ctrl.reset(q)
+        tau = ctrl.step(q, qd, np.zeros(6))
+        yield js_enc.encode(k * 1_000_000, q, qd, effort), ref_enc.encode(ctrl.reference())
+        plant.step(tau, np.zeros(6))
+
+
+def _observer(ros_context, deferred: bool):
+    from rclpy.parameter import Parameter
+
+    from sensorless_impedance.nodes.ekf_observer import ObserverNode
+
+    return ObserverNode(context=ros_context, parameter_overrides=[
+        Parameter("mode", value="realtime"), Parameter("controller_node", value=""),
+        Parameter("process_on_reference", value=deferred)])
+
+
+@pytest.mark.parametrize("deferred", [False, True])
+def test_an_ekf_started_after_the_controller_estimates_no_phantom_torque(ros_context, deferred):
+    """Realtime: the EKF joins 1.5 s after the controller (whose PID integrates q since its own
+    start). Its int q is taken from the reference, so in free motion the estimate stays near
+    zero; with int q = dt q (a fresh start) Ki times the missed integral, ~300 Nm on joint 4,
+    would be the estimate."""
+    ekf = _observer(ros_context, deferred)
+    try:
+        estimates = []
+        for k, (js, ref) in enumerate(_free_motion(1.8)):
+            if k < 1500:
+                continue  # the observer is not running yet
+            ekf._on_joint_state(js)
+            ekf._on_reference(ref)
+            if ekf.ekf.initialized:
+                estimates.append(ekf.ekf.tau_ext.copy())
+        assert len(estimates) > 250
+        worst = np.abs(np.array(estimates[-100:])).max()
+        assert worst < 0.5, f"phantom external torque {worst:.3g} Nm"
+    finally:
+        ekf.destroy_node()
+
+
+def test_processing_on_the_reference_gives_the_same_estimates_later(ros_context):
+    """``process_on_reference``: joint state k waits for the reference of k (it is published
+    right after the command) and is then processed with the reference of k-1, as without it."""
+    at_once, deferred = _observer(ros_context, False), _observer(ros_context, True)
+    try:
+        for k, (js, ref) in enumerate(_free_motion(0.3)):
+            for node in (at_once, deferred):
+                node._on_joint_state(js)
+            # k waits for its reference (a joint state before any reference is dropped)
+            assert deferred.cycles == max(0, at_once.cycles - 1)
+            for node in (at_once, deferred):
+                node._on_reference(ref)
+            assert deferred.cycles == at_once.cycles
+            if at_once.ekf.initialized:
+                np.testing.assert_array_equal(deferred.ekf.x, at_once.ekf.x)
+        assert at_once.cycles > 250
+    finally:
+        at_once.destroy_node()
+        deferred.destroy_node()

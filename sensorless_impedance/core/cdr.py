@@ -509,18 +509,23 @@ class PoseStampedEncoder:
 
 
 class Float64MultiArrayEncoder:
-    """std_msgs/msg/Float64MultiArray of a fixed length, layout with no dims and data_offset 0.
+    """std_msgs/msg/Float64MultiArray of a fixed length and layout (data_offset 0).
 
     Args:
         length: number of values of every message.
+        dims: layout.dim as (label, size, stride) tuples (default: none).
     """
 
-    def __init__(self, length: int) -> None:
+    def __init__(self, length: int, dims: Sequence[tuple[str, int, int]] = ()) -> None:
         if length < 0:
             raise ValueError(f"length must be >= 0, got {length}")
         self.length = length
         b = _Builder()
-        b.u32(0)  # layout.dim: empty
+        b.u32(len(dims))  # layout.dim
+        for i, (label, size, stride) in enumerate(dims):
+            b.string(label, f"layout.dim[{i}].label")
+            b.u32(size)
+            b.u32(stride)
         b.u32(0)  # layout.data_offset
         b.u32(length)
         if length:
@@ -530,6 +535,26 @@ class Float64MultiArrayEncoder:
     def encode(self, data: ArrayLike) -> bytes:
         """One message of ``data`` (length,)."""
         return self._head + _f64_bytes(data, self.length, "data")
+
+
+class Float64MultiArrayDecoder:
+    """Decodes std_msgs/msg/Float64MultiArray, fast for what ``Float64MultiArrayEncoder(length)``
+    writes (no dims, data_offset 0, ``length`` values: one byte comparison and one view); any
+    other message through :func:`decode_float64_multi_array` (non-strict), so a message of
+    another length decodes too (the caller checks the length) and a malformed one raises
+    ``ValueError``."""
+
+    def __init__(self, length: int) -> None:
+        self.length = length
+        self._head = Float64MultiArrayEncoder(length)._head
+        self._length = len(self._head) + 8 * length
+
+    def decode(self, data: bytes) -> np.ndarray:
+        """The values (a read-only view into ``data``)."""
+        n = len(self._head)
+        if len(data) >= self._length and data[:n] == self._head:
+            return np.frombuffer(data, _F64, self.length, n)
+        return decode_float64_multi_array(data, strict=False).data
 
 
 def encode_clock(stamp_ns: int) -> bytes:
@@ -687,6 +712,47 @@ def decode_joint_state(data: bytes, *, strict: bool = True) -> JointStateMsg:
     return JointStateMsg(stamp_ns, frame_id, names, position, velocity, effort)
 
 
+class JointStateDecoder:
+    """Decodes sensor_msgs/msg/JointState, fast for the layout a given encoder writes.
+
+    A message whose bytes after the stamp are those of ``JointStateEncoder(names, frame_id)``
+    with all three arrays present (the same frame, names, counts and padding) is read with one
+    byte comparison and three array views (about 2 us against ~15 us for
+    :func:`decode_joint_state`); its ``names`` is then this decoder's tuple itself, so a check
+    of the names against it is an identity test. Any other message goes through
+    :func:`decode_joint_state` (non-strict: a subscriber may get bytes after the message), so
+    every valid JointState decodes and a malformed one raises ``ValueError`` as there.
+    """
+
+    def __init__(self, names: Sequence[str], frame_id: str = "") -> None:
+        self.names: tuple[str, ...] = tuple(names)
+        self.frame_id = frame_id
+        n = len(self.names)
+        segs = JointStateEncoder(self.names, frame_id)._segments_for((True, True, True))
+        head = len(ENCAPSULATION) + _STAMP.size
+        self._n = n
+        self._head = head
+        self._pattern = segs[0]
+        self._pos = head + len(segs[0])
+        self._vel = self._pos + 8 * n + len(segs[1])
+        self._eff = self._vel + 8 * n + len(segs[2])
+        self._length = self._eff + 8 * n + len(segs[3])
+        self._segs = ((self._pos + 8 * n, segs[1]), (self._vel + 8 * n, segs[2]))
+
+    def decode(self, data: bytes) -> JointStateMsg:
+        """The message (arrays are read-only views into ``data``)."""
+        if (len(data) >= self._length and data[:2] == ENCAPSULATION[:2]
+                and data[self._head:self._pos] == self._pattern
+                and all(data[i:i + len(s)] == s for i, s in self._segs)):
+            n = self._n
+            sec, nanosec = _STAMP.unpack_from(data, len(ENCAPSULATION))
+            return JointStateMsg(sec * _NS_PER_S + nanosec, self.frame_id, self.names,
+                                 np.frombuffer(data, _F64, n, self._pos),
+                                 np.frombuffer(data, _F64, n, self._vel),
+                                 np.frombuffer(data, _F64, n, self._eff))
+        return decode_joint_state(data, strict=False)
+
+
 def decode_wrench_stamped(data: bytes, *, strict: bool = True) -> WrenchStampedMsg:
     """Decode a geometry_msgs/msg/WrenchStamped (``strict``: no trailing bytes allowed)."""
     r = _Reader(data, MsgType.WRENCH_STAMPED)
@@ -696,6 +762,28 @@ def decode_wrench_stamped(data: bytes, *, strict: bool = True) -> WrenchStampedM
     torque = r.f64(3, "wrench.torque")
     r.finish(strict)
     return WrenchStampedMsg(stamp_ns, frame_id, force, torque)
+
+
+class WrenchStampedDecoder:
+    """Decodes geometry_msgs/msg/WrenchStamped, fast for the frame ``frame_id`` (one byte
+    comparison and one view); any other message through :func:`decode_wrench_stamped`
+    (non-strict), so every valid message decodes and a malformed one raises ``ValueError``."""
+
+    def __init__(self, frame_id: str) -> None:
+        self.frame_id = frame_id
+        self._tail = _header_tail(frame_id)
+        self._head = len(ENCAPSULATION) + _STAMP.size
+        self._data = self._head + len(self._tail)
+        self._length = self._data + 48
+
+    def decode(self, data: bytes) -> WrenchStampedMsg:
+        if (len(data) >= self._length and data[:2] == ENCAPSULATION[:2]
+                and data[self._head:self._data] == self._tail):
+            sec, nanosec = _STAMP.unpack_from(data, len(ENCAPSULATION))
+            values = np.frombuffer(data, _F64, 6, self._data)
+            return WrenchStampedMsg(sec * _NS_PER_S + nanosec, self.frame_id, values[:3],
+                                    values[3:])
+        return decode_wrench_stamped(data, strict=False)
 
 
 def decode_pose_stamped(data: bytes, *, strict: bool = True) -> PoseStampedMsg:
@@ -728,6 +816,16 @@ def decode_clock(data: bytes, *, strict: bool = True) -> int:
     stamp_ns = r.stamp("clock")
     r.finish(strict)
     return stamp_ns
+
+
+def header_stamp(data: bytes) -> int:
+    """``header.stamp`` [ns] of a serialized message whose first field is a std_msgs/Header
+    (JointState, WrenchStamped, PoseStamped), without decoding the rest."""
+    if len(data) < len(ENCAPSULATION) + _STAMP.size or data[:2] != ENCAPSULATION[:2]:
+        raise ValueError(f"not a CDR little-endian message with a header: {len(data)} bytes "
+                         f"starting {bytes(data[:4]).hex(' ')}")
+    sec, nanosec = _STAMP.unpack_from(data, len(ENCAPSULATION))
+    return sec * _NS_PER_S + nanosec
 
 
 #: Decoder per supported type.

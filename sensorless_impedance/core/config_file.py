@@ -120,6 +120,16 @@ NODE_ONLY_PARAMS: dict[str, tuple[ParamSpec, ...]] = {
                   "estimated force above which the controller yields no further (the wrench "
                   "is scaled down to it) and reports (ISO/TS 15066 transient contact) [N]",
                   1.0, 1e4),
+        ParamSpec("max_wrench_force_rate", 5000.0,
+                  "fastest change of the estimated force the controller follows (a faster step "
+                  "is followed as a ramp at this rate); 0: no bound. Default: 50x the fastest "
+                  "scripted push (~100 N/s) and 2x the fastest sample-to-sample change of any "
+                  "observer's estimate in the scenarios (~2200 N/s, noise included) [N/s]",
+                  0.0, 1e7, read_only=True),
+        ParamSpec("max_wrench_torque_rate", 1000.0,
+                  "fastest change of the estimated torque about the TCP the controller follows; "
+                  "0: no bound. Default: ~3x the fastest change of any observer's estimate in "
+                  "the scenarios (~350 Nm/s, noise included) [Nm/s]", 0.0, 1e6, read_only=True),
         ParamSpec("max_equilibrium_step", 0.1,
                   "largest move of the equilibrium position taken at once [m]", 0.0, 10.0,
                   read_only=True),
@@ -145,6 +155,12 @@ NODE_ONLY_PARAMS: dict[str, tuple[ParamSpec, ...]] = {
                   "node whose kp, kd, ki the EKF's model follows (read at start, then from "
                   "/parameter_events); '' to use the default gains of core/params.py",
                   read_only=True),
+        ParamSpec("process_on_reference", False,
+                  "realtime mode: process joint state k when the controller's reference of k "
+                  "arrives (it is published right after the command for k) instead of at once, "
+                  "so that in one process (bringup sets it) the filter never runs between a "
+                  "joint state and its command; the estimate comes later by the controller's "
+                  "cycle time. Ignored in lockstep", read_only=True),
         *_nis_specs(),
     ),
     "ekf_commanded_torque_observer": (
@@ -176,6 +192,11 @@ NODE_ONLY_PARAMS: dict[str, tuple[ParamSpec, ...]] = {
                   "realtime: consecutive cycles without a fresh command after which the plant "
                   "raises communication_constraints_violation (brakes, ignores commands until "
                   "~/error_recovery) [cycles]", 1, 1000000, read_only=True),
+        ParamSpec("joint_limit_margin", 0.0,
+                  "distance inside libfranka's joint position limits at which the plant raises "
+                  "joint_position_limits_violation (brakes, ignores commands until "
+                  "~/error_recovery; joint_velocity_violation above the velocity limits); 0: at "
+                  "the limits, as a Panda [rad]", 0.0, 0.5, read_only=True),
         _stats_file("the per-cycle times of the plant (joint state published, command "
                     "received, tick)"),
         StringListSpec("lockstep_observers", (OBSERVER_PREFIX["ekf"],),
@@ -202,6 +223,10 @@ NODE_ONLY_PARAMS: dict[str, tuple[ParamSpec, ...]] = {
                   "uncompressed size at which an MCAP chunk is closed and written (after a "
                   "SIGKILL the file is readable up to the last chunk written; smaller loses less) "
                   "[bytes]", 1024, 1 << 30, read_only=True),
+        ParamSpec("queue_capacity", 100_000,
+                  "messages received and not yet written that the recorder holds (the default: "
+                  "10 s of the graph's ~10 kHz, ~45 MB); when it is full new messages are dropped, "
+                  "counted per topic and reported [messages]", 1, 100_000_000, read_only=True),
     ),
 }
 

@@ -369,3 +369,75 @@ def franka_limits(tau, tau_prev, tau_max, max_step):
             torque_hit = True
         out[i] = v
     return out, rate_hit, torque_hit
+
+
+@njit(cache=True)
+def quaternion_xyzw(R, out):
+    """Unit quaternion [x, y, z, w] (w >= 0) of the rotation matrix R (3, 3) into ``out`` (4,);
+    the formula of :func:`.rotations.quaternion_xyzw_from_matrix`."""
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    if tr > 0.0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        out[0] = (R[2, 1] - R[1, 2]) / s
+        out[1] = (R[0, 2] - R[2, 0]) / s
+        out[2] = (R[1, 0] - R[0, 1]) / s
+        out[3] = 0.25 * s
+    else:
+        i = 0
+        if R[1, 1] > R[i, i]:
+            i = 1
+        if R[2, 2] > R[i, i]:
+            i = 2
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * math.sqrt(1.0 + R[i, i] - R[j, j] - R[k, k])
+        out[i] = 0.25 * s
+        out[j] = (R[j, i] + R[i, j]) / s
+        out[k] = (R[k, i] + R[i, k]) / s
+        out[3] = (R[k, j] - R[j, k]) / s
+    if out[3] < 0.0:
+        for m in range(4):
+            out[m] = -out[m]
+    return out
+
+
+@njit(cache=True)
+def outside_limits(q, qd, low, high, qd_max):
+    """Whether any q[i] is outside [low[i], high[i]] or any |qd[i]| > qd_max[i] (the plant's
+    joint limit check, :class:`.safety.JointLimitMonitor`)."""
+    for i in range(q.shape[0]):
+        if q[i] < low[i] or q[i] > high[i] or abs(qd[i]) > qd_max[i]:
+            return True
+    return False
+
+
+@njit(cache=True)
+def is_spd(P, rel_tol):
+    """Whether P (n, n) is finite, symmetric to ``rel_tol`` relative to max |P| (at least 1) and
+    positive-definite (a Cholesky factorisation succeeds)."""
+    n = P.shape[0]
+    scale = 1.0
+    for i in range(n):
+        for j in range(n):
+            v = P[i, j]
+            if not math.isfinite(v):
+                return False
+            scale = max(scale, abs(v))
+    tol = rel_tol * scale
+    for i in range(n):
+        for j in range(i):
+            if abs(P[i, j] - P[j, i]) > tol:
+                return False
+    L = np.zeros((n, n))
+    for j in range(n):
+        s = P[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if not s > 0.0:
+            return False
+        L[j, j] = math.sqrt(s)
+        for i in range(j + 1, n):
+            t = P[i, j]
+            for k in range(j):
+                t -= L[i, k] * L[j, k]
+            L[i, j] = t / L[j, j]
+    return True

@@ -184,9 +184,12 @@ class PandaPlant:
         self.n_torque_limited += torque_hit
         return out
 
-    #: Brake gains per joint, franka_example_controllers' joint impedance: [Nm/rad], [Nm s/rad].
+    #: Brake gains per joint, franka_example_controllers' joint impedance: [Nm/rad], [Nm s/rad],
+    #: but joint 7's damping 15 -> 5: on the simulated hand's 0.0067 kg m^2 (no rotor inertia)
+    #: dt D / b = 2.2 > 2 made the brake chatter (qd sign flipping every sample, ~0.05 rad/s,
+    #: bounded only by the torque-rate limit); 5 gives 0.75.
     BRAKE_STIFFNESS = np.array([600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0])
-    BRAKE_DAMPING = np.array([50.0, 50.0, 50.0, 50.0, 30.0, 25.0, 15.0])
+    BRAKE_DAMPING = np.array([50.0, 50.0, 50.0, 50.0, 30.0, 25.0, 5.0])
 
     def brake_torque(self, q_hold: np.ndarray) -> np.ndarray:
         """The torque (7,) [Nm] of a brake: a stiff, strongly damped hold of q_hold (7,) [rad],

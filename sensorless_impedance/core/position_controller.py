@@ -16,9 +16,11 @@ first sample, as the EKF's does (see :mod:`.ekf`).
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
-from .conventions import N_JOINTS, TAU_MAX, TAU_RATE_MAX
+from .conventions import N_JOINTS, Q_MAX, Q_MIN, Q_READY, TAU_MAX, TAU_RATE_MAX
 from . import kernels
 from .params import ControllerConfig
 from .robot_model import RobotModel
@@ -83,6 +85,8 @@ class PositionController:
         c = self.config
         m = self.model
         p, R = m.forward_kinematics(q)
+        #: TCP pose of the measured q (base frame) of the last step: for the node's current_pose.
+        self.p_meas, self.R_meas = p, R
         J = m.jacobian(self.ref[N_JOINTS:2 * N_JOINTS])
         kernels.clik_pid(self.ref, self.meas, q, qd, p_c, R_c, twist_c, p, R, J, self._gains,
                          c.k_pc, c.k_null, self.q_null, c.pinv_damping, self.dt, self.e_pc,
@@ -96,3 +100,95 @@ class PositionController:
                                         self.started)
         self.started = True
         return self.tau
+
+
+# --- stability of the joint PID loop -----------------------------------------------------------
+
+def pid_loop_matrices(kp, kd, ki, inertia, dt: float) -> np.ndarray:
+    """Transition matrices (..., 3, 3) of the joint PID loop, one per joint and inertia.
+
+    With the dynamics compensated, joint i obeys b qdd = tau_PID (b a diagonal entry of B(q)
+    [kg m^2]), integrated by the plant's semi-implicit Euler. The PID of :func:`.kernels.clik_pid`
+    at sample k uses the measured qd_k, q_k and iq_k = iq_{k-1} + dt q_k, so about a still
+    reference the state x = [qd, q, iq] evolves as
+
+        qd+ = qd - dt/b (kd qd + kp q + ki iq),  q+ = q + dt qd+,  iq+ = iq + dt q+
+
+    (the EKF's transition, :func:`.kernels.ekf_transition`). ``kp``, ``kd``, ``ki``, ``inertia``
+    broadcast against each other (e.g. (7,) gains and (n, 7) inertias give (n, 7, 3, 3)).
+    """
+    kp, kd, ki, b = np.broadcast_arrays(*(np.asarray(v, dtype=float)
+                                          for v in (kp, kd, ki, inertia)))
+    row = np.stack([1.0 - dt * kd / b, -dt * kp / b, -dt * ki / b], axis=-1)  # d qd+ / d x
+    A = np.zeros(b.shape + (3, 3))
+    A[..., 0, :] = row
+    A[..., 1, :] = dt * row
+    A[..., 1, 1] += 1.0
+    A[..., 2, :] = dt * A[..., 1, :]
+    A[..., 2, 2] += 1.0
+    return A
+
+
+def pid_loop_spectral_radius(kp, kd, ki, inertia, dt: float) -> np.ndarray:
+    """Largest root magnitude (broadcast shape) of the closed joint PID loop of
+    :func:`pid_loop_matrices`; < 1 iff the loop is asymptotically stable. With ki = 0 the
+    integral is not in the loop (its open integrator, a root at 1, is left out)."""
+    A = pid_loop_matrices(kp, kd, ki, inertia, dt)
+    full = np.abs(np.linalg.eigvals(A)).max(axis=-1)
+    pd = np.abs(np.linalg.eigvals(A[..., :2, :2])).max(axis=-1)
+    return np.where(np.broadcast_to(np.asarray(ki, dtype=float), full.shape) == 0.0, pd, full)
+
+
+def joint_inertia_range(armature=(0.0,) * N_JOINTS, n: int = 64, seed: int = 0
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds (b_min, b_max) (7,) each [kg m^2] of the diagonal of B(q) (the model's, with
+    ``armature`` on its diagonal) over the ready pose and ``n`` configurations drawn uniformly
+    within the joint limits (seeded: the same bounds every call). Cached per armature."""
+    return _joint_inertia_range(tuple(float(a) for a in np.broadcast_to(armature, (N_JOINTS,))),
+                                int(n), int(seed))
+
+
+@functools.lru_cache(maxsize=8)
+def _joint_inertia_range(armature: tuple, n: int, seed: int):
+    model = RobotModel(armature=np.array(armature))
+    rng = np.random.default_rng(seed)
+    qs = np.vstack([Q_READY, Q_MIN + (Q_MAX - Q_MIN) * rng.random((n, N_JOINTS))])
+    diag = np.array([np.diag(model.mass_matrix(q)) for q in qs])
+    low, high = diag.min(axis=0), diag.max(axis=0)
+    low.setflags(write=False)
+    high.setflags(write=False)
+    return low, high
+
+
+def check_pid_stability(kp, kd, ki, inertia_low, inertia_high, dt: float,
+                        n_points: int = 8) -> None:
+    """Refuse joint PID gains (7,) each (kp [Nm/rad], kd [Nm s/rad], ki [Nm/(rad s)]) that are
+    negative or make the discrete loop of :func:`pid_loop_matrices` unstable (a root on or
+    outside the unit circle) for some joint inertia in [inertia_low, inertia_high] (7,) [kg m^2]
+    (checked at ``n_points`` geometrically spaced inertias per joint, the bounds included: a
+    small inertia bounds the derivative and proportional gains, a large one the integral gain).
+
+    Raises:
+        ValueError: naming the joint, its gains and the inertia at which the loop fails.
+    """
+    gains = {"kp": np.asarray(kp, dtype=float), "kd": np.asarray(kd, dtype=float),
+             "ki": np.asarray(ki, dtype=float)}
+    for name, g in gains.items():
+        if g.shape != (N_JOINTS,) or not np.all(np.isfinite(g)):
+            raise ValueError(f"{name}: expected {N_JOINTS} finite gains, got {g.tolist()}")
+        if np.any(g < 0.0):
+            j = int(np.flatnonzero(g < 0.0)[0])
+            raise ValueError(f"{name}: joint {j + 1} has a negative gain {g[j]:g}")
+    low = np.asarray(inertia_low, dtype=float)
+    high = np.asarray(inertia_high, dtype=float)
+    b = np.geomspace(low, high, n_points)  # (n_points, 7)
+    rho = pid_loop_spectral_radius(gains["kp"], gains["kd"], gains["ki"], b, dt)
+    bad = rho >= 1.0
+    if bad.any():
+        i, j = (int(v) for v in np.argwhere(bad)[np.argmax(rho[bad])])
+        raise ValueError(
+            f"joint PID of joint {j + 1} (panda_joint{j + 1}): kp {gains['kp'][j]:g}, kd "
+            f"{gains['kd'][j]:g}, ki {gains['ki'][j]:g} make the {1 / dt:g} Hz position loop "
+            f"unstable at the joint inertia b = {b[i, j]:.4g} kg m^2 (largest root magnitude "
+            f"{rho[i, j]:.4g} >= 1, dt kd / b = {dt * gains['kd'][j] / b[i, j]:.3g}, which "
+            f"must be < 2; inertias checked [{low[j]:.4g}, {high[j]:.4g}] kg m^2)")

@@ -9,6 +9,10 @@
   linearly so the command does not jump.
 - :class:`EkfHealth`: a windowed NIS (chi-square) test of an EKF and the check that its covariance
   stays symmetric positive-definite, with the recovery of each.
+- :func:`limit_wrench`, :class:`WrenchRateLimiter`: the magnitude and the rate of change of the
+  wrench the impedance law yields to.
+- :func:`joint_limit_fault`, :class:`JointLimitMonitor`: the plant's joint position and velocity
+  limit reflexes.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ from statistics import NormalDist
 
 import numpy as np
 
+from . import kernels
 from .conventions import DT, JOINT_NAMES, N_JOINTS, Q_MAX, Q_MIN, QD_MAX
 from .rotations import exp_so3, log_so3
 
@@ -40,7 +45,8 @@ class JointStateGate:
 
     Attributes:
         last_stamp_ns: stamp of the last accepted sample (None before one).
-        rejected: Counter reason kind -> samples refused ('length', 'finite', 'names', 'stamp').
+        rejected: Counter reason kind -> samples refused ('malformed', 'length', 'finite', 'names',
+            'stamp').
         last_reason: the reason of the last refusal ('' if none).
     """
 
@@ -56,13 +62,25 @@ class JointStateGate:
         self.rejected[kind] += 1
         self.last_reason = reason
 
+    def check_message(self, decoder, data: bytes):
+        """:meth:`check` of a serialized JointState (CDR bytes), decoded by ``decoder`` (a
+        :class:`~.cdr.JointStateDecoder`); a message that does not decode is refused as
+        'malformed' with the decoder's reason."""
+        try:
+            m = decoder.decode(data)
+        except ValueError as e:
+            self._refuse("malformed", f"malformed message: {e}")
+            return None
+        return self.check(m.names, m.position, m.velocity, m.effort, m.stamp_ns)
+
     def check(self, names, position, velocity, effort, stamp_ns: int):
         """(q, qd, effort) (7,) each in URDF order, or None (then :attr:`last_reason` says why).
 
         ``names`` is the message's joint names (all 7 panda joints, any order); ``effort`` may be
         empty unless ``need_effort``.
         """
-        names = tuple(names)
+        if names is not self._names:
+            names = tuple(names)
         if names != self._names:
             if len(names) != N_JOINTS or set(names) != set(JOINT_NAMES):
                 missing = sorted(set(JOINT_NAMES) - set(names))
@@ -80,10 +98,11 @@ class JointStateGate:
             self._refuse("length", f"{len(position)} positions, {len(velocity)} velocities, "
                          f"{n_eff} efforts (expected {N_JOINTS})")
             return None
-        q = np.asarray(position, dtype=float)
-        qd = np.asarray(velocity, dtype=float)
-        tau = np.asarray(effort, dtype=float) if n_eff else np.zeros(N_JOINTS)
-        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd)) and np.all(np.isfinite(tau))):
+        # Copies: the caller's arrays may be read-only views into a message's bytes.
+        q = np.array(position, dtype=float)
+        qd = np.array(velocity, dtype=float)
+        tau = np.array(effort, dtype=float) if n_eff else np.zeros(N_JOINTS)
+        if not (np.isfinite(q).all() and np.isfinite(qd).all() and np.isfinite(tau).all()):
             self._refuse("finite", "not finite")
             return None
         if self.last_stamp_ns is not None and stamp_ns <= self.last_stamp_ns:
@@ -157,16 +176,12 @@ def chi2_quantile(p: float, dof: int) -> float:
 
 
 def is_spd(P: np.ndarray) -> bool:
-    """Whether P is finite, symmetric (to 1e-9 relative) and positive-definite."""
-    if not np.all(np.isfinite(P)):
+    """Whether P is finite, symmetric (to 1e-9 relative) and positive-definite (a compiled
+    check: ~3 us for the EKF's 28 x 28 against ~15 us with NumPy's Cholesky)."""
+    P = np.asarray(P, dtype=float)
+    if P.ndim != 2 or P.shape[0] != P.shape[1]:
         return False
-    if np.abs(P - P.T).max() > 1e-9 * max(1.0, float(np.abs(P).max())):
-        return False
-    try:
-        np.linalg.cholesky(P)
-    except np.linalg.LinAlgError:
-        return False
-    return True
+    return bool(kernels.is_spd(P, 1e-9))
 
 
 class EkfHealth:
@@ -312,11 +327,143 @@ def limit_wrench(h: np.ndarray, max_force: float) -> tuple[np.ndarray, str | Non
                                  "not yielding further")
 
 
+class WrenchRateLimiter:
+    """A bound on how fast the wrench the impedance law yields to may change.
+
+    Each call moves the output toward the input h by at most ``max_force_rate dt`` in force and
+    ``max_torque_rate dt`` in torque (Euclidean norms of the change, its direction kept), so a
+    sudden step of the estimate (an estimator glitch, a collision) is followed as a ramp and the
+    compliant frame does not jump; a change within both bounds passes exactly. The output starts
+    at zero (the controller's wrench of its first sample).
+
+    Args:
+        max_force_rate: [N/s]; 0 for no bound.
+        max_torque_rate: [Nm/s]; 0 for no bound.
+        dt: sample period [s].
+
+    Attributes:
+        limited: whether the last call was rate-limited.
+        limited_samples: calls that were rate-limited.
+        episodes: transitions into rate limiting.
+        reason: why the current (or last) episode limits ('' before one).
+    """
+
+    def __init__(self, max_force_rate: float, max_torque_rate: float, dt: float = DT):
+        if max_force_rate < 0.0 or max_torque_rate < 0.0 or dt <= 0.0:
+            raise ValueError(f"WrenchRateLimiter: rates must be >= 0 and dt > 0, got "
+                             f"{max_force_rate}, {max_torque_rate}, {dt}")
+        self.max_force_rate, self.max_torque_rate = float(max_force_rate), float(max_torque_rate)
+        self._steps = (max_force_rate * dt, max_torque_rate * dt)  # [N], [Nm] per sample
+        self._dt = dt
+        self._out = np.zeros(6)
+        self._d = np.zeros(6)
+        self.limited = False
+        self.limited_samples = 0
+        self.episodes = 0
+        self.reason = ""
+
+    def reset(self) -> None:
+        """Output back to zero, no episode in progress."""
+        self._out[:] = 0.0
+        self.limited = False
+
+    def __call__(self, h: np.ndarray) -> tuple[np.ndarray, str | None]:
+        """The wrench to use (6,) [N, Nm] for the input ``h`` (6,), and the reason it differs
+        (None when h passed unchanged; then h itself). The returned array is the limiter's own
+        buffer when limited: read it before the next call."""
+        d = np.subtract(h, self._out, out=self._d)
+        limited = False
+        for i, step in zip((0, 3), self._steps):
+            if step <= 0.0:
+                continue
+            n2 = d.item(i) ** 2 + d.item(i + 1) ** 2 + d.item(i + 2) ** 2
+            if n2 > step * step:
+                if not self.limited and not limited:
+                    what = ("force", "N/s", self.max_force_rate) if i == 0 \
+                        else ("torque", "Nm/s", self.max_torque_rate)
+                    self.reason = (f"estimated {what[0]} changing at "
+                                   f"{math.sqrt(n2) / self._dt:.4g} {what[1]}, above the bound "
+                                   f"{what[2]:g} {what[1]}: followed at that rate")
+                d[i:i + 3] *= step / math.sqrt(n2)
+                limited = True
+        if not limited:
+            self._out[:] = h
+            self.limited = False
+            return h, None
+        self._out += d
+        if not self.limited:
+            self.episodes += 1
+        self.limited = True
+        self.limited_samples += 1
+        return self._out, self.reason
+
+
+class JointLimitMonitor:
+    """The check behind the plant's joint limit reflexes, cheap enough for every sample: a joint
+    beyond [Q_MIN + margin, Q_MAX - margin] (libfranka's limits) trips
+    joint_position_limits_violation, one faster than QD_MAX joint_velocity_violation.
+
+    A reflex leaves the arm braked where it stopped, possibly past a limit. After
+    :meth:`recover` a joint past its limit may stay there and move back inside, not further out
+    (by more than ``slack``), as a Panda then allows only motion toward the inside: that joint's
+    bound is relaxed to its position at recovery and follows it inward back to the nominal one.
+
+    Args:
+        margin: distance inside libfranka's position limits at which the reflex trips [rad].
+        slack: how far past its position at recovery a joint beyond its limit may move [rad].
+
+    Attributes:
+        low, high: position bounds in force (7,) [rad].
+    """
+
+    def __init__(self, margin: float = 0.0, slack: float = 1e-3):
+        self.margin = float(margin)
+        self.slack = float(slack)
+        self._low0 = Q_MIN + self.margin
+        self._high0 = Q_MAX - self.margin
+        self.low = self._low0.copy()
+        self.high = self._high0.copy()
+        self._relaxed = False
+
+    def check(self, q: np.ndarray, qd: np.ndarray) -> str | None:
+        """The reflex (its libfranka name and the joint) the state q (7,) [rad], qd (7,)
+        [rad/s] trips, or None."""
+        if self._relaxed:
+            self._follow(q)
+        if not kernels.outside_limits(q, qd, self.low, self.high, QD_MAX):  # ~1 us
+            return None
+        return self._reason(q, qd)
+
+    def recover(self, q: np.ndarray) -> None:
+        """Error recovery at q (7,) [rad]: joints past a limit may stay there (see above)."""
+        np.minimum(self._low0, q - self.slack, out=self.low)
+        np.maximum(self._high0, q + self.slack, out=self.high)
+        self._relaxed = bool(np.any(self.low < self._low0) or np.any(self.high > self._high0))
+
+    def _follow(self, q: np.ndarray) -> None:
+        np.maximum(self.low, np.minimum(q - self.slack, self._low0), out=self.low)
+        np.minimum(self.high, np.maximum(q + self.slack, self._high0), out=self.high)
+        self._relaxed = bool(np.any(self.low < self._low0) or np.any(self.high > self._high0))
+
+    def _reason(self, q: np.ndarray, qd: np.ndarray) -> str:
+        out = np.flatnonzero((q < self.low) | (q > self.high))
+        if out.size:
+            j = int(out[0])
+            bound = self.low[j] if q[j] < self.low[j] else self.high[j]
+            relaxed = not (bound == self._low0[j] or bound == self._high0[j])
+            further = f"; further out than {bound:.4f} rad held at the recovery" if relaxed else ""
+            return (f"joint_position_limits_violation: joint {j + 1} at {q[j]:.4f} rad "
+                    f"(limits [{Q_MIN[j]:g}, {Q_MAX[j]:g}] rad, margin {self.margin:g}{further})")
+        j = int(np.flatnonzero(np.abs(qd) > QD_MAX)[0])
+        return (f"joint_velocity_violation: joint {j + 1} at {qd[j]:.4f} rad/s "
+                f"(limit {QD_MAX[j]:g} rad/s)")
+
+
 def joint_limit_fault(q: np.ndarray, qd: np.ndarray, margin: float = 0.0) -> str | None:
     """Why the state (q (7,) [rad], qd (7,) [rad/s]) violates the Panda's joint limits
     (libfranka's Q_MIN, Q_MAX, QD_MAX, less ``margin`` [rad] on positions), or None. The reasons
     are named after libfranka's reflexes (joint_position_limits_violation,
-    joint_velocity_violation). Not yet wired into panda_sim (see the README's Faults)."""
+    joint_velocity_violation); panda_sim checks every sample with :class:`JointLimitMonitor`."""
     low = np.flatnonzero(q < Q_MIN + margin)
     high = np.flatnonzero(q > Q_MAX - margin)
     if low.size or high.size:

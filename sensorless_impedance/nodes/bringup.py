@@ -5,8 +5,10 @@ the simulated graph.
     bringup --ros-args --params-file config/panda.yaml -p panda_sim:scenario:=push_hold
     bringup --record results/bag --ros-args --params-file config/panda.yaml
 
-The nodes read their sections of the params file by name. All but panda_sim use the plant's
-/clock (``use_sim_time`` true). With ``exit_when_done`` on panda_sim the process ends (and the
+The nodes read their sections of the params file by name. In lockstep mode all but panda_sim
+use the plant's /clock (``use_sim_time`` forced true); in realtime mode each node's
+``use_sim_time`` is what its parameters say (e.g. ``-p impedance_controller:use_sim_time:=false``
+for the wall clock, as on a robot). With ``exit_when_done`` on panda_sim the process ends (and the
 bag is closed) when the run's duration is reached; otherwise on Ctrl-C or SIGTERM.
 """
 
@@ -42,12 +44,22 @@ def make_graph(*, momentum: bool = True, commanded_torque_ekf: bool = False,
         kwargs: for every node (e.g. ``context``).
     """
     overrides = overrides or {}
+    plant = PandaSim(parameter_overrides=[Parameter(k, value=v) for k, v in
+                                          overrides.get("panda_sim", {}).items()], **kwargs)
+    # Lockstep: every node follows the plant's /clock. Realtime: the plant runs on the wall
+    # clock, and each node's use_sim_time is what its parameters say (the graph benchmark sets
+    # it false: one 1 kHz /clock subscription less per node).
+    lockstep = plant.mode == "lockstep"
 
-    def params(name: str, sim_clock: bool = True) -> list[Parameter]:
+    def params(name: str) -> list[Parameter]:
         given = [Parameter(k, value=v) for k, v in overrides.get(name, {}).items()]
-        return (sim_time() if sim_clock else []) + given
+        if not lockstep and name == "ekf_observer":
+            # One executor: the EKF waits for the controller's reference (right after its
+            # command), so it never runs between a joint state and its command.
+            given.insert(0, Parameter("process_on_reference", value=True))
+        return (sim_time() if lockstep else []) + given
 
-    nodes = [PandaSim(parameter_overrides=params("panda_sim", False), **kwargs),
+    nodes = [plant,
              ImpedanceControllerNode(parameter_overrides=params("impedance_controller"),
                                      **kwargs),
              ObserverNode("ekf_observer", parameter_overrides=params("ekf_observer"), **kwargs)]

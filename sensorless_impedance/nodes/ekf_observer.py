@@ -24,7 +24,8 @@ header.stamp:
   |innovation of q| [rad], NIS [-]], labelled in layout.dim), published right after the estimate.
 
 The paper's EKF processes joint state k with the reference of sample k-1: in lockstep it takes
-the references in order (one per joint state, reliable), in realtime the newest one. With a
+the references in order (one per joint state, reliable), in realtime the newest one. A filter
+that starts after the controller (realtime) takes its int q from the reference's int q_d. With a
 calibration, its estimate is corrected by the controller's compensation error
 (core.observers.CompensationResidual), for which it also reads the controller's armature and
 compensation switches. The momentum observer and the commanded-torque EKF take the effort of the
@@ -33,7 +34,6 @@ joint state (the torque applied over the last period) instead.
 
 from __future__ import annotations
 
-import array
 from collections import deque
 
 import numpy as np
@@ -45,8 +45,9 @@ from rclpy.node import Node
 from rclpy.parameter import parameter_value_to_python
 from rclpy.parameter_client import AsyncParameterClient
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+from std_msgs.msg import Float64MultiArray
 
+from sensorless_impedance.core import cdr
 from sensorless_impedance.core.config_file import NODE_GROUPS, NODE_ONLY_PARAMS, node_specs
 from sensorless_impedance.core.controller import jacobian_transpose_pinv
 from sensorless_impedance.core.conventions import (
@@ -55,6 +56,7 @@ from sensorless_impedance.core.conventions import (
     JOINT_NAMES,
     N_JOINTS,
     OBSERVER_PREFIX,
+    Q_READY,
     Topics,
 )
 from sensorless_impedance.core.ekf import PaperEKF
@@ -67,7 +69,7 @@ from sensorless_impedance.core.safety import EkfHealth, JointStateGate
 
 from . import qos
 from .parameters import ParameterSet, descriptor
-from .runtime import parse_args, run, stamp_to_ns
+from .runtime import FastLogger, Throttle, parse_args, run
 
 NODE = "ekf_observer"
 #: config/panda.yaml section (= topic prefix) and core group of each observer kind.
@@ -81,15 +83,8 @@ _CONTROLLER_SPECS = {s.name: s for s in CONTROLLER_SPECS}
 _PID_SPECS = {n: _CONTROLLER_SPECS[n] for n in PID_NAMES}
 _DT_NS = int(round(DT * 1e9))
 _SERVICE_POLL_S = 0.05  # wall-clock period of the look for the controller's parameters [s]
-
-
-def _f64(values: np.ndarray) -> array.array:
-    return array.array("d", np.ascontiguousarray(values, dtype=float).tobytes())
-
-
-def _as_array(values) -> np.ndarray:
-    return np.frombuffer(values, dtype=float) if isinstance(values, array.array) \
-        else np.asarray(values, dtype=float)
+#: layout.dim of the diagnostics message.
+DIAGNOSTICS_DIMS = (("innovation_norm_qd,innovation_norm_q,nis", 3, 3),)
 
 
 def _absolute(name: str) -> str:
@@ -101,6 +96,8 @@ class ObserverNode(Node):
 
     def __init__(self, node_name: str = NODE, **kwargs):
         super().__init__(node_name, **kwargs)
+        #: The node's logger without rclpy's per-call frame inspection (runtime.FastLogger).
+        self.log = FastLogger(self.get_logger())
         default_kind = next((k for k, v in SECTION.items() if v == self.get_name()), "ekf")
         kind_spec = next(s for s in NODE_ONLY_PARAMS[SECTION[default_kind]] if s.name == "observer")
         self.declare_parameter("observer", kind_spec.default, descriptor(kind_spec))
@@ -130,6 +127,9 @@ class ObserverNode(Node):
         self.cycles = 0
         #: Checks of the joint states (refusals counted by reason).
         self.gate = JointStateGate(need_effort=kind != "ekf")
+        #: Realtime, paper EKF: joint state k is processed when the reference of k arrives.
+        self._deferred = (kind == "ekf" and self.mode == "realtime"
+                          and settings.node["process_on_reference"])
 
         self.ekf: PaperEKF | None = None
         self.ekf_commanded: CommandedTorqueEKF | None = None
@@ -143,12 +143,20 @@ class ObserverNode(Node):
             self._setup_diagnostics(stream)
         else:
             self.momentum = MomentumObserver(self.model, cfg.k_o, DT)
-        self.create_subscription(JointState, Topics.JOINT_STATES, self._on_joint_state, stream)
-
-        self._tau_msg = JointState()
-        self._tau_msg.name = list(JOINT_NAMES)
-        self._wrench_msg = WrenchStamped()
-        self._wrench_msg.header.frame_id = BASE_FRAME
+        # The 1 kHz streams travel as CDR bytes (raw=True, and bytes published): rclpy's
+        # conversion between its message objects and C structs costs 10-30 us per message here.
+        self.create_subscription(JointState, Topics.JOINT_STATES, self._on_joint_state, stream,
+                                 raw=True)
+        self._warm_up(cfg)
+        self._js_decoder = cdr.JointStateDecoder(JOINT_NAMES)
+        self._tau_encoder = cdr.JointStateEncoder(JOINT_NAMES)
+        self._wrench_encoder = cdr.WrenchStampedEncoder(BASE_FRAME)
+        #: Log throttles (one line per second at most from the 1 kHz path).
+        self._say_refused = Throttle()
+        self._say_health = Throttle()
+        #: References that did not decode or had the wrong length, and why the last one.
+        self.refused_references = 0
+        self.last_reference_fault = ""
 
     # --- set-up ---------------------------------------------------------------------------
     def _setup_ekf(self, cfg, controller_node: str, stream) -> None:
@@ -161,7 +169,9 @@ class ObserverNode(Node):
         self._pid_from_events: set[str] = set()
         self.ekf = PaperEKF(self.model, cfg, tuple(self._pid[n] for n in PID_NAMES), DT)
         self._setup_diagnostics(stream)
-        self.create_subscription(Float64MultiArray, Topics.REFERENCE, self._on_reference, stream)
+        self.create_subscription(Float64MultiArray, Topics.REFERENCE, self._on_reference, stream,
+                                 raw=True)
+        self._ref_decoder = cdr.Float64MultiArrayDecoder(3 * N_JOINTS)
         self.controller_node = _absolute(controller_node)
         if not self.controller_node:
             self._set_controller(make_config("controller"))
@@ -174,6 +184,25 @@ class ObserverNode(Node):
                 _SERVICE_POLL_S, self._request_gains, clock=Clock(clock_type=ClockType.STEADY_TIME))
             self._gains_request = None
 
+    def _warm_up(self, cfg) -> None:
+        """A few steps of a throwaway observer (and its health check), before the loop: numba loads (or compiles) each kernel at its first call, 0.2-0.5 s in all, which must not
+        fall in the first cycles of the loop (in realtime mode the plant would hold an old
+        command for hundreds of cycles)."""
+        q, z = np.array(Q_READY), np.zeros(N_JOINTS)
+        if self.ekf is not None or self.ekf_commanded is not None:
+            kf = PaperEKF(self.model, cfg, tuple(self._pid[n] for n in PID_NAMES), DT) \
+                if self.ekf is not None else CommandedTorqueEKF(self.model, cfg, DT)
+            u = np.concatenate((z, q, z)) if self.ekf is not None else z
+            health = EkfHealth()
+            for _ in range(3):
+                kf.step(z, q, u)
+                health.check(kf, z, q)
+        else:
+            observer = MomentumObserver(self.model, self.momentum.k_o, DT)
+            for _ in range(2):
+                observer.step(*momentum_terms(self.model, q, z), z)
+        jacobian_transpose_pinv(self.model.jacobian(q)) @ z
+
     def _setup_diagnostics(self, stream) -> None:
         opts = self.params.active.node
         #: The filter's health monitor (core.safety.EkfHealth).
@@ -183,9 +212,8 @@ class ObserverNode(Node):
         self._pub_diag = self.create_publisher(Float64MultiArray,
                                                Topics.diagnostics(self.prefix), stream)
         self.published[Topics.diagnostics(self.prefix)] = 0
-        self._diag_msg = Float64MultiArray()
-        self._diag_msg.layout.dim = [MultiArrayDimension(
-            label="innovation_norm_qd,innovation_norm_q,nis", size=3, stride=3)]
+        self._diag_encoder = cdr.Float64MultiArrayEncoder(3, DIAGNOSTICS_DIMS)
+        self._diag = np.zeros(3)
 
     def _set_controller(self, config) -> None:
         """The controller's configuration is known: its compensation error model, if needed."""
@@ -203,7 +231,7 @@ class ObserverNode(Node):
         try:
             values = future.result().values
         except Exception as e:  # noqa: BLE001 (a failed service call: ask again)
-            self.get_logger().warning(f"reading the PID gains of {self.controller_node} failed: "
+            self.log.warning(f"reading the PID gains of {self.controller_node} failed: "
                                       f"{e!r}; retrying")
             self._gains_request = None
             return
@@ -211,7 +239,7 @@ class ObserverNode(Node):
         try:
             config = make_config("controller", given, where=self.controller_node)
         except ValueError as e:
-            self.get_logger().error(f"the parameters of {self.controller_node} are not usable: {e}")
+            self.log.error(f"the parameters of {self.controller_node} are not usable: {e}")
             return
         self._gains_timer.cancel()
         self._set_controller(config)
@@ -220,7 +248,7 @@ class ObserverNode(Node):
                 continue  # a change announced since is newer
             self._set_gain(name, given[name])
         self.gains_known = True
-        self.get_logger().info(f"PID gains of {self.controller_node}: "
+        self.log.info(f"PID gains of {self.controller_node}: "
                                + ", ".join(f"{n} {self._pending_or_active(n).tolist()}"
                                            for n in PID_NAMES))
         self._try_process()
@@ -232,7 +260,7 @@ class ObserverNode(Node):
         try:
             gains = np.array(_PID_SPECS[name].validate(value))
         except ValueError as e:
-            self.get_logger().error(f"ignoring {self.controller_node}'s {e}")
+            self.log.error(f"ignoring {self.controller_node}'s {e}")
             return
         (self._pid_pending if into is None else into)[name] = gains
 
@@ -254,39 +282,68 @@ class ObserverNode(Node):
             self._pid_changes.append((stamp, change))
 
     # --- inputs ---------------------------------------------------------------------------
-    def _on_reference(self, msg: Float64MultiArray) -> None:
-        if len(msg.data) != 3 * N_JOINTS:
-            self.get_logger().warning(f"ignoring a reference of {len(msg.data)} values "
-                                      f"(expected {3 * N_JOINTS})", throttle_duration_sec=1.0)
+    def _on_reference(self, data: bytes) -> None:
+        try:
+            u = self._ref_decoder.decode(data)
+            if u.size != 3 * N_JOINTS:
+                raise ValueError(f"{u.size} values (expected {3 * N_JOINTS})")
+            if not np.isfinite(u).all():
+                raise ValueError("not finite")
+        except ValueError as e:
+            self.refused_references += 1
+            self.last_reference_fault = str(e)
+            if self._say_refused():
+                self.log.warning(f"reference refused ({self.refused_references} so "
+                                          f"far): {e}")
             return
-        u = _as_array(msg.data).copy()
+        u = u.copy()
         if self.mode == "realtime":
+            if self._deferred and self._js and self._refs:
+                # This is (normally) the reference of the pending joint state k, published right
+                # after its command: process k now, with the reference of k-1.
+                self._process_pending(self._refs[0])
             self._refs.clear()
         self._refs.append(u)
-        self._try_process()
+        if not self._deferred:
+            self._try_process()
 
-    def _on_joint_state(self, msg: JointState) -> None:
-        sample = self.gate.check(msg.name, msg.position, msg.velocity, msg.effort,
-                                 stamp_to_ns(msg.header.stamp))
+    def _on_joint_state(self, data: bytes) -> None:
+        sample = self.gate.check_message(self._js_decoder, data)
         if sample is None:
-            self.get_logger().warning(
-                f"joint state refused ({sum(self.gate.rejected.values())} so far), keeping the "
-                f"last valid state: {self.gate.last_reason}", throttle_duration_sec=1.0)
+            if self._say_refused():
+                self.log.warning(
+                    f"joint state refused ({sum(self.gate.rejected.values())} so far), keeping "
+                    f"the last valid state: {self.gate.last_reason}")
             return
-        if self.mode == "realtime" and self._js:
-            self._js.clear()  # never process behind time
-        self._js.append((msg, *sample))
+        if self.mode == "realtime":
+            if self._js:
+                if self._deferred and self._refs:
+                    self._process_pending(self._refs[0])  # its reference never came: now
+                self._js.clear()  # never process behind time
+            if self.ekf is not None and not self._refs:
+                return  # no reference of a previous sample yet: the filter starts later
+        self._js.append((self.gate.last_stamp_ns, *sample))
+        if self._deferred:
+            return
         self._try_process()
 
     # --- the loop -------------------------------------------------------------------------
     def _try_process(self) -> None:
         while self._js and self.gains_known:
-            if self.ekf is not None and not self._first:
+            # In realtime the first sample has a reference too (a joint state that comes
+            # before any is dropped): a filter that starts after the controller takes its int q
+            # from it (see _process).
+            if self.ekf is not None and (not self._first or self.mode == "realtime"):
                 if not self._refs:
                     return  # the reference of the previous sample is not in yet
                 u = self._refs[0] if self.mode == "realtime" else self._refs.popleft()
             else:
                 u = None
+            self._process(self._js.popleft(), u)
+
+    def _process_pending(self, u: np.ndarray) -> None:
+        """Realtime with ``process_on_reference``: the pending joint state, with input u."""
+        if self.gains_known:
             self._process(self._js.popleft(), u)
 
     def _apply_pending(self) -> None:
@@ -307,12 +364,18 @@ class ObserverNode(Node):
             self.momentum.set_gain(settings.core.k_o)
 
     def _process(self, sample, u_prev: np.ndarray | None) -> None:
-        msg, q, qd, effort = sample  # validated, in URDF order (JointStateGate)
-        self._stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        self._stamp_ns, q, qd, effort = sample  # validated, in URDF order (JointStateGate)
         self._apply_pending()
         self._last_stamp_ns = self._stamp_ns
         if self.ekf is not None:
-            self.ekf.step(qd, q, u_prev)
+            if not self.ekf.initialized and u_prev is not None:
+                # Started after the controller (realtime): the filter's int q must be the
+                # controller's, which integrates q since ITS first sample; take it equal to the
+                # reference's int q_d (zero integral error assumed), else Ki times the missed
+                # integral (hundreds of Nm after a few seconds) would appear as tau_ext.
+                self.ekf.reset(qd, q, int_q=u_prev[2 * N_JOINTS:] + DT * q)
+            else:
+                self.ekf.step(qd, q, u_prev)
             self._check_health(self.ekf, qd, q)
             tau = self.ekf.tau_ext
             if self._correction is not None:
@@ -328,23 +391,19 @@ class ObserverNode(Node):
         h = jacobian_transpose_pinv(self.model.jacobian(q)) @ tau
         self.cycles += 1
 
-        m = self._tau_msg
-        m.header.stamp = msg.header.stamp
-        m.effort = _f64(tau)
-        self._pub_tau.publish(m)
-        w = self._wrench_msg
-        w.header.stamp = msg.header.stamp
-        w.wrench.force.x, w.wrench.force.y, w.wrench.force.z = (float(v) for v in h[:3])
-        w.wrench.torque.x, w.wrench.torque.y, w.wrench.torque.z = (float(v) for v in h[3:])
-        self._pub_wrench.publish(w)
+        stamp_ns = self._stamp_ns
+        # The wrench first: the controller waits for it, the torques are for the record.
+        self._pub_wrench.publish(self._wrench_encoder.encode(stamp_ns, h[:3], h[3:]))
+        self._pub_tau.publish(self._tau_encoder.encode(stamp_ns, None, None, tau))
         self.published[Topics.estimate_torques(self.prefix)] += 1
         self.published[Topics.estimate_wrench(self.prefix)] += 1
         kf = self.ekf if self.ekf is not None else self.ekf_commanded
         if kf is not None:
-            y = kf.y
-            self._diag_msg.data = [float(np.linalg.norm(y[:N_JOINTS])),
-                                   float(np.linalg.norm(y[N_JOINTS:])), float(kf.nis)]
-            self._pub_diag.publish(self._diag_msg)
+            y, d = kf.y, self._diag
+            d[0] = np.sqrt(y[:N_JOINTS] @ y[:N_JOINTS])
+            d[1] = np.sqrt(y[N_JOINTS:] @ y[N_JOINTS:])
+            d[2] = kf.nis
+            self._pub_diag.publish(self._diag_encoder.encode(d))
             self.published[Topics.diagnostics(self.prefix)] += 1
 
     def _check_health(self, kf, qd: np.ndarray, q: np.ndarray) -> None:
@@ -353,7 +412,8 @@ class ObserverNode(Node):
         reason = self.health.check(kf, qd, q)
         if reason is None:
             return
-        self.get_logger().warning(reason, throttle_duration_sec=1.0)
+        if self._say_health():
+            self.log.warning(reason)
         h = self.health
         status = DiagnosticStatus(level=DiagnosticStatus.WARN, name=self.get_name(),
                                   message=reason, hardware_id=self.prefix)

@@ -23,7 +23,7 @@ t is the stamp of the /parameter_events message, from which the EKF aligns its m
 
 from __future__ import annotations
 
-import array
+import time
 from collections import deque
 
 import numpy as np
@@ -32,24 +32,31 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
+from sensorless_impedance.core import cdr, kernels
 from sensorless_impedance.core.config_file import node_specs
 from sensorless_impedance.core.controller import ImpedanceController
-from sensorless_impedance.core.conventions import BASE_FRAME, DT, Topics
+from sensorless_impedance.core.conventions import (
+    BASE_FRAME,
+    DT,
+    JOINT_NAMES,
+    N_JOINTS,
+    Q_READY,
+    Topics,
+)
+from sensorless_impedance.core.position_controller import check_pid_stability, joint_inertia_range
 from sensorless_impedance.core.robot_model import RobotModel
 from sensorless_impedance.core.safety import (
     EquilibriumLimiter,
     JointStateGate,
     WrenchGate,
+    WrenchRateLimiter,
     limit_wrench,
 )
-from sensorless_impedance.core.rotations import (
-    matrix_from_quaternion_xyzw,
-    quaternion_xyzw_from_matrix,
-)
+from sensorless_impedance.core.rotations import matrix_from_quaternion_xyzw
 
 from . import qos
 from .parameters import ParameterSet, Settings
-from .runtime import TimingLog, parse_args, run, set_stamp, stamp_to_ns
+from .runtime import FastLogger, Throttle, TimingLog, parse_args, run
 
 NODE = "impedance_controller"
 _STALE_CHECK_S = 0.01  # period of the stale joint state check, on the node's clock [s]
@@ -62,10 +69,16 @@ def check_impedance_stability(settings: Settings, dt: float = DT) -> None:
     with d = D/M [1/s] and k = K/M [1/s^2] its update is stable iff dt d < 2 and
     dt^2 k + 2 dt d < 4 (Jury's conditions on its characteristic polynomial).
 
+    The joint PID loop (kp, kd, ki, as :func:`~.position_controller.clik_pid` discretises it)
+    must be stable on every joint inertia of the controller's model, the diagonal of B(q) (with
+    its armature) between its minimum and maximum over the workspace
+    (:func:`~.position_controller.check_pid_stability`, :func:`~.joint_inertia_range`).
+
     Raises:
-        ValueError: naming the axis and the gains.
+        ValueError: naming the axis (or the joint) and the gains.
     """
     c = settings.core
+    check_pid_stability(c.kp, c.kd, c.ki, *joint_inertia_range(c.armature), dt)
     d = c.damping / c.mass
     k = c.stiffness / c.mass
     for i in range(6):
@@ -76,13 +89,11 @@ def check_impedance_stability(settings: Settings, dt: float = DT) -> None:
                 "(need dt D/M < 2 and dt^2 K/M + 2 dt D/M < 4)")
 
 
-def _f64(values: np.ndarray) -> array.array:
-    return array.array("d", np.ascontiguousarray(values, dtype=float).tobytes())
-
-
 class ImpedanceControllerNode(Node):
     def __init__(self, node_name: str = NODE, **kwargs):
         super().__init__(node_name, **kwargs)
+        #: The node's logger without rclpy's per-call frame inspection (runtime.FastLogger).
+        self.log = FastLogger(self.get_logger())
         self.params = ParameterSet(self, node_specs(NODE), group="controller",
                                    check=check_impedance_stability)
         settings = self.params.active
@@ -91,26 +102,41 @@ class ImpedanceControllerNode(Node):
         cfg = settings.core
         self.model = RobotModel(armature=cfg.armature)
         self.controller = ImpedanceController(self.model, cfg, DT)
+        self._warm_up(cfg)
 
         stream = qos.stream_qos(self.mode)
         self._pub_cmd = self.create_publisher(Float64MultiArray, Topics.EFFORT_COMMAND, stream)
         self._pub_ref = self.create_publisher(Float64MultiArray, Topics.REFERENCE, stream)
         self._pub_pose = self.create_publisher(PoseStamped, Topics.CURRENT_POSE, stream)
-        self.create_subscription(JointState, Topics.JOINT_STATES, self._on_joint_state, stream)
+        # The 1 kHz streams travel as CDR bytes (raw=True, and bytes published): rclpy's
+        # conversion between its message objects and C structs costs 10-30 us per message here.
+        self.create_subscription(JointState, Topics.JOINT_STATES, self._on_joint_state, stream,
+                                 raw=True)
         if self.wrench_topic:
-            self.create_subscription(WrenchStamped, self.wrench_topic, self._on_wrench, stream)
+            self.create_subscription(WrenchStamped, self.wrench_topic, self._on_wrench, stream,
+                                     raw=True)
         self.create_subscription(PoseStamped, Topics.EQUILIBRIUM_POSE, self._on_equilibrium,
                                  qos.LOW_RATE)
 
-        self._cmd_msg = Float64MultiArray()
-        self._ref_msg = Float64MultiArray()
-        self._pose_msg = PoseStamped()
-        self._pose_msg.header.frame_id = BASE_FRAME
+        self._js_decoder = cdr.JointStateDecoder(JOINT_NAMES)
+        self._wrench_decoder = cdr.WrenchStampedDecoder(BASE_FRAME)
+        self._cmd_encoder = cdr.Float64MultiArrayEncoder(N_JOINTS)
+        self._ref_encoder = cdr.Float64MultiArrayEncoder(3 * N_JOINTS)
+        self._pose_encoder = cdr.PoseStampedEncoder(BASE_FRAME)
+        self._quat = np.zeros(4)
+        #: Log throttles (one line per second at most from the 1 kHz path).
+        self._say_refused = Throttle()
+        self._say_dropped = Throttle()
+        self._say_limited = Throttle()
+        self._say_rate = Throttle()
+        #: Wrench estimates that did not decode (malformed), and why the last one did not.
+        self.malformed_wrenches = 0
+        self.last_wrench_fault = ""
         # Recent wrench estimates (stamp [ns], h (6,) [N, Nm]), oldest first: the one of the
         # previous sample may arrive after the EKF has already sent the next one.
         self._wrenches: deque[tuple[int, np.ndarray]] = deque(maxlen=16)
         self._zero = np.zeros(6)
-        self._pending_js: JointState | None = None
+        self._pending_js: tuple[int, np.ndarray, np.ndarray] | None = None
         self._prev_stamp_ns: int | None = None  # stamp of the joint state processed last
         self._pending_equilibrium = None
         #: Joint states processed; equilibrium poses refused, with the last reason.
@@ -125,7 +151,11 @@ class ImpedanceControllerNode(Node):
         self.wrench_gate = WrenchGate(opts["stale_wrench_samples"], opts["wrench_ramp_time"])
         #: Why the controller is not commanding ('' while it is).
         self.stop_reason = ""
-        self._last_js_ns: int | None = None
+        # Last valid joint state: its stamp and the wall clock (time.time_ns, the ROS system
+        # clock) when it came; the stale check compares the node's clock with the first under
+        # sim time (/clock follows the stamps), with the second otherwise. (Reading the node's
+        # clock per sample costs ~30 us.)
+        self._last_js: tuple[int, int] | None = None
         self._stale_ns = int(round(opts["stale_joint_state_samples"] * DT * 1e9))
         self.create_timer(_STALE_CHECK_S, self._check_stale)
         self.limiter = EquilibriumLimiter(
@@ -135,19 +165,40 @@ class ImpedanceControllerNode(Node):
         #: Samples whose wrench estimate was above ``max_wrench_force`` (scaled down), and why.
         self.wrench_limited = 0
         self.wrench_limit_reason: str | None = None
+        #: The bound on the wrench's rate of change (after the force limit); its counts.
+        self.wrench_rate_limiter = WrenchRateLimiter(opts["max_wrench_force_rate"],
+                                                     opts["max_wrench_torque_rate"])
         self.published = {Topics.EFFORT_COMMAND: 0, Topics.REFERENCE: 0, Topics.CURRENT_POSE: 0}
         #: Per-cycle times for the graph benchmark (None without ``stats_file``), keyed by stamp.
         self.timing = TimingLog(settings.node["stats_file"],
                                 ("js_recv", "cmd_pub", "wrench_recv")) \
             if settings.node["stats_file"] else None
 
+    def _warm_up(self, cfg) -> None:
+        """Two steps of a throwaway controller and the pose encoding, before the loop: numba loads (or compiles) each kernel at its first call, 0.2-0.5 s in all, which must not
+        fall in the first cycles of the loop (in realtime mode the plant would hold an old
+        command for hundreds of cycles)."""
+        q, z = np.array(Q_READY), np.zeros(N_JOINTS)
+        c = ImpedanceController(self.model, cfg, DT)
+        c.reset(q)
+        for _ in range(2):
+            c.step(q, z, np.zeros(6))
+        kernels.quaternion_xyzw(c.position.R_meas, np.zeros(4))
+
     # --- inputs ---------------------------------------------------------------------------
-    def _on_wrench(self, msg: WrenchStamped) -> None:
+    def _on_wrench(self, data: bytes) -> None:
+        try:
+            msg = self._wrench_decoder.decode(data)
+        except ValueError as e:  # the WrenchGate sees no new estimate: stale -> position hold
+            self.malformed_wrenches += 1
+            self.last_wrench_fault = str(e)
+            if self._say_refused():
+                self.log.warning(f"wrench estimate refused ({self.malformed_wrenches} "
+                                          f"so far): {e}")
+            return
         if self.timing is not None:
-            self.timing.add("wrench_recv", stamp_to_ns(msg.header.stamp))
-        f, m = msg.wrench.force, msg.wrench.torque
-        self._wrenches.append((stamp_to_ns(msg.header.stamp),
-                               np.array((f.x, f.y, f.z, m.x, m.y, m.z))))
+            self.timing.add("wrench_recv", msg.stamp_ns)
+        self._wrenches.append((msg.stamp_ns, np.concatenate((msg.force, msg.torque))))
         self._try_process()
 
     def _wrench_for(self, stamp_ns: int) -> np.ndarray:
@@ -158,52 +209,51 @@ class ImpedanceControllerNode(Node):
         was = self.wrench_gate.fallback
         h = self.wrench_gate(newest[1], newest[0], stamp_ns)
         if self.wrench_gate.fallback and not was:
-            self.get_logger().warning(f"{self.wrench_gate.reason}: zero wrench (stiff position "
-                                      "hold) until valid estimates are back",
-                                      throttle_duration_sec=1.0)
+            self.log.warning(f"{self.wrench_gate.reason}: zero wrench (stiff position "
+                                      "hold) until valid estimates are back")
         elif was and not self.wrench_gate.fallback:
-            self.get_logger().info("wrench estimate back: compliant again",
-                                   throttle_duration_sec=1.0)
+            self.log.info("wrench estimate back: compliant again")
         return h
 
     def _check_stale(self) -> None:
         """On the node's clock (the plant's /clock with use_sim_time): no valid joint state
         received for ``stale_joint_state_samples`` samples -> say that (and why) no command is
         sent."""
-        last = self._last_js_ns
-        if last is None or self.stop_reason:
+        if self._last_js is None or self.stop_reason:
             return
-        age = self.get_clock().now().nanoseconds - last
+        clock = self.get_clock()
+        last = self._last_js[0] if clock.ros_time_is_active else self._last_js[1]
+        age = clock.now().nanoseconds - last
         if age > self._stale_ns:
             self.stop_reason = (f"no valid joint state for {age * 1e-6:g} ms: not commanding "
                                 "(commands resume with the next valid joint state)")
-            self.get_logger().error(self.stop_reason)
+            self.log.error(self.stop_reason)
 
-    def _on_joint_state(self, msg: JointState) -> None:
-        if self.timing is not None:
-            self.timing.add("js_recv", stamp_to_ns(msg.header.stamp))
-        sample = self.gate.check(msg.name, msg.position, msg.velocity, msg.effort,
-                                 stamp_to_ns(msg.header.stamp))
+    def _on_joint_state(self, data: bytes) -> None:
+        sample = self.gate.check_message(self._js_decoder, data)
         if sample is None:
-            self.get_logger().warning(
-                f"joint state refused ({sum(self.gate.rejected.values())} so far), keeping the "
-                f"last valid state: {self.gate.last_reason}", throttle_duration_sec=1.0)
+            if self._say_refused():
+                self.log.warning(
+                    f"joint state refused ({sum(self.gate.rejected.values())} so far), keeping "
+                    f"the last valid state: {self.gate.last_reason}")
             return
-        self._last_js_ns = self.get_clock().now().nanoseconds  # when it came, on our clock
+        stamp_ns = self.gate.last_stamp_ns
+        if self.timing is not None:
+            self.timing.add("js_recv", stamp_ns)
+        self._last_js = (stamp_ns, time.time_ns())
         if self.stop_reason:
-            self.get_logger().info("joint states are back: commanding again")
+            self.log.info("joint states are back: commanding again")
             self.stop_reason = ""
-        msg = (msg, sample[0], sample[1])
-        if self._pending_js is not None and self.mode == "lockstep":
-            self.get_logger().warning("joint state received before the previous one was "
-                                      "processed: dropping the older", throttle_duration_sec=1.0)
-        self._pending_js = msg
+        if self._pending_js is not None and self.mode == "lockstep" and self._say_dropped():
+            self.log.warning("joint state received before the previous one was "
+                                      "processed: dropping the older")
+        self._pending_js = (stamp_ns, sample[0], sample[1])
         self._try_process()
 
     def _refuse_pose(self, reason: str) -> None:
         self.refused_poses += 1
         self.last_refusal = reason
-        self.get_logger().warning(f"equilibrium_pose refused: {reason}")
+        self.log.warning(f"equilibrium_pose refused: {reason}")
 
     def _on_equilibrium(self, msg: PoseStamped) -> None:
         if msg.header.frame_id not in ("", BASE_FRAME):
@@ -220,7 +270,7 @@ class ImpedanceControllerNode(Node):
             self._refuse_pose(str(e))
             return
         self._pending_equilibrium = (position, R)
-        self.get_logger().info(f"equilibrium target p = {position.round(4).tolist()} m")
+        self.log.info(f"equilibrium target p = {position.round(4).tolist()} m")
 
     # --- the loop -------------------------------------------------------------------------
     def _try_process(self) -> None:
@@ -235,8 +285,7 @@ class ImpedanceControllerNode(Node):
         self._process(msg)
 
     def _process(self, sample) -> None:
-        msg, q, qd = sample  # validated, in URDF order (JointStateGate)
-        stamp_ns = stamp_to_ns(msg.header.stamp)
+        stamp_ns, q, qd = sample  # validated, in URDF order (JointStateGate)
         # A change applies from the first joint state stamped after the (simulated) time it was
         # accepted at, which /parameter_events announces: so the EKF knows the sample too.
         accepted = self.params.pending_accepted_ns
@@ -262,24 +311,26 @@ class ImpedanceControllerNode(Node):
         h, self.wrench_limit_reason = limit_wrench(h, self.params.active.node["max_wrench_force"])
         if self.wrench_limit_reason is not None:
             self.wrench_limited += 1
-            self.get_logger().warning(self.wrench_limit_reason, throttle_duration_sec=1.0)
+            if self._say_limited():
+                self.log.warning(self.wrench_limit_reason)
+        rate = self.wrench_rate_limiter
+        episodes = rate.episodes
+        h, reason = rate(h)
+        # Logged at the start of an episode, at most once a second (counted in
+        # rate.limited_samples and rate.episodes).
+        if rate.episodes != episodes and self._say_rate():
+            self.log.warning(f"{reason} (episode {rate.episodes})")
         tau = self.controller.step(q, qd, h)
         self._prev_stamp_ns = stamp_ns
         self.cycles += 1
 
-        self._cmd_msg.data = _f64(tau)
-        self._pub_cmd.publish(self._cmd_msg)
+        self._pub_cmd.publish(self._cmd_encoder.encode(tau))
         if self.timing is not None:
             self.timing.add("cmd_pub", stamp_ns)
-        self._ref_msg.data = _f64(self.controller.reference())
-        self._pub_ref.publish(self._ref_msg)
-        p, R = self.model.forward_kinematics(q)
-        pose = self._pose_msg
-        set_stamp(pose.header.stamp, stamp_ns)
-        pose.pose.position.x, pose.pose.position.y, pose.pose.position.z = (float(v) for v in p)
-        o = pose.pose.orientation
-        o.x, o.y, o.z, o.w = (float(v) for v in quaternion_xyzw_from_matrix(R))
-        self._pub_pose.publish(pose)
+        pc = self.controller.position
+        self._pub_ref.publish(self._ref_encoder.encode(pc.ref))
+        self._pub_pose.publish(self._pose_encoder.encode(
+            stamp_ns, pc.p_meas, kernels.quaternion_xyzw(pc.R_meas, self._quat)))
         for topic in self.published:
             self.published[topic] += 1
 

@@ -28,11 +28,17 @@ Modes (parameter ``mode``):
   'communication_constraints_violation: ...'), and resumes (holding the torque it applied last
   until the next command) only after a std_srvs/Trigger call of /panda_sim/error_recovery.
   With ``stats_file`` the per-cycle times (monotonic clock) are saved there at shutdown.
+
+In both modes, after every step the true joint state is checked against libfranka's limits
+(:class:`~sensorless_impedance.core.safety.JointLimitMonitor`): a joint beyond its position
+limits less ``joint_limit_margin``, or faster than its velocity limit, raises the
+joint_position_limits_violation or joint_velocity_violation reflex, with the same brake, status
+and recovery (in lockstep the plant still takes one command per sample, and applies the brake
+instead). After the recovery a joint left past a limit may move back inside, not further out.
 """
 
 from __future__ import annotations
 
-import array
 import math
 from collections import deque
 
@@ -46,6 +52,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, String
 from std_srvs.srv import Trigger
 
+from sensorless_impedance.core import cdr
 from sensorless_impedance.core.config_file import node_specs
 from sensorless_impedance.core.conventions import (
     BASE_FRAME,
@@ -57,20 +64,16 @@ from sensorless_impedance.core.conventions import (
 from sensorless_impedance.core.operator import ScriptedOperator, load_scenario
 from sensorless_impedance.core.params import make_config
 from sensorless_impedance.core.plant import PandaPlant
-from sensorless_impedance.core.safety import command_fault
+from sensorless_impedance.core.safety import JointLimitMonitor, command_fault
 
 from . import qos
 from .parameters import ParameterSet, Settings
-from .runtime import TimingLog, parse_args, run, set_stamp, stamp_to_ns
+from .runtime import FastLogger, Throttle, TimingLog, parse_args, run
 
 NODE = "panda_sim"
 #: Window of the control command success rate [cycles].
 SUCCESS_WINDOW = 100
 _START_POLL_S = 0.01  # wall-clock period of the start check in lockstep [s]
-
-
-def _f64(values: np.ndarray) -> array.array:
-    return array.array("d", values.tobytes())
 
 
 class PandaSim(Node):
@@ -79,6 +82,8 @@ class PandaSim(Node):
 
     def __init__(self, node_name: str = NODE, **kwargs):
         super().__init__(node_name, **kwargs)
+        #: The node's logger without rclpy's per-call frame inspection (runtime.FastLogger).
+        self.log = FastLogger(self.get_logger())
         self.params = ParameterSet(self, node_specs(NODE), group="plant")
         opts = self.params.active.node
         self.mode = opts["mode"]
@@ -91,6 +96,14 @@ class PandaSim(Node):
         self.n_steps = int(round(duration / DT)) if math.isfinite(duration) else None
         self.plant = PandaPlant(self._plant_config(self.params.active), DT)
         self.plant.reset(q0)
+        # A few steps of a throwaway plant before the loop: numba loads (or compiles) each
+        # kernel at its first call, ~0.5 s, which must not fall in the first cycles.
+        warm = PandaPlant(self.plant.config, DT)
+        warm.reset(q0)
+        for _ in range(2):
+            warm.step(warm.brake_torque(q0), np.zeros(6))
+            warm.measure()
+        del warm
         self.finished: Future | None = Future() if opts["exit_when_done"] else None
 
         stream = qos.stream_qos(self.mode)
@@ -98,8 +111,10 @@ class PandaSim(Node):
         self._pub_js = self.create_publisher(JointState, Topics.JOINT_STATES, stream)
         self._pub_truth_tau = self.create_publisher(JointState, Topics.TRUTH_TORQUES, stream)
         self._pub_truth_wrench = self.create_publisher(WrenchStamped, Topics.TRUTH_WRENCH, stream)
+        # The 1 kHz streams travel as CDR bytes (raw=True, and bytes published): rclpy's
+        # conversion between its message objects and C structs costs 10-30 us per message here.
         self._sub_cmd = self.create_subscription(Float64MultiArray, Topics.EFFORT_COMMAND,
-                                                 self._on_command, stream)
+                                                 self._on_command, stream, raw=True)
         self.create_subscription(WrenchStamped, Topics.APPLY_WRENCH, self._on_apply_wrench,
                                  qos.LOW_RATE)
         self.create_service(Trigger, "~/start", self._on_start)
@@ -107,17 +122,16 @@ class PandaSim(Node):
             if self.mode == "lockstep" else ()
         self._obs_subs = [
             self.create_subscription(JointState, Topics.estimate_torques(o),
-                                     lambda msg, o=o: self._on_estimate(o, msg), stream)
+                                     lambda data, o=o: self._on_estimate(o, data), stream,
+                                     raw=True)
             for o in self._observers]
 
-        # Preallocated messages and buffers.
-        self._clock_msg = ClockMsg()
-        self._js_msg = JointState()
-        self._js_msg.name = list(JOINT_NAMES)
-        self._truth_tau_msg = JointState()
-        self._truth_tau_msg.name = list(JOINT_NAMES)
-        self._truth_wrench_msg = WrenchStamped()
-        self._truth_wrench_msg.header.frame_id = BASE_FRAME
+        # Encoders and decoders of the 1 kHz streams, buffers.
+        self._js_encoder = cdr.JointStateEncoder(JOINT_NAMES)
+        self._wrench_encoder = cdr.WrenchStampedEncoder(BASE_FRAME)
+        self._cmd_decoder = cdr.Float64MultiArrayDecoder(len(JOINT_NAMES))
+        self._say_refused = Throttle()
+        self._say_unexpected = Throttle()
         self._h = np.zeros(6)
         self._applied = np.zeros(6)  # wrench from /panda_sim/apply_wrench [N, Nm]
         self._applied_until = -math.inf  # [s] of simulated time
@@ -148,6 +162,8 @@ class PandaSim(Node):
         self.reflex: str | None = None
         self.ignored_commands = 0
         self._q_hold = self.plant.q.copy()
+        #: The joint position and velocity limit reflexes (both modes), checked every step.
+        self.joint_limits = JointLimitMonitor(opts["joint_limit_margin"])
         #: Per-cycle times for the graph benchmark (None without ``stats_file``).
         self.timing = TimingLog(opts["stats_file"],
                                 ("js_pub", "tick", "commands", "cmd_recv", "reflex"),
@@ -166,12 +182,13 @@ class PandaSim(Node):
             self._pub_status = self.create_publisher(Float64, Topics.CONTROL_SUCCESS_RATE,
                                                      qos.LOW_RATE)
             self._rt_timer = self.create_timer(DT, self._on_tick, clock=wall, autostart=False)
-            self._pub_error = self.create_publisher(String, "~/status", qos.STATUS)
-            self.create_service(Trigger, "~/error_recovery", self._on_error_recovery)
-            self._publish_status("ok")
+        # The reflexes' status and recovery (joint limits in both modes, the deadline in realtime).
+        self._pub_error = self.create_publisher(String, "~/status", qos.STATUS)
+        self.create_service(Trigger, "~/error_recovery", self._on_error_recovery)
+        self._publish_status("ok")
         if opts["autostart"]:
             self._start_timer = self.create_timer(_START_POLL_S, self._poll_start, clock=wall)
-        self.get_logger().info(
+        self.log.info(
             f"{self.mode}, scenario {name}, "
             f"{'until stopped' if self.n_steps is None else f'{self.n_steps} samples'}"
             + (f", waiting for {', '.join(self._observers)}" if self._observers else ""))
@@ -221,17 +238,19 @@ class PandaSim(Node):
             self._rt_timer.reset()
 
     # --- inputs ---------------------------------------------------------------------------
-    def _on_command(self, msg: Float64MultiArray) -> None:
-        tau = np.frombuffer(msg.data, dtype=float) if isinstance(msg.data, array.array) \
-            else np.asarray(msg.data, dtype=float)
-        reason = command_fault(tau)
+    def _on_command(self, data: bytes) -> None:
+        try:
+            tau = self._cmd_decoder.decode(data)
+            reason = command_fault(tau)
+        except ValueError as e:
+            reason = f"malformed message: {e}"
         if reason is not None:
             # Refused: the plant holds the torque it applies now (the previous command).
             self.rejected_commands += 1
             self.last_command_fault = reason
-            self.get_logger().warning(f"command refused ({self.rejected_commands} so far), "
-                                      f"holding the previous one: {reason}",
-                                      throttle_duration_sec=1.0)
+            if self._say_refused():
+                self.log.warning(f"command refused ({self.rejected_commands} so far), "
+                                          f"holding the previous one: {reason}")
             tau = self.plant.tau_applied
         if self.mode == "realtime":
             if self.timing is not None:
@@ -243,40 +262,48 @@ class PandaSim(Node):
             self._commands_in_cycle += 1
             return
         if not self.started or self.done or self._cmd is not None:
-            self.get_logger().warning("command received while none was awaited: ignored",
-                                      throttle_duration_sec=1.0)
+            if self._say_unexpected():
+                self.log.warning("command received while none was awaited: ignored")
             return
         self._cmd = tau.copy()
         self._maybe_step()
 
-    def _on_estimate(self, observer: str, msg: JointState) -> None:
-        if stamp_to_ns(msg.header.stamp) == self._stamp_ns:
+    def _on_estimate(self, observer: str, data: bytes) -> None:
+        try:
+            stamp_ns = cdr.header_stamp(data)
+        except ValueError as e:
+            self.log.warning(f"{observer} estimate refused: {e}")
+            return
+        if stamp_ns == self._stamp_ns:
             self._missing.discard(observer)
             self._maybe_step()
 
     def _on_apply_wrench(self, msg: WrenchStamped) -> None:
         if msg.header.frame_id not in ("", BASE_FRAME):
-            self.get_logger().warning(
+            self.log.warning(
                 f"apply_wrench refused: frame {msg.header.frame_id!r} is not {BASE_FRAME!r} "
                 "(the wrench must be in the base frame, at the TCP)")
             return
         f, m = msg.wrench.force, msg.wrench.torque
         h = np.array([f.x, f.y, f.z, m.x, m.y, m.z])
         if not np.all(np.isfinite(h)):
-            self.get_logger().warning(f"apply_wrench refused: not finite: {h.tolist()}")
+            self.log.warning(f"apply_wrench refused: not finite: {h.tolist()}")
             return
         duration = self.params.active.node["apply_wrench_duration"]
         self._applied[:] = h
         t = self.k * DT
         self._applied_until = t + duration if duration > 0.0 else math.inf
         self.applied_from = t
-        self.get_logger().info(f"applying {h.tolist()} [N, Nm] from t = {t:.3f} s"
+        self.log.info(f"applying {h.tolist()} [N, Nm] from t = {t:.3f} s"
                                + (f" for {duration:g} s" if duration > 0.0 else ""))
 
     # --- the loop -------------------------------------------------------------------------
     def _maybe_step(self) -> None:
         if self._cmd is not None and not self._missing:
             cmd, self._cmd = self._cmd, None
+            if self.reflex is not None:  # consumed (one per sample, as always) but not applied
+                self.ignored_commands += 1
+                cmd = self.plant.brake_torque(self._q_hold)
             self._advance(cmd)
 
     def _on_tick(self) -> None:
@@ -294,7 +321,8 @@ class PandaSim(Node):
             self.consecutive_missed = 0
             self._armed = True
         if self.reflex is None and self.consecutive_missed >= self.max_missed_cycles:
-            self._raise_reflex()
+            self._raise_reflex(f"communication_constraints_violation: {self.consecutive_missed} "
+                               "consecutive cycles without a command", self.k * DT)
         self._advance(self._tau if self.reflex is None
                       else self.plant.brake_torque(self._q_hold))
         if self.k % SUCCESS_WINDOW == 0:
@@ -314,67 +342,67 @@ class PandaSim(Node):
         if t < self._applied_until:
             h += self._applied
         self.plant.step(tau, h)
+        if self.reflex is None:  # the joint limit reflexes, on the true state after the step
+            fault = self.joint_limits.check(self.plant.q, self.plant.qd)
+            if fault is not None:
+                self._raise_reflex(fault, (self.k + 1) * DT)
         saturated = self.plant.n_rate_limited + self.plant.n_torque_limited
         # At most once per 1000 samples: a logger call costs ~170 us here even when throttled
         # (rclpy inspects the caller's frame for the throttle), a good part of the 1 kHz period.
         if saturated != self._saturated_reported and self.k >= self._saturation_log_k:
             self._saturated_reported = saturated
             self._saturation_log_k = self.k + 1000
-            self.get_logger().warning(
+            self.log.warning(
                 f"commands saturated: {self.plant.n_rate_limited} at the torque-rate limit, "
-                f"{self.plant.n_torque_limited} at the torque limit", throttle_duration_sec=1.0)
+                f"{self.plant.n_torque_limited} at the torque limit")
+        # The truth of k after the sample k+1 (the loop waits for the latter; the truth is
+        # for the record): both encoded now, from the state of this step.
+        truth = None
         if self.params.active.node["publish_ground_truth"]:
-            m = self._truth_tau_msg
-            set_stamp(m.header.stamp, self._stamp_ns)
-            m.effort = _f64(self.plant.truth_tau_ext)
-            self._pub_truth_tau.publish(m)
-            w = self._truth_wrench_msg
-            set_stamp(w.header.stamp, self._stamp_ns)
-            tw = self.plant.truth_wrench
-            w.wrench.force.x, w.wrench.force.y, w.wrench.force.z = (float(v) for v in tw[:3])
-            w.wrench.torque.x, w.wrench.torque.y, w.wrench.torque.z = (float(v) for v in tw[3:])
-            self._pub_truth_wrench.publish(w)
+            stamp_ns, tw = self._stamp_ns, self.plant.truth_wrench
+            truth = (self._js_encoder.encode(stamp_ns, None, None, self.plant.truth_tau_ext),
+                     self._wrench_encoder.encode(stamp_ns, tw[:3], tw[3:]))
+        self.k += 1
+        last = self.n_steps is not None and self.k >= self.n_steps
+        if not last:
+            self._publish_sample()
+        if truth is not None:
+            self._pub_truth_tau.publish(truth[0])
+            self._pub_truth_wrench.publish(truth[1])
             self.published[Topics.TRUTH_TORQUES] += 1
             self.published[Topics.TRUTH_WRENCH] += 1
-        self.k += 1
-        if self.n_steps is not None and self.k >= self.n_steps:
+        if last:
             self._finish()
-            return
-        self._publish_sample()
 
     def _publish_sample(self) -> None:
         """/clock t_k, then /joint_states k (the measurement of the current state)."""
         t = self.k * DT
         self._stamp_ns = stamp_ns = int(round(t * 1e9))
         self._missing = set(self._observers)
-        set_stamp(self._clock_msg.clock, stamp_ns)
-        self._pub_clock.publish(self._clock_msg)
+        self._pub_clock.publish(cdr.encode_clock(stamp_ns))
         q, qd, effort = self.plant.measure()
-        m = self._js_msg
-        set_stamp(m.header.stamp, stamp_ns)
-        m.position = _f64(q)
-        m.velocity = _f64(qd)
-        m.effort = _f64(effort)
-        self._pub_js.publish(m)
+        self._pub_js.publish(self._js_encoder.encode(stamp_ns, q, qd, effort))
         if self.timing is not None:
             self.timing.add("js_pub", self.k)
         self.published[Topics.CLOCK] += 1
         self.published[Topics.JOINT_STATES] += 1
 
-    # --- the deadline reflex (realtime) ---------------------------------------------------
+    # --- the reflexes: joint limits (both modes), deadline (realtime) ---------------------
     def _publish_status(self, text: str) -> None:
         msg = String()
         msg.data = text
         self._pub_error.publish(msg)
 
-    def _raise_reflex(self) -> None:
-        self.reflex = (f"communication_constraints_violation: {self.consecutive_missed} "
-                       f"consecutive cycles without a command at t = {self.k * DT:.3f} s; "
-                       "braking, commands ignored until ~/error_recovery")
+    def _raise_reflex(self, reason: str, t: float) -> None:
+        """Brake at the current position and ignore commands until ~/error_recovery; ``reason``
+        starts with libfranka's name of the reflex, ``t`` [s] is the time of the state that
+        raised it."""
+        self.reflex = (f"{reason} at t = {t:.3f} s; braking, commands ignored until "
+                       "~/error_recovery")
         self._q_hold = self.plant.q.copy()
         if self.timing is not None:
             self.timing.add("reflex", self.k)
-        self.get_logger().error(self.reflex)
+        self.log.error(self.reflex)
         self._publish_status(self.reflex)
 
     def _on_error_recovery(self, request, response):
@@ -384,10 +412,12 @@ class PandaSim(Node):
             return response
         response.message = f"recovered from {self.reflex.split(':')[0]}"
         self.reflex = None
+        # A joint braked past a limit may stay there and move back inside, not further out.
+        self.joint_limits.recover(self.plant.q)
         self.consecutive_missed = 0
         self._armed = False  # re-armed by the next command
         self._tau = self.plant.tau_applied.copy()  # hold the brake's torque until then
-        self.get_logger().info(f"error recovery: {response.message}")
+        self.log.info(f"error recovery: {response.message}")
         self._publish_status("ok")
         return response
 
@@ -404,7 +434,7 @@ class PandaSim(Node):
         extra = ""
         if self.mode == "realtime":
             extra = f", {self.missing_commands} cycles without a command, {self.late_commands} late"
-        self.get_logger().info(f"done: {self.k} samples ({self.k * DT:g} s simulated){extra}")
+        self.log.info(f"done: {self.k} samples ({self.k * DT:g} s simulated){extra}")
         if self.finished is not None and not self.finished.done():
             self.finished.set_result(True)
 

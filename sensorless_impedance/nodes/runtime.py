@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import math
 import os
 import sys
 import textwrap
@@ -28,6 +29,7 @@ import rclpy
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from rclpy.logging import LoggingSeverity
 from rclpy.node import Node
 from rclpy.utilities import remove_ros_args
 
@@ -35,7 +37,7 @@ from sensorless_impedance.core.config_file import node_specs
 
 EXECUTOR_ENV = "SENSORLESS_IMPEDANCE_EXECUTOR"
 REALTIME_ENV = "SENSORLESS_IMPEDANCE_REALTIME"
-_SPIN_TIMEOUT_S = 0.1  # longest wait of one spin_once [s]
+_SPIN_TIMEOUT_S = 1.0  # longest wait of one spin_once [s]
 _DRAIN_S = 0.5  # wall time spent delivering the last messages after a run is finished [s]
 
 
@@ -82,6 +84,59 @@ def apply_realtime_options(spec: str | None = None,
             continue
         done.append(option)
     return done
+
+
+class FastLogger:
+    """A node's rclpy logger without its per-call frame inspection.
+
+    rclpy's ``RcutilsLogger`` looks up the caller with ``inspect.getframeinfo`` on every call
+    (it reads the caller's source file): ~170 us per call here, and ~90 ms for the first call of
+    a process (it resolves the path of every loaded module), even when a throttle then suppresses
+    the line. That belongs nowhere near a 1 kHz callback. This logger hands the message, the
+    caller's function, file and line (from ``sys._getframe``) straight to rcutils, which is what
+    rclpy does after its inspection: the same output, /rosout included, in ~10 us. It supports no
+    rclpy filters (throttle, once): guard a call with a :class:`Throttle` instead.
+    """
+
+    def __init__(self, logger):
+        self._logger = logger
+        self.name = logger.name
+
+    def _log(self, severity: LoggingSeverity, message: str) -> None:
+        if self._logger.is_enabled_for(severity):
+            frame = sys._getframe(2)
+            code = frame.f_code
+            _rclpy.rclpy_logging_rcutils_log(severity, self.name, str(message), code.co_name,
+                                             code.co_filename, frame.f_lineno)
+
+    def debug(self, message: str) -> None:
+        self._log(LoggingSeverity.DEBUG, message)
+
+    def info(self, message: str) -> None:
+        self._log(LoggingSeverity.INFO, message)
+
+    def warning(self, message: str) -> None:
+        self._log(LoggingSeverity.WARN, message)
+
+    def error(self, message: str) -> None:
+        self._log(LoggingSeverity.ERROR, message)
+
+
+class Throttle:
+    """True at most once per ``period_s`` of the steady clock: guards a log call in a 1 kHz
+    callback. (An rclpy logger call with ``throttle_duration_sec`` costs ~170 us here even when it
+    prints nothing, since rclpy inspects the caller's frame; this check costs ~0.1 us.)"""
+
+    def __init__(self, period_s: float = 1.0):
+        self.period_s = period_s
+        self._next = -math.inf
+
+    def __call__(self) -> bool:
+        now = time.monotonic()
+        if now < self._next:
+            return False
+        self._next = now + self.period_s
+        return True
 
 
 class TimingLog:
