@@ -41,6 +41,8 @@ impedance_controller:
     stale_wrench_samples: 5
     # time over which a wrench estimate that is valid again is ramped in [s] (read-only)
     wrench_ramp_time: 0.1
+    # a joint state stamped more than this many samples (1 ms each) after the last valid one is refused as a gap (a filter restarts at the next one; a single lost best-effort sample is not a gap) [samples] (read-only)
+    max_joint_state_gap: 5
     # no valid joint state for this many samples (1 ms each, of the node's clock, /clock with use_sim_time): the controller reports it is not commanding [samples] (read-only)
     stale_joint_state_samples: 20
     # estimated force above which the controller yields no further (the wrench is scaled down to it) and reports (ISO/TS 15066 transient contact) [N]
@@ -92,6 +94,8 @@ ekf_observer:
     controller_node: "/impedance_controller"
     # realtime mode: process joint state k when the controller's reference of k arrives (it is published right after the command for k) instead of at once, so that in one process (bringup sets it) the filter never runs between a joint state and its command; the estimate comes later by the controller's cycle time. Ignored in lockstep (read-only)
     process_on_reference: false
+    # a joint state stamped more than this many samples (1 ms each) after the last valid one is refused as a gap (a filter restarts at the next one; a single lost best-effort sample is not a gap) [samples] (read-only)
+    max_joint_state_gap: 5
     # samples of the windowed NIS divergence test [samples] (read-only)
     nis_window: 100
     # false-alarm probability per window of the chi-square bound on the windowed NIS of a consistent filter [-] (read-only)
@@ -125,6 +129,8 @@ ekf_commanded_torque_observer:
     observer: "ekf_commanded_torque"
     # delivery of the 1 kHz streams: 'lockstep' (reliable, deep, transient-local queues; the plant steps only once the command and the observers' estimates of the sample are in, so a run is deterministic) or 'realtime' (best-effort keep-last; the plant steps at 1 kHz wall clock). Set the same mode on every node (read-only)
     mode: "lockstep"
+    # a joint state stamped more than this many samples (1 ms each) after the last valid one is refused as a gap (a filter restarts at the next one; a single lost best-effort sample is not a gap) [samples] (read-only)
+    max_joint_state_gap: 5
     # samples of the windowed NIS divergence test [samples] (read-only)
     nis_window: 100
     # false-alarm probability per window of the chi-square bound on the windowed NIS of a consistent filter [-] (read-only)
@@ -146,6 +152,8 @@ momentum_observer:
     observer: "momentum"
     # delivery of the 1 kHz streams: 'lockstep' (reliable, deep, transient-local queues; the plant steps only once the command and the observers' estimates of the sample are in, so a run is deterministic) or 'realtime' (best-effort keep-last; the plant steps at 1 kHz wall clock). Set the same mode on every node (read-only)
     mode: "lockstep"
+    # a joint state stamped more than this many samples (1 ms each) after the last valid one is refused as a gap (a filter restarts at the next one; a single lost best-effort sample is not a gap) [samples] (read-only)
+    max_joint_state_gap: 5
 
 panda_sim:
   ros__parameters:

@@ -66,6 +66,17 @@ def test_joint_state_gate_maps_by_name_and_refuses_with_a_reason():
     assert JointStateGate().check(names, q, qd, [], 0) is not None  # the controller does not
 
 
+def test_joint_state_gate_refuses_the_sample_after_a_gap_and_flags_the_next():
+    gate = JointStateGate(max_gap_samples=5)
+    names, q, qd = list(JOINT_NAMES), Q_READY, np.zeros(7)
+    assert gate.check(names, q, qd, [], 0) is not None and not gate.after_gap
+    assert gate.check(names, q, qd, [], 3 * NS) is not None  # 2 samples lost: not a gap
+    assert gate.check(names, q, qd, [], 9 * NS) is None      # 6 ms after the last: a gap
+    assert gate.rejected["gap"] == 1 and "gap of 6 ms" in gate.last_reason
+    assert gate.check(names, q, qd, [], 10 * NS) is not None and gate.after_gap
+    assert gate.check(names, q, qd, [], 11 * NS) is not None and not gate.after_gap
+
+
 def test_wrench_gate_falls_back_on_stale_or_invalid_and_ramps_back():
     gate = WrenchGate(stale_samples=5, ramp_time=0.01)
     h = np.array([10.0, 0, 0, 0, 0, 0])
@@ -427,7 +438,10 @@ def test_stale_joint_states_stop_the_commands_with_a_reason(ros_context, executo
     assert spin_until(executor, lambda: bool(controller.stop_reason), timeout_s=10.0)
     assert "no valid joint state" in controller.stop_reason
     assert len(plant.commands) == 30
-    plant.joint_state(100, Q_READY, np.zeros(7))  # back: commanding again
+    plant.joint_state(100, Q_READY, np.zeros(7))  # back, after a gap: refused as such
+    assert spin_until(executor, lambda: controller.gate.rejected["gap"] == 1, timeout_s=10.0)
+    assert "gap of 71 ms" in controller.gate.last_reason and len(plant.commands) == 30
+    plant.joint_state(101, Q_READY, np.zeros(7))  # commanding again
     assert spin_until(executor, lambda: len(plant.commands) == 31, timeout_s=10.0)
     assert controller.stop_reason == ""
 

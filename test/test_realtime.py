@@ -107,6 +107,12 @@ def test_the_reflex_brakes_ignores_commands_and_needs_recovery(loop, executor):
     assert future.result().success
     assert sim.reflex is None
     assert spin_until(executor, lambda: status[-1] == "ok", timeout_s=10.0)
+    # The controller's first joint state after its pause comes after a gap: refused as such.
+    def gap_seen():
+        ctrl_executor.spin_once(timeout_sec=0.001)
+        return ctrl.gate.rejected["gap"] == 1
+    assert spin_until(executor, gap_seen, timeout_s=10.0, step_s=0.001)
+    sim._on_tick()
     n = sim.k
     for _ in range(20):
         assert _cycle(sim, executor, ctrl_executor)
@@ -159,8 +165,10 @@ def test_graph_benchmark_reports_finite_figures(tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     r = json.loads(out.stdout)
     for key in ("latency_p50_us", "latency_p99_us", "latency_p999_us",
-                "baseline_latency_p99_us", "bringup_latency_p99_us"):
+                "baseline_latency_p99_us", "bringup_latency_p99_us", "lockstep_real_time_factor"):
         assert math.isfinite(r[key]) and r[key] > 0.0, key
+    lockstep = r["runs"]["lockstep"]
+    assert lockstep["samples"] == 2000 and lockstep["simulated_s"] == pytest.approx(1.999)
     for key in ("late_cycle_ratio", "min_success_rate"):
         assert 0.0 <= r[key] <= 1.0, key
     for run in r["runs"].values():
@@ -242,3 +250,27 @@ def test_processing_on_the_reference_gives_the_same_estimates_later(ros_context)
     finally:
         at_once.destroy_node()
         deferred.destroy_node()
+
+
+@pytest.mark.parametrize("deferred", [False, True])
+def test_the_ekf_restarts_after_a_gap_in_the_joint_states(ros_context, deferred):
+    """Joint states 400-449 are lost: the first one after the gap is refused as such, the filter
+    restarts at the next (no prediction over 50 ms as one step) keeping its estimate."""
+    ekf = _observer(ros_context, deferred)
+    try:
+        for k, (js, ref) in enumerate(_free_motion(0.6)):
+            if 400 <= k < 450:
+                continue
+            if k == 451:
+                kept = ekf.ekf.tau_ext.copy()
+            ekf._on_joint_state(js)
+            ekf._on_reference(ref)
+            if k == 450:
+                assert ekf.gate.rejected["gap"] == 1 and "gap of 51 ms" in ekf.gate.last_reason
+                assert ekf.restarts == 0
+            if k == 451:
+                assert ekf.restarts == 1  # restarted at 451, the estimate kept
+                np.testing.assert_array_equal(ekf.ekf.tau_ext, kept)
+        assert ekf.restarts == 1 and np.abs(ekf.ekf.tau_ext).max() < 0.5
+    finally:
+        ekf.destroy_node()

@@ -82,6 +82,14 @@ RECORDED_TOPICS: tuple[str, ...] = (
       if kind != "momentum"),
 )
 
+def _max_gap() -> ParamSpec:
+    return ParamSpec("max_joint_state_gap", 5,
+                     "a joint state stamped more than this many samples (1 ms each) after the "
+                     "last valid one is refused as a gap (a filter restarts at the next one; a "
+                     "single lost best-effort sample is not a gap) [samples]", 1, 100000,
+                     read_only=True)
+
+
 def _nis_specs() -> tuple[ParamSpec, ...]:
     """The EKF health monitor's (core.safety.EkfHealth)."""
     return (
@@ -112,6 +120,7 @@ NODE_ONLY_PARAMS: dict[str, tuple[ParamSpec, ...]] = {
         ParamSpec("wrench_ramp_time", 0.1,
                   "time over which a wrench estimate that is valid again is ramped in [s]",
                   0.0, 10.0, read_only=True),
+        _max_gap(),
         ParamSpec("stale_joint_state_samples", 20,
                   "no valid joint state for this many samples (1 ms each, of the node's clock, "
                   "/clock with use_sim_time): the controller reports it is not commanding "
@@ -161,18 +170,21 @@ NODE_ONLY_PARAMS: dict[str, tuple[ParamSpec, ...]] = {
                   "so that in one process (bringup sets it) the filter never runs between a "
                   "joint state and its command; the estimate comes later by the controller's "
                   "cycle time. Ignored in lockstep", read_only=True),
+        _max_gap(),
         *_nis_specs(),
     ),
     "ekf_commanded_torque_observer": (
         ParamSpec("observer", "ekf_commanded_torque", _OBSERVER_HELP, read_only=True,
                   choices=tuple(OBSERVER_PREFIX)),
         _mode(),
+        _max_gap(),
         *_nis_specs(),
     ),
     "momentum_observer": (
         ParamSpec("observer", "momentum", _OBSERVER_HELP, read_only=True,
                   choices=tuple(OBSERVER_PREFIX)),
         _mode(),
+        _max_gap(),
     ),
     "panda_sim": (
         _mode(),

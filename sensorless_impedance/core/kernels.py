@@ -80,24 +80,34 @@ def covariance_predict(F, P, q_diag, torque_var, g_start):
 
 
 @njit(cache=True)
-def cholesky_solve(A, B):
-    """X with A X = B for symmetric positive-definite A (n, n), B (n, k); returns (X, ok).
-
-    ok is False (and X undefined) when A is not positive-definite."""
+def cholesky_into(A, L):
+    """Lower Cholesky factor of A (n, n) (its lower triangle is read) into L (n, n, zeros above
+    the diagonal); False (L partly written) when A is not positive-definite."""
     n = A.shape[0]
-    L = np.zeros((n, n))
     for j in range(n):
         s = A[j, j]
         for k in range(j):
             s -= L[j, k] * L[j, k]
         if not s > 0.0:
-            return np.empty_like(B), False
+            return False
         L[j, j] = math.sqrt(s)
         for i in range(j + 1, n):
             t = A[i, j]
             for k in range(j):
                 t -= L[i, k] * L[j, k]
             L[i, j] = t / L[j, j]
+    return True
+
+
+@njit(cache=True)
+def cholesky_solve(A, B):
+    """X with A X = B for symmetric positive-definite A (n, n), B (n, k); returns (X, ok).
+
+    ok is False (and X undefined) when A is not positive-definite."""
+    n = A.shape[0]
+    L = np.zeros((n, n))
+    if not cholesky_into(A, L):
+        return np.empty_like(B), False
     X = B.copy()
     m = B.shape[1]
     # Row operations, contiguous along the right-hand sides.
@@ -427,17 +437,4 @@ def is_spd(P, rel_tol):
         for j in range(i):
             if abs(P[i, j] - P[j, i]) > tol:
                 return False
-    L = np.zeros((n, n))
-    for j in range(n):
-        s = P[j, j]
-        for k in range(j):
-            s -= L[j, k] * L[j, k]
-        if not s > 0.0:
-            return False
-        L[j, j] = math.sqrt(s)
-        for i in range(j + 1, n):
-            t = P[i, j]
-            for k in range(j):
-                t -= L[i, k] * L[j, k]
-            L[i, j] = t / L[j, j]
-    return True
+    return cholesky_into(P, np.zeros((n, n)))

@@ -43,18 +43,29 @@ def command_fault(tau: np.ndarray) -> str | None:
 class JointStateGate:
     """Validates joint states and maps them by name onto the URDF's joint order.
 
+    A sample stamped more than ``max_gap_samples`` sample periods after the last valid one (a
+    gap: samples lost, or the source paused) is refused as 'gap'; the samples after it are taken
+    again (the gap is over), and :attr:`after_gap` tells the caller that the next accepted sample
+    follows a gap (a filter then restarts at it rather than predict over the gap as one step).
+
     Attributes:
         last_stamp_ns: stamp of the last accepted sample (None before one).
         rejected: Counter reason kind -> samples refused ('malformed', 'length', 'finite', 'names',
-            'stamp').
+            'stamp', 'gap').
         last_reason: the reason of the last refusal ('' if none).
+        after_gap: the last accepted sample is the first after a gap.
     """
 
-    def __init__(self, need_effort: bool = False):
+    def __init__(self, need_effort: bool = False, max_gap_samples: int | None = None,
+                 dt: float = DT):
         self.need_effort = need_effort
+        self.max_gap_ns = (None if max_gap_samples is None
+                           else int(round(max_gap_samples * dt * 1e9)))
         self.last_stamp_ns: int | None = None
         self.rejected: Counter[str] = Counter()
         self.last_reason = ""
+        self.after_gap = False
+        self._gap = False
         self._names: tuple[str, ...] = tuple(JOINT_NAMES)
         self._perm: np.ndarray | None = None  # positions in the message of URDF joints i
 
@@ -109,7 +120,16 @@ class JointStateGate:
             self._refuse("stamp", f"stamp {stamp_ns} ns is not after the last one "
                          f"{self.last_stamp_ns} ns")
             return None
+        if (self.max_gap_ns is not None and self.last_stamp_ns is not None
+                and stamp_ns - self.last_stamp_ns > self.max_gap_ns):
+            self._refuse("gap", f"gap of {(stamp_ns - self.last_stamp_ns) * 1e-6:g} ms after the "
+                         f"last valid sample (more than {self.max_gap_ns * 1e-6:g} ms): this "
+                         "sample is refused, the next ones start afresh")
+            self.last_stamp_ns = stamp_ns  # the gap is over: the next sample follows this one
+            self._gap = True
+            return None
         self.last_stamp_ns = stamp_ns
+        self.after_gap, self._gap = self._gap, False
         if self._perm is not None:
             q, qd, tau = q[self._perm], qd[self._perm], tau[self._perm]
         return q, qd, tau

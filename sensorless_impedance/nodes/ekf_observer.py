@@ -126,7 +126,10 @@ class ObserverNode(Node):
         self._first = True
         self.cycles = 0
         #: Checks of the joint states (refusals counted by reason).
-        self.gate = JointStateGate(need_effort=kind != "ekf")
+        self.gate = JointStateGate(need_effort=kind != "ekf",
+                                   max_gap_samples=settings.node["max_joint_state_gap"])
+        #: Restarts of the filter at the first sample after a gap in the joint states.
+        self.restarts = 0
         #: Realtime, paper EKF: joint state k is processed when the reference of k arrives.
         self._deferred = (kind == "ekf" and self.mode == "realtime"
                           and settings.node["process_on_reference"])
@@ -322,7 +325,7 @@ class ObserverNode(Node):
                 self._js.clear()  # never process behind time
             if self.ekf is not None and not self._refs:
                 return  # no reference of a previous sample yet: the filter starts later
-        self._js.append((self.gate.last_stamp_ns, *sample))
+        self._js.append((self.gate.last_stamp_ns, *sample, self.gate.after_gap))
         if self._deferred:
             return
         self._try_process()
@@ -364,16 +367,24 @@ class ObserverNode(Node):
             self.momentum.set_gain(settings.core.k_o)
 
     def _process(self, sample, u_prev: np.ndarray | None) -> None:
-        self._stamp_ns, q, qd, effort = sample  # validated, in URDF order (JointStateGate)
+        # validated, in URDF order (JointStateGate); after_gap: the first sample after a gap
+        self._stamp_ns, q, qd, effort, after_gap = sample
         self._apply_pending()
         self._last_stamp_ns = self._stamp_ns
+        if after_gap:
+            # No prediction over the gap as one step: restart at this sample, keeping the
+            # external-torque estimate (the best guess of it across the gap).
+            self.restarts += 1
+            self.log.warning(f"joint states resume after a gap: filter restarted at the "
+                             f"measurement (restart {self.restarts})")
         if self.ekf is not None:
-            if not self.ekf.initialized and u_prev is not None:
-                # Started after the controller (realtime): the filter's int q must be the
+            if (after_gap or not self.ekf.initialized) and u_prev is not None:
+                # Started (or restarted) after the controller: the filter's int q must be the
                 # controller's, which integrates q since ITS first sample; take it equal to the
                 # reference's int q_d (zero integral error assumed), else Ki times the missed
                 # integral (hundreds of Nm after a few seconds) would appear as tau_ext.
-                self.ekf.reset(qd, q, int_q=u_prev[2 * N_JOINTS:] + DT * q)
+                self.ekf.reset(qd, q, int_q=u_prev[2 * N_JOINTS:] + DT * q,
+                               tau_ext=self.ekf.tau_ext.copy() if after_gap else None)
             else:
                 self.ekf.step(qd, q, u_prev)
             self._check_health(self.ekf, qd, q)
@@ -381,10 +392,15 @@ class ObserverNode(Node):
             if self._correction is not None:
                 tau = tau - self._correction(q, qd)
         elif self.ekf_commanded is not None:
-            self.ekf_commanded.step(qd, q, effort)
+            if after_gap:
+                self.ekf_commanded.reset(qd, q, tau_ext=self.ekf_commanded.tau_ext.copy())
+            else:
+                self.ekf_commanded.step(qd, q, effort)
             self._check_health(self.ekf_commanded, qd, q)
             tau = self.ekf_commanded.tau_ext
         else:
+            if after_gap:
+                self.momentum.reset()  # its momentum integral has a hole: start it again
             p, beta = momentum_terms(self.model, q, qd)
             tau = self.momentum.step(p, beta, effort)
         self._first = False

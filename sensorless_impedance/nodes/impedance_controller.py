@@ -146,7 +146,7 @@ class ImpedanceControllerNode(Node):
         self.refused_poses = 0
         self.last_refusal = ""
         #: Checks of the joint states and of the wrench estimate (core.safety).
-        self.gate = JointStateGate()
+        self.gate = JointStateGate(max_gap_samples=settings.node["max_joint_state_gap"])
         opts = settings.node
         self.wrench_gate = WrenchGate(opts["stale_wrench_samples"], opts["wrench_ramp_time"])
         #: Why the controller is not commanding ('' while it is).
