@@ -62,6 +62,8 @@ def test_joint_state_gate_maps_by_name_and_refuses_with_a_reason():
     bad[2] = math.nan
     assert gate.check(names, bad, qd, tau, 2 * NS) is None and "not finite" in gate.last_reason
     assert dict(gate.rejected) == {"stamp": 1, "length": 2, "names": 2, "finite": 1}
+    assert gate.refusal() == ("joint state refused (6 so far), keeping the last valid state: "
+                              "not finite")
     assert gate.last_stamp_ns == NS  # the last valid sample is kept
     assert JointStateGate().check(names, q, qd, [], 0) is not None  # the controller does not
 

@@ -73,6 +73,11 @@ class JointStateGate:
         self.rejected[kind] += 1
         self.last_reason = reason
 
+    def refusal(self) -> str:
+        """What a node says of the last refusal: the count so far and the reason."""
+        return (f"joint state refused ({sum(self.rejected.values())} so far), keeping the last "
+                f"valid state: {self.last_reason}")
+
     def check_message(self, decoder, data: bytes):
         """:meth:`check` of a serialized JointState (CDR bytes), decoded by ``decoder`` (a
         :class:`~.cdr.JointStateDecoder`); a message that does not decode is refused as

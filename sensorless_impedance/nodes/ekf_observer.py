@@ -188,9 +188,10 @@ class ObserverNode(Node):
             self._gains_request = None
 
     def _warm_up(self, cfg) -> None:
-        """A few steps of a throwaway observer (and its health check), before the loop: numba loads (or compiles) each kernel at its first call, 0.2-0.5 s in all, which must not
-        fall in the first cycles of the loop (in realtime mode the plant would hold an old
-        command for hundreds of cycles)."""
+        """A few steps of a throwaway observer (and its health check), before the loop: numba
+        loads (or compiles) each kernel at its first call, 0.2-0.5 s in all, which must not fall
+        in the first cycles of the loop (in realtime mode the plant would hold an old command
+        for hundreds of cycles)."""
         q, z = np.array(Q_READY), np.zeros(N_JOINTS)
         if self.ekf is not None or self.ekf_commanded is not None:
             kf = PaperEKF(self.model, cfg, tuple(self._pid[n] for n in PID_NAMES), DT) \
@@ -235,7 +236,7 @@ class ObserverNode(Node):
             values = future.result().values
         except Exception as e:  # noqa: BLE001 (a failed service call: ask again)
             self.log.warning(f"reading the PID gains of {self.controller_node} failed: "
-                                      f"{e!r}; retrying")
+                             f"{e!r}; retrying")
             self._gains_request = None
             return
         given = {n: parameter_value_to_python(v) for n, v in zip(CONTROLLER_NAMES, values)}
@@ -252,7 +253,7 @@ class ObserverNode(Node):
             self._set_gain(name, given[name])
         self.gains_known = True
         self.log.info(f"PID gains of {self.controller_node}: "
-                               + ", ".join(f"{n} {self._pending_or_active(n).tolist()}"
+                      + ", ".join(f"{n} {self._pending_or_active(n).tolist()}"
                                            for n in PID_NAMES))
         self._try_process()
 
@@ -297,7 +298,7 @@ class ObserverNode(Node):
             self.last_reference_fault = str(e)
             if self._say_refused():
                 self.log.warning(f"reference refused ({self.refused_references} so "
-                                          f"far): {e}")
+                                 f"far): {e}")
             return
         u = u.copy()
         if self.mode == "realtime":
@@ -314,9 +315,7 @@ class ObserverNode(Node):
         sample = self.gate.check_message(self._js_decoder, data)
         if sample is None:
             if self._say_refused():
-                self.log.warning(
-                    f"joint state refused ({sum(self.gate.rejected.values())} so far), keeping "
-                    f"the last valid state: {self.gate.last_reason}")
+                self.log.warning(self.gate.refusal())
             return
         if self.mode == "realtime":
             if self._js:

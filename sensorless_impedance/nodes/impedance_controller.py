@@ -175,9 +175,10 @@ class ImpedanceControllerNode(Node):
             if settings.node["stats_file"] else None
 
     def _warm_up(self, cfg) -> None:
-        """Two steps of a throwaway controller and the pose encoding, before the loop: numba loads (or compiles) each kernel at its first call, 0.2-0.5 s in all, which must not
-        fall in the first cycles of the loop (in realtime mode the plant would hold an old
-        command for hundreds of cycles)."""
+        """Two steps of a throwaway controller and the pose encoding, before the loop: numba
+        loads (or compiles) each kernel at its first call, 0.2-0.5 s in all, which must not fall
+        in the first cycles of the loop (in realtime mode the plant would hold an old command
+        for hundreds of cycles)."""
         q, z = np.array(Q_READY), np.zeros(N_JOINTS)
         c = ImpedanceController(self.model, cfg, DT)
         c.reset(q)
@@ -194,7 +195,7 @@ class ImpedanceControllerNode(Node):
             self.last_wrench_fault = str(e)
             if self._say_refused():
                 self.log.warning(f"wrench estimate refused ({self.malformed_wrenches} "
-                                          f"so far): {e}")
+                                 f"so far): {e}")
             return
         if self.timing is not None:
             self.timing.add("wrench_recv", msg.stamp_ns)
@@ -210,7 +211,7 @@ class ImpedanceControllerNode(Node):
         h = self.wrench_gate(newest[1], newest[0], stamp_ns)
         if self.wrench_gate.fallback and not was:
             self.log.warning(f"{self.wrench_gate.reason}: zero wrench (stiff position "
-                                      "hold) until valid estimates are back")
+                             "hold) until valid estimates are back")
         elif was and not self.wrench_gate.fallback:
             self.log.info("wrench estimate back: compliant again")
         return h
@@ -233,9 +234,7 @@ class ImpedanceControllerNode(Node):
         sample = self.gate.check_message(self._js_decoder, data)
         if sample is None:
             if self._say_refused():
-                self.log.warning(
-                    f"joint state refused ({sum(self.gate.rejected.values())} so far), keeping "
-                    f"the last valid state: {self.gate.last_reason}")
+                self.log.warning(self.gate.refusal())
             return
         stamp_ns = self.gate.last_stamp_ns
         if self.timing is not None:
@@ -246,7 +245,7 @@ class ImpedanceControllerNode(Node):
             self.stop_reason = ""
         if self._pending_js is not None and self.mode == "lockstep" and self._say_dropped():
             self.log.warning("joint state received before the previous one was "
-                                      "processed: dropping the older")
+                             "processed: dropping the older")
         self._pending_js = (stamp_ns, sample[0], sample[1])
         self._try_process()
 

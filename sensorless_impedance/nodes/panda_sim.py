@@ -250,7 +250,7 @@ class PandaSim(Node):
             self.last_command_fault = reason
             if self._say_refused():
                 self.log.warning(f"command refused ({self.rejected_commands} so far), "
-                                          f"holding the previous one: {reason}")
+                                 f"holding the previous one: {reason}")
             tau = self.plant.tau_applied
         if self.mode == "realtime":
             if self.timing is not None:
@@ -295,7 +295,7 @@ class PandaSim(Node):
         self._applied_until = t + duration if duration > 0.0 else math.inf
         self.applied_from = t
         self.log.info(f"applying {h.tolist()} [N, Nm] from t = {t:.3f} s"
-                               + (f" for {duration:g} s" if duration > 0.0 else ""))
+                      + (f" for {duration:g} s" if duration > 0.0 else ""))
 
     # --- the loop -------------------------------------------------------------------------
     def _maybe_step(self) -> None:
