@@ -456,6 +456,11 @@ def format_graph_benchmark(r: dict) -> str:
             lines.append(f"  observer latency         p50 {o['p50']:8.1f}  p99 {o['p99']:8.1f} us")
         lines.append("  CPU share (1 = one core): " + ", ".join(
             f"{n} {v:.2f}" for n, v in f["cpu_share"].items()))
+    base = r.get("baseline_latency_p99_us", math.nan)
+    if math.isfinite(base) and base > 0.0:
+        lines.append("p99 latency over the ping-pong's p99 round trip (same run): " + ", ".join(
+            f"{name} {f['latency_us']['p99'] / base:.2f}x" for name, f in r["runs"].items()
+            if name in ("graph", "bringup")))
     return "\n".join(lines)
 
 

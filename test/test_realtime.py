@@ -20,7 +20,12 @@ from rosgraph_utils import spin_until  # noqa: E402
 from std_msgs.msg import Float64MultiArray, String  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 
-from sensorless_impedance.graph_benchmark import _reflexes, loop_figures, plant_figures  # noqa: E402
+from sensorless_impedance.graph_benchmark import (  # noqa: E402
+    _reflexes,
+    format_graph_benchmark,
+    loop_figures,
+    plant_figures,
+)
 from sensorless_impedance.nodes import qos  # noqa: E402
 from sensorless_impedance.nodes.impedance_controller import ImpedanceControllerNode  # noqa: E402
 from sensorless_impedance.nodes.panda_sim import PandaSim  # noqa: E402
@@ -169,6 +174,8 @@ def test_graph_benchmark_reports_finite_figures(tmp_path):
         assert math.isfinite(r[key]) and r[key] > 0.0, key
     lockstep = r["runs"]["lockstep"]
     assert lockstep["samples"] == 2000 and lockstep["simulated_s"] == pytest.approx(1.999)
+    ratio = r["latency_p99_us"] / r["baseline_latency_p99_us"]
+    assert f"graph {ratio:.2f}x" in format_graph_benchmark(r)
     for key in ("late_cycle_ratio", "min_success_rate"):
         assert 0.0 <= r[key] <= 1.0, key
     for run in r["runs"].values():
