@@ -92,7 +92,7 @@ ekf_observer:
     mode: "lockstep"
     # node whose kp, kd, ki the EKF's model follows (read at start, then from /parameter_events); '' to use the default gains of core/params.py (read-only)
     controller_node: "/impedance_controller"
-    # realtime mode: process joint state k when the controller's reference of k arrives (it is published right after the command for k) instead of at once, so that in one process (bringup sets it) the filter never runs between a joint state and its command; the estimate comes later by the controller's cycle time. Ignored in lockstep (read-only)
+    # realtime mode: process joint state k when the controller's reference of k arrives (it is published right after the command for k) instead of at once, so that in one process the filter never runs between a joint state and its command (bringup p99 latency 0.43 ms in its best run, 0.8-1.3 ms without), but its estimate comes later and with more jitter: 4 of 6 bringup runs went unstable with it, 0 of 5 without. Ignored in lockstep (read-only)
     process_on_reference: false
     # a joint state stamped more than this many samples (1 ms each) after the last valid one is refused as a gap (a filter restarts at the next one; a single lost best-effort sample is not a gap) [samples] (read-only)
     max_joint_state_gap: 5
@@ -201,6 +201,10 @@ panda_sim:
     lockstep_observers: ["ekf_observer"]
     # start stepping once the controller (and the lockstep observers) are connected; false: wait for the ~/start service (std_srvs/Trigger) (read-only)
     autostart: true
+    # with autostart: the /joint_states subscribers to wait for (e.g. 3: the controller, the EKF and a recorder), so that no endpoint joins the running loop: a subscriber that matches during a realtime run was measured to stall the plant's executor for ~330 ms (in some runs) [subscribers] (read-only)
+    autostart_subscribers: 1
+    # with autostart: wall time to wait once connected before the first sample, for the discovery of the matched endpoints to settle [s] (read-only)
+    autostart_delay: 0.0
     # end the process when the run's duration is reached (read-only)
     exit_when_done: false
 

@@ -273,9 +273,13 @@ def _run_graph(tmp: Path, seconds: float, scenario: str, rt: str, one_process: b
         procs = _Processes(_env(domain, rt), folder)
         base = ["--ros-args", "--params-file", _params_file()]
         clock = f"use_sim_time:={'true' if sim_time else 'false'}"
+        # The plant starts once every subscriber of /joint_states is there (the controller, the
+        # EKF, the recorder) and discovery has settled: an endpoint that matches during the run
+        # can stall the plant's executor for ~330 ms.
         plant_p = ["mode:=realtime", f"scenario:={scenario}", f"duration:={seconds}",
                    "exit_when_done:=true", f"stats_file:={plant_stats}",
-                   "max_missed_cycles:=1000000"]
+                   "max_missed_cycles:=1000000", f"autostart_subscribers:={2 + int(record)}",
+                   "autostart_delay:=1.0"]
         ctrl_p = ["mode:=realtime", f"stats_file:={ctrl_stats}", clock]
         ekf_p = ["mode:=realtime", clock]
         try:

@@ -281,3 +281,39 @@ def test_the_ekf_restarts_after_a_gap_in_the_joint_states(ros_context, deferred)
         assert ekf.restarts == 1 and np.abs(ekf.ekf.tau_ext).max() < 0.5
     finally:
         ekf.destroy_node()
+
+
+def test_autostart_waits_for_every_subscriber_and_the_settling_delay(ros_context, executor):
+    """autostart_subscribers / autostart_delay: the plant starts only once that many
+    /joint_states subscribers are matched (so that none joins the running loop), and not before
+    the delay has passed since then."""
+    import time as _time
+
+    import rclpy
+    from rclpy.parameter import Parameter
+    from sensor_msgs.msg import JointState
+
+    sim = PandaSim(context=ros_context, parameter_overrides=[
+        Parameter("mode", value="realtime"), Parameter("scenario", value="none"),
+        Parameter("autostart_subscribers", value=2), Parameter("autostart_delay", value=0.3)])
+    probe = rclpy.create_node("autostart_probe", context=ros_context)
+    try:
+        probe.create_publisher(Float64MultiArray, "/effort_command", qos.REALTIME_STREAM)
+        probe.create_subscription(JointState, "/joint_states", lambda m: None,
+                                  qos.REALTIME_STREAM)
+        executor.add_node(sim)
+        executor.add_node(probe)
+        assert spin_until(executor, lambda: sim._pub_js.get_subscription_count() == 1
+                          and sim._sub_cmd.get_publisher_count() == 1, timeout_s=30.0)
+        spin_until(executor, lambda: sim.started, timeout_s=0.5)
+        assert not sim.started  # one subscriber of the two
+        probe.create_subscription(JointState, "/joint_states", lambda m: None,
+                                  qos.REALTIME_STREAM)
+        assert spin_until(executor, lambda: sim._connected_at is not None, timeout_s=30.0)
+        connected = sim._connected_at
+        assert spin_until(executor, lambda: sim.started, timeout_s=30.0)
+        assert _time.monotonic() - connected >= 0.3
+    finally:
+        for node in (probe, sim):
+            executor.remove_node(node)
+            node.destroy_node()

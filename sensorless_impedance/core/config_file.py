@@ -167,9 +167,10 @@ NODE_ONLY_PARAMS: dict[str, tuple[ParamSpec, ...]] = {
         ParamSpec("process_on_reference", False,
                   "realtime mode: process joint state k when the controller's reference of k "
                   "arrives (it is published right after the command for k) instead of at once, "
-                  "so that in one process (bringup sets it) the filter never runs between a "
-                  "joint state and its command; the estimate comes later by the controller's "
-                  "cycle time. Ignored in lockstep", read_only=True),
+                  "so that in one process the filter never runs between a joint state and its "
+                  "command (bringup p99 latency 0.43 ms in its best run, 0.8-1.3 ms without), but "
+                  "its estimate comes later and with more jitter: 4 of 6 bringup runs went "
+                  "unstable with it, 0 of 5 without. Ignored in lockstep", read_only=True),
         _max_gap(),
         *_nis_specs(),
     ),
@@ -218,6 +219,16 @@ NODE_ONLY_PARAMS: dict[str, tuple[ParamSpec, ...]] = {
         ParamSpec("autostart", True,
                   "start stepping once the controller (and the lockstep observers) are "
                   "connected; false: wait for the ~/start service (std_srvs/Trigger)",
+                  read_only=True),
+        ParamSpec("autostart_subscribers", 1,
+                  "with autostart: the /joint_states subscribers to wait for (e.g. 3: the "
+                  "controller, the EKF and a recorder), so that no endpoint joins the running "
+                  "loop: a subscriber that matches during a realtime run was measured to stall "
+                  "the plant's executor for ~330 ms (in some runs) [subscribers]", 1, 100,
+                  read_only=True),
+        ParamSpec("autostart_delay", 0.0,
+                  "with autostart: wall time to wait once connected before the first sample, "
+                  "for the discovery of the matched endpoints to settle [s]", 0.0, 60.0,
                   read_only=True),
         ParamSpec("exit_when_done", False,
                   "end the process when the run's duration is reached", read_only=True),

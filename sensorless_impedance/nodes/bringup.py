@@ -53,10 +53,6 @@ def make_graph(*, momentum: bool = True, commanded_torque_ekf: bool = False,
 
     def params(name: str) -> list[Parameter]:
         given = [Parameter(k, value=v) for k, v in overrides.get(name, {}).items()]
-        if not lockstep and name == "ekf_observer":
-            # One executor: the EKF waits for the controller's reference (right after its
-            # command), so it never runs between a joint state and its command.
-            given.insert(0, Parameter("process_on_reference", value=True))
         return (sim_time() if lockstep else []) + given
 
     nodes = [plant,

@@ -40,6 +40,7 @@ instead). After the recovery a joint left past a limit may move back inside, not
 from __future__ import annotations
 
 import math
+import time
 from collections import deque
 
 import numpy as np
@@ -176,6 +177,7 @@ class PandaSim(Node):
         self._saturation_log_k = 0  # sample from which saturation may be logged again
 
         wall = Clock(clock_type=ClockType.STEADY_TIME)
+        self._connected_at: float | None = None  # time.monotonic() when connected (autostart)
         self._start_timer = None
         self._rt_timer = None
         if self.mode == "realtime":
@@ -213,11 +215,16 @@ class PandaSim(Node):
     # --- start ----------------------------------------------------------------------------
     def _connected(self) -> bool:
         return (self._sub_cmd.get_publisher_count() > 0
-                and self._pub_js.get_subscription_count() > 0
+                and self._pub_js.get_subscription_count()
+                >= self.params.active.node["autostart_subscribers"]
                 and all(s.get_publisher_count() > 0 for s in self._obs_subs))
 
     def _poll_start(self) -> None:
-        if self._connected():
+        now = time.monotonic()
+        if self._connected_at is None and self._connected():
+            self._connected_at = now
+        if (self._connected_at is not None
+                and now - self._connected_at >= self.params.active.node["autostart_delay"]):
             self.start()
 
     def _on_start(self, request, response):

@@ -30,8 +30,14 @@ MODES = ("lockstep", "realtime")
 
 #: Queue depth of the lockstep streams [messages] (a few are in flight; the rest is margin).
 LOCKSTEP_DEPTH = 1000
-#: Queue depth of the recorder's subscriptions [messages]: 10 s at 1 kHz.
+#: Queue depth of the recorder's subscriptions of reliable streams [messages]: 10 s at 1 kHz
+#: (lockstep: the plant does not wait for the recorder, so its reader must not overflow).
 RECORDER_DEPTH = 10000
+#: Queue depth of the recorder's subscriptions of best-effort streams [messages]: 1 s at 1 kHz.
+#: A best-effort stream is lossy by contract and the recorder's callback only queues, so a deep
+#: reader gains nothing; a 10000-deep reader joining a running realtime graph was seen to stall
+#: the publishing plant once for 333 ms (1 of 5 tries; 0 of 2 with 1000).
+RECORDER_BEST_EFFORT_DEPTH = 1000
 
 LOCKSTEP_STREAM = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
@@ -78,7 +84,7 @@ def recorder_qos(reliable: bool, transient_local: bool) -> QoSProfile:
     transient-local durability (a stricter request than offered would not match)."""
     return QoSProfile(
         history=HistoryPolicy.KEEP_LAST,
-        depth=RECORDER_DEPTH,
+        depth=RECORDER_DEPTH if reliable else RECORDER_BEST_EFFORT_DEPTH,
         reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
         durability=(DurabilityPolicy.TRANSIENT_LOCAL if transient_local
                     else DurabilityPolicy.VOLATILE),

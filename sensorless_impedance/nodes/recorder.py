@@ -4,8 +4,10 @@ without ever making the executor wait for the disk.
 
 Each topic of the parameter ``topics`` (default: every topic of the table) is subscribed with
 ``raw=True`` as soon as a publisher of it appears in the graph, with the reliability and
-durability that all its publishers offer (a deep keep-last queue of
-:data:`~sensorless_impedance.nodes.qos.RECORDER_DEPTH`), as ``ros2 bag record`` adapts its QoS.
+durability that all its publishers offer (a keep-last queue of
+:data:`~sensorless_impedance.nodes.qos.RECORDER_DEPTH` for a reliable stream,
+:data:`~sensorless_impedance.nodes.qos.RECORDER_BEST_EFFORT_DEPTH` for a best-effort one), as
+``ros2 bag record`` adapts its QoS.
 The log time of a message is the node's clock when it is received (the simulated time with
 ``use_sim_time``). Only the types the bag format supports are recorded (JointState,
 WrenchStamped, Float64MultiArray, PoseStamped, Clock); another type is reported once and skipped.
