@@ -38,6 +38,7 @@ Nothing here asserts a time.
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import math
 import os
@@ -323,10 +324,9 @@ def lockstep_figures(plant) -> dict:
     t = plant["js_pub"][:, 1]
     wall = (t[-1] - t[0]) / 1e9 if t.size > 1 else math.nan
     simulated = (t.size - 1) * NS_PER_SAMPLE / 1e9
-    steps = np.diff(t) / 1e3
     return {"samples": int(t.size), "simulated_s": simulated, "wall_s": wall,
             "real_time_factor": simulated / wall if wall > 0 else math.nan,
-            "sample_period_us": _pcts(np.diff(t), (50, 99)) if steps.size else _pcts([])}
+            "sample_period_us": _pcts(np.diff(t), (50, 99))}
 
 
 def _run_lockstep(tmp: Path, seconds: float, scenario: str, rt: str) -> dict:
@@ -394,11 +394,12 @@ def run_graph_benchmark(seconds: float = 60.0, scenario: str = "paper",
     """
     if not seconds > 0.0:
         raise ValueError(f"seconds must be positive, got {seconds!r}")
-    with tempfile.TemporaryDirectory(prefix="graph_benchmark_") as tmp:
+    if keep is not None:
+        Path(keep).mkdir(parents=True, exist_ok=True)
+    folder = (tempfile.TemporaryDirectory(prefix="graph_benchmark_") if keep is None
+              else contextlib.nullcontext(keep))
+    with folder as tmp:
         tmp = Path(tmp)
-        if keep is not None:
-            tmp = Path(keep)
-            tmp.mkdir(parents=True, exist_ok=True)
         runs = {"graph": _run_graph(tmp, seconds, scenario, realtime_options, False, sim_time,
                                     record)}
         if bringup:
@@ -427,6 +428,11 @@ def run_graph_benchmark(seconds: float = 60.0, scenario: str = "paper",
     }
 
 
+def _cpu_line(run: dict) -> str:
+    return "  CPU share (1 = one core): " + ", ".join(
+        f"{n} {v:.2f}" for n, v in run["cpu_share"].items())
+
+
 def format_graph_benchmark(r: dict) -> str:
     lines = [f"{r['seconds']:g} s per run, realtime options {r['realtime_options'] or 'none'!r}, "
              f"{'sim time (/clock)' if r.get('sim_time') else 'wall clock'} in the nodes"
@@ -438,8 +444,7 @@ def format_graph_benchmark(r: dict) -> str:
             lines.append(f"  {f['simulated_s']:g} s simulated in {f['wall_s']:.2f} s: real-time "
                          f"factor {f['real_time_factor']:.2f}; sample period p50 {p['p50']:.1f} "
                          f"p99 {p['p99']:.1f} us")
-            lines.append("  CPU share (1 = one core): " + ", ".join(
-                f"{n} {v:.2f}" for n, v in f["cpu_share"].items()))
+            lines.append(_cpu_line(f))
             continue
         lat = f["latency_us"]
         lines.append(f"{name}:")
@@ -458,8 +463,7 @@ def format_graph_benchmark(r: dict) -> str:
                          f"{f['reflexes']} runs of >= {MAX_MISSED} missing cycles (reflexes)")
             o = f["observer_latency_us"]
             lines.append(f"  observer latency         p50 {o['p50']:8.1f}  p99 {o['p99']:8.1f} us")
-        lines.append("  CPU share (1 = one core): " + ", ".join(
-            f"{n} {v:.2f}" for n, v in f["cpu_share"].items()))
+        lines.append(_cpu_line(f))
     base = r.get("baseline_latency_p99_us", math.nan)
     if math.isfinite(base) and base > 0.0:
         lines.append("p99 latency over the ping-pong's p99 round trip (same run): " + ", ".join(

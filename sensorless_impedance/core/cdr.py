@@ -371,6 +371,12 @@ def _f64_bytes(values: ArrayLike, n: int, what: str) -> bytes:
     return data.tobytes()
 
 
+def _stamp_ns_at_head(data: bytes) -> int:
+    """The builtin_interfaces/Time right after the encapsulation header [ns] (no checks)."""
+    sec, nanosec = _STAMP.unpack_from(data, len(ENCAPSULATION))
+    return sec * _NS_PER_S + nanosec
+
+
 def _header_tail(frame_id: str) -> bytes:
     """The bytes after the stamp of a header followed by float64 data: frame_id, then the
     padding to 8-byte alignment."""
@@ -745,8 +751,7 @@ class JointStateDecoder:
                 and data[self._head:self._pos] == self._pattern
                 and all(data[i:i + len(s)] == s for i, s in self._segs)):
             n = self._n
-            sec, nanosec = _STAMP.unpack_from(data, len(ENCAPSULATION))
-            return JointStateMsg(sec * _NS_PER_S + nanosec, self.frame_id, self.names,
+            return JointStateMsg(_stamp_ns_at_head(data), self.frame_id, self.names,
                                  np.frombuffer(data, _F64, n, self._pos),
                                  np.frombuffer(data, _F64, n, self._vel),
                                  np.frombuffer(data, _F64, n, self._eff))
@@ -779,9 +784,8 @@ class WrenchStampedDecoder:
     def decode(self, data: bytes) -> WrenchStampedMsg:
         if (len(data) >= self._length and data[:2] == ENCAPSULATION[:2]
                 and data[self._head:self._data] == self._tail):
-            sec, nanosec = _STAMP.unpack_from(data, len(ENCAPSULATION))
             values = np.frombuffer(data, _F64, 6, self._data)
-            return WrenchStampedMsg(sec * _NS_PER_S + nanosec, self.frame_id, values[:3],
+            return WrenchStampedMsg(_stamp_ns_at_head(data), self.frame_id, values[:3],
                                     values[3:])
         return decode_wrench_stamped(data, strict=False)
 
@@ -824,8 +828,7 @@ def header_stamp(data: bytes) -> int:
     if len(data) < len(ENCAPSULATION) + _STAMP.size or data[:2] != ENCAPSULATION[:2]:
         raise ValueError(f"not a CDR little-endian message with a header: {len(data)} bytes "
                          f"starting {bytes(data[:4]).hex(' ')}")
-    sec, nanosec = _STAMP.unpack_from(data, len(ENCAPSULATION))
-    return sec * _NS_PER_S + nanosec
+    return _stamp_ns_at_head(data)
 
 
 #: Decoder per supported type.

@@ -488,16 +488,6 @@ def joint_limit_fault(q: np.ndarray, qd: np.ndarray, margin: float = 0.0) -> str
     """Why the state (q (7,) [rad], qd (7,) [rad/s]) violates the Panda's joint limits
     (libfranka's Q_MIN, Q_MAX, QD_MAX, less ``margin`` [rad] on positions), or None. The reasons
     are named after libfranka's reflexes (joint_position_limits_violation,
-    joint_velocity_violation); panda_sim checks every sample with :class:`JointLimitMonitor`."""
-    low = np.flatnonzero(q < Q_MIN + margin)
-    high = np.flatnonzero(q > Q_MAX - margin)
-    if low.size or high.size:
-        j = int(low[0] if low.size else high[0])
-        return (f"joint_position_limits_violation: joint {j + 1} at {q[j]:.4f} rad "
-                f"(limits [{Q_MIN[j]:g}, {Q_MAX[j]:g}] rad, margin {margin:g})")
-    fast = np.flatnonzero(np.abs(qd) > QD_MAX)
-    if fast.size:
-        j = int(fast[0])
-        return (f"joint_velocity_violation: joint {j + 1} at {qd[j]:.4f} rad/s "
-                f"(limit {QD_MAX[j]:g} rad/s)")
-    return None
+    joint_velocity_violation): the check of a fresh :class:`JointLimitMonitor`, which panda_sim
+    runs every sample."""
+    return JointLimitMonitor(margin).check(q, qd)

@@ -254,7 +254,7 @@ class ObserverNode(Node):
         self.gains_known = True
         self.log.info(f"PID gains of {self.controller_node}: "
                       + ", ".join(f"{n} {self._pending_or_active(n).tolist()}"
-                                           for n in PID_NAMES))
+                                  for n in PID_NAMES))
         self._try_process()
 
     def _pending_or_active(self, name: str) -> np.ndarray:

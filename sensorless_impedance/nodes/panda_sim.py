@@ -354,8 +354,7 @@ class PandaSim(Node):
             if fault is not None:
                 self._raise_reflex(fault, (self.k + 1) * DT)
         saturated = self.plant.n_rate_limited + self.plant.n_torque_limited
-        # At most once per 1000 samples: a logger call costs ~170 us here even when throttled
-        # (rclpy inspects the caller's frame for the throttle), a good part of the 1 kHz period.
+        # At most once per 1000 samples (a line a second at 1 kHz), with the node's FastLogger.
         if saturated != self._saturated_reported and self.k >= self._saturation_log_k:
             self._saturated_reported = saturated
             self._saturation_log_k = self.k + 1000

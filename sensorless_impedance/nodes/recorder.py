@@ -53,7 +53,7 @@ from sensorless_impedance.core.config_file import node_specs
 
 from . import qos
 from .parameters import ParameterSet
-from .runtime import parse_args, run
+from .runtime import FastLogger, parse_args, run
 
 NODE = "recorder"
 #: Python message class of each type the bag format supports.
@@ -96,6 +96,8 @@ class Recorder(Node):
 
     def __init__(self, node_name: str = NODE, output: str | Path | None = None, **kwargs):
         super().__init__(node_name, **kwargs)
+        #: The node's logger without rclpy's per-call frame inspection (runtime.FastLogger).
+        self.log = FastLogger(self.get_logger())
         self.params = ParameterSet(self, node_specs(NODE))
         opts = self.params.active.node
         self.topics = tuple(dict.fromkeys(opts["topics"]))
@@ -133,7 +135,7 @@ class Recorder(Node):
         self._writer = threading.Thread(target=self._write_loop, name=f"{node_name}_writer",
                                         daemon=True)
         self._writer.start()
-        self.get_logger().info(f"recording {len(self.topics)} topics to {directory}")
+        self.log.info(f"recording {len(self.topics)} topics to {directory}")
         self._discover()
 
     # -- state, from any thread ---------------------------------------------------------------
@@ -202,9 +204,9 @@ class Recorder(Node):
             msg_type = infos[0].topic_type
             if msg_type not in MESSAGE_CLASSES or any(i.topic_type != msg_type for i in infos):
                 self._skipped.add(topic)
-                self.get_logger().warning(f"not recording {topic}: type "
-                                          f"{sorted({i.topic_type for i in infos})} is not one "
-                                          f"of {sorted(MESSAGE_CLASSES)}")
+                self.log.warning(f"not recording {topic}: type "
+                                 f"{sorted({i.topic_type for i in infos})} is not one "
+                                 f"of {sorted(MESSAGE_CLASSES)}")
                 continue
             reliable = all(i.qos_profile.reliability == ReliabilityPolicy.RELIABLE for i in infos)
             latched = all(i.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
@@ -243,13 +245,13 @@ class Recorder(Node):
         dropped, failed = _nonzero(self._dropped), dict(self._failed)
         last_dropped, last_failed = self._reported
         if dropped != last_dropped:
-            self.get_logger().error(
+            self.log.error(
                 f"queue full ({self._capacity} messages; the disk is slower than the incoming "
                 f"messages): dropped so far {dropped}")
         if failed != last_failed:
             reasons = {t: self._last_errors.get(t, "") for t in failed}
-            self.get_logger().error(f"messages not recorded so far {failed}: last reasons "
-                                    f"{reasons}")
+            self.log.error(f"messages not recorded so far {failed}: last reasons "
+                           f"{reasons}")
         self._reported = (dropped, failed)
 
     # -- writer thread ------------------------------------------------------------------------
@@ -324,7 +326,7 @@ class Recorder(Node):
         self._report_timer.cancel()
         with self._lock:
             self.bag.close()
-        self.get_logger().info(f"closed {self.summary()}")
+        self.log.info(f"closed {self.summary()}")
 
     def destroy_node(self):
         self.close()

@@ -91,11 +91,11 @@ class FastLogger:
     """A node's rclpy logger without its per-call frame inspection.
 
     rclpy's ``RcutilsLogger`` looks up the caller with ``inspect.getframeinfo`` on every call
-    (it reads the caller's source file): ~170 us per call here, and ~90 ms for the first call of
+    (it reads the caller's source file): ~300 us per call here, and ~90 ms for the first call of
     a process (it resolves the path of every loaded module), even when a throttle then suppresses
     the line. That belongs nowhere near a 1 kHz callback. This logger hands the message, the
     caller's function, file and line (from ``sys._getframe``) straight to rcutils, which is what
-    rclpy does after its inspection: the same output, /rosout included, in ~10 us. It supports no
+    rclpy does after its inspection: the same output, /rosout included, in ~7 us. It supports no
     rclpy filters (throttle, once): guard a call with a :class:`Throttle` instead.
     """
 
@@ -125,7 +125,7 @@ class FastLogger:
 
 class Throttle:
     """True at most once per ``period_s`` of the steady clock: guards a log call in a 1 kHz
-    callback. (An rclpy logger call with ``throttle_duration_sec`` costs ~170 us here even when it
+    callback. (An rclpy logger call with ``throttle_duration_sec`` costs ~300 us here even when it
     prints nothing, since rclpy inspects the caller's frame; this check costs ~0.1 us.)"""
 
     def __init__(self, period_s: float = 1.0):
