@@ -317,3 +317,53 @@ def test_autostart_waits_for_every_subscriber_and_the_settling_delay(ros_context
         for node in (probe, sim):
             executor.remove_node(node)
             node.destroy_node()
+
+
+_NO_COMPILE_IN_THE_LOOP = """
+import json, sys
+import rclpy
+from numba.core.registry import CPUDispatcher
+from sensorless_impedance.nodes.bringup import make_graph
+from sensorless_impedance.nodes.runtime import make_executor
+
+def signatures():
+    found = {}
+    for name, module in list(sys.modules.items()):
+        if name.startswith("sensorless_impedance"):
+            for attr, value in vars(module).items():
+                if isinstance(value, CPUDispatcher):
+                    found[f"{name}.{attr}"] = [str(s) for s in value.signatures]
+    return found
+
+rclpy.init()
+graph = make_graph(commanded_torque_ekf=True, overrides={
+    "panda_sim": {"scenario": "paper", "duration": 0.3, "exit_when_done": True}})
+before = signatures()
+executor = make_executor()
+for node in graph:
+    executor.add_node(node)
+sim = graph[0]
+while not sim.finished.done():
+    executor.spin_until_future_complete(sim.finished, timeout_sec=1.0)
+after = signatures()
+print(json.dumps({"samples": sim.k, "kernels": sum(map(len, before.values())),
+                  "new": {k: [s for s in v if s not in before.get(k, [])]
+                          for k, v in after.items() if v != before.get(k)}}))
+for node in reversed(graph):
+    node.destroy_node()
+rclpy.shutdown()
+"""
+
+
+def test_no_kernel_is_compiled_or_loaded_in_the_loop(ros_domain):
+    """Every numba kernel of the 1 kHz path is loaded while the nodes are built: its first call
+    (0.05-0.5 s) would stall a realtime loop (a kernel the plant's joint-limit check called only
+    from its first step held the first commands ~50 ms). A fresh process (nothing loaded yet)
+    runs the whole graph, every observer included, for 300 samples in lockstep."""
+    out = subprocess.run([sys.executable, "-c", _NO_COMPILE_IN_THE_LOOP], capture_output=True,
+                         text=True, timeout=300, env=dict(os.environ))
+    assert out.returncode == 0, out.stderr[-3000:]
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert result["samples"] == 300
+    assert result["kernels"] >= 10  # the warm-ups loaded them
+    assert result["new"] == {}, result["new"]

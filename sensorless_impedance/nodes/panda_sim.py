@@ -99,11 +99,13 @@ class PandaSim(Node):
         self.plant.reset(q0)
         # A few steps of a throwaway plant before the loop: numba loads (or compiles) each
         # kernel at its first call, ~0.5 s, which must not fall in the first cycles.
+        # The same for the joint limit check of every step.
         warm = PandaPlant(self.plant.config, DT)
         warm.reset(q0)
         for _ in range(2):
             warm.step(warm.brake_torque(q0), np.zeros(6))
             warm.measure()
+            JointLimitMonitor().check(warm.q, warm.qd)
         del warm
         self.finished: Future | None = Future() if opts["exit_when_done"] else None
 
