@@ -103,11 +103,24 @@ def test_ekf_health_resets_a_diverged_filter_and_repairs_a_bad_covariance():
     ekf = _ekf()
     health = EkfHealth(window=10, false_alarm=1e-6, scale=3.0)
     assert health.bound == pytest.approx(3.0 * 234.6, rel=1e-3)  # chi2(140) quantile x 3
+    assert health.sample_cap == pytest.approx(3.0 * 54.64, rel=0.02)  # chi2(14) quantile x 3
     ekf.x[21:] = 5.0
     for _ in range(9):
         ekf.nis = 20.0  # a consistent-enough filter: no alarm
         assert health.check(ekf, np.zeros(7), Q_READY) is None
+    # One outlier (in realtime: a late cycle, a held command the model does not know), however
+    # large, is not a divergence; NaN counts as an outlier.
+    for nis in (1e9, math.nan):
+        ekf.nis = nis
+        assert health.check(ekf, np.zeros(7), Q_READY) is None
+        ekf.nis = 20.0
+        for _ in range(9):
+            assert health.check(ekf, np.zeros(7), Q_READY) is None
+    assert ekf.tau_ext.all()
+    # A diverged filter: its NIS stays high, and the test trips once bound / cap samples are in.
     ekf.nis = 1e4
+    for _ in range(math.ceil(health.bound / health.sample_cap) - 2):
+        assert health.check(ekf, np.zeros(7), Q_READY) is None
     reason = health.check(ekf, np.zeros(7), Q_READY)
     assert "divergence" in reason and health.divergences == 1
     assert not ekf.tau_ext.any() and is_spd(ekf.P)

@@ -194,7 +194,8 @@ class WrenchGate:
 
 def chi2_quantile(p: float, dof: int) -> float:
     """The p-quantile of the chi-square distribution with ``dof`` degrees of freedom
-    (Wilson-Hilferty; relative error below 1e-3 for dof >= 100, which the windowed test uses)."""
+    (Wilson-Hilferty; relative error below 1e-3 for dof >= 100, which the windowed test uses,
+    and +1.6 % for the per-sample cap's dof 14 at p = 1 - 1e-6: 55.5 against 54.6)."""
     z = NormalDist().inv_cdf(p)
     c = 2.0 / (9.0 * dof)
     return dof * (1.0 - c + z * math.sqrt(c)) ** 3
@@ -218,6 +219,11 @@ class EkfHealth:
       allowance for the model mismatch a tuned filter lives with (the paper's EKF runs at a mean
       NIS of ~17 for nz = 14 on the scenarios; the default 3 leaves room for that and trips on a
       diverged filter, whose NIS grows by orders of magnitude).
+      Each sample adds at most ``sample_cap`` to the sum: ``scale`` times the same quantile for
+      one sample (``nz`` degrees of freedom). An isolated outlier (in realtime, a late cycle:
+      the plant held a command the model does not know, and joint 7's NIS jumps by 10^3-10^5)
+      then cannot trip the test alone, while a diverged filter, whose NIS stays above the cap,
+      still trips it within about ``bound / sample_cap`` (30 by default) samples.
       Recovery: tau_ext back to zero with its initial covariance (:meth:`reset_tau_ext`).
     - Covariance: P not finite, symmetric and positive-definite after the step (or an update
       skipped because S was not positive-definite) -> P is repaired (symmetrised, eigenvalues
@@ -225,6 +231,7 @@ class EkfHealth:
 
     Attributes:
         bound: the windowed-NIS bound (a sum over the window) [-].
+        sample_cap: the most one sample adds to the windowed sum [-].
         divergences, repairs, resets: counts of each recovery.
         reason: why the last recovery happened.
     """
@@ -233,6 +240,7 @@ class EkfHealth:
                  nz: int = 2 * N_JOINTS, min_eigenvalue: float = 1e-12):
         self.window = int(window)
         self.bound = scale * chi2_quantile(1.0 - false_alarm, self.window * nz)
+        self.sample_cap = scale * chi2_quantile(1.0 - false_alarm, nz)
         self.min_eigenvalue = min_eigenvalue
         self._nis = np.zeros(self.window)
         self._i = 0
@@ -244,7 +252,8 @@ class EkfHealth:
 
     @property
     def windowed_nis(self) -> float:
-        """Sum of the NIS over the window (fewer samples before it is full)."""
+        """Sum of the NIS over the window, each sample capped at ``sample_cap`` (fewer samples
+        before the window is full)."""
         return float(self._nis.sum())
 
     def check(self, kf, qd: np.ndarray, q: np.ndarray) -> str | None:
@@ -264,7 +273,8 @@ class EkfHealth:
             what = "S not positive-definite (update skipped)" if not kf.update_ok \
                 else "covariance not symmetric positive-definite"
             return self._say(f"{what}: covariance repaired (min eigenvalue {w.min():.3g})")
-        self._nis[self._i] = kf.nis
+        nis = kf.nis
+        self._nis[self._i] = nis if nis < self.sample_cap else self.sample_cap  # NaN: the cap
         self._i = (self._i + 1) % self.window
         self._n += 1
         if self._n >= self.window:
