@@ -27,8 +27,12 @@ the processes of the machine), written at shutdown to ``stats_file`` (.npz, see
   published for joint state k (the first receipt after its publication: commands arrive in
   order) minus the plant's publication of joint state k; a joint state the controller never
   answered (dropped by the best-effort stream) counts in ``unanswered``;
-- late cycles: cycles (from the first command on) in which no command arrived; the success rate
-  is the share of fresh cycles in every sliding window of 100 cycles (min and mean);
+- late cycles: cycles (from the first answered joint state on) whose tick came before the
+  command for the joint state it steps from: the plant then held an older command. The success
+  rate is the share of on-time cycles in every sliding window of 100 cycles (min and mean).
+  Also reported: the cycles in which no command at all arrived, which is all the plant can
+  count (a Float64MultiArray command names no joint state), and which misses a loop that runs
+  a sample behind (one command per cycle, each one cycle late);
 - observer latency: the controller's receipt of the EKF's wrench estimate stamped k minus the
   plant's publication of joint state k;
 - CPU share of each process over the run (``/proc/PID/stat`` utime + stime, one core = 1.0).
@@ -90,32 +94,46 @@ def _reflexes(fresh: np.ndarray, max_missed: int = MAX_MISSED) -> int:
     return int(((ends - starts) >= max_missed).sum())
 
 
-def plant_figures(plant) -> dict:
-    """Cycle period and late cycles from the plant's timing file (a mapping of arrays)."""
-    tick = plant["tick"][:, 1]
-    n_cmd = plant["commands"][:, 1]
-    fresh_any = np.flatnonzero(n_cmd > 0)
-    fresh = (n_cmd[fresh_any[0]:] > 0) if fresh_any.size else np.zeros(0, bool)
+def _success_figures(fresh: np.ndarray) -> dict:
+    """Share of stale cycles, the success rate over every ``WINDOW``-cycle window (min and
+    mean) and the runs of >= MAX_MISSED stale cycles, from one bool per cycle."""
     if fresh.size >= WINDOW:
         c = np.concatenate(([0], np.cumsum(fresh)))
         rates = (c[WINDOW:] - c[:-WINDOW]) / WINDOW
     else:
         rates = np.array([fresh.mean()]) if fresh.size else np.array([math.nan])
+    return {"ratio": float(1.0 - fresh.mean()) if fresh.size else math.nan,
+            "min_success_rate": float(rates.min()), "mean_success_rate": float(rates.mean()),
+            "reflexes": _reflexes(fresh)}
+
+
+def plant_figures(plant) -> dict:
+    """Cycle period and the cycles without any command, from the plant's timing file (a mapping
+    of arrays): what the plant itself counts (it cannot tell which joint state a command
+    answers, so a command one sample behind counts as fresh; see :func:`loop_figures`)."""
+    tick = plant["tick"][:, 1]
+    n_cmd = plant["commands"][:, 1]
+    fresh_any = np.flatnonzero(n_cmd > 0)
+    fresh = (n_cmd[fresh_any[0]:] > 0) if fresh_any.size else np.zeros(0, bool)
+    s = _success_figures(fresh)
     return {
         "cycles": int(fresh.size),
         "period_us": _pcts(np.diff(tick), (50, 99)),
-        "late_cycle_ratio": float(1.0 - fresh.mean()) if fresh.size else math.nan,
-        "min_success_rate": float(rates.min()),
-        "mean_success_rate": float(rates.mean()),
+        "no_command_cycle_ratio": s["ratio"],
+        "no_command_min_success_rate": s["min_success_rate"],
         "tick_window_ns": (int(tick[0]), int(tick[-1])) if tick.size else (0, 0),
-        # runs of >= MAX_MISSED missing cycles: communication_constraints_violation reflexes a
-        # Panda would raise (the benchmark's plant has the reflex off to measure the whole run)
-        "reflexes": _reflexes(fresh),
     }
 
 
 def loop_figures(plant, controller) -> dict:
-    """State-to-command and observer latencies from the plant's and the controller's files."""
+    """State-to-command and observer latencies, and the late cycles, from the plant's and the
+    controller's files.
+
+    Cycle k (the plant's tick that steps [t_k, t_k+1]) is on time iff the command the controller
+    computed from joint state k was received before that tick; otherwise the plant applied an
+    older command (it holds the last one), as a Panda counts a command whose message id is not
+    the current state's. Counted from the first answered joint state on.
+    """
     pub = _publication_times(plant["js_pub"])
     recv = np.sort(plant["cmd_recv"][:, 1])
     cmd = controller["cmd_pub"]
@@ -124,9 +142,22 @@ def loop_figures(plant, controller) -> dict:
     k, t_cmd = k[ok], cmd[ok, 1]
     i = np.searchsorted(recv, t_cmd)
     got = i < recv.size
+    # A receipt after several publications answers the last of them (in order, the others
+    # were lost): the earlier ones are unanswered.
+    got[:-1] &= i[1:] != i[:-1]
     r = recv[np.minimum(i, recv.size - 1)]
     got &= (r - t_cmd < _LOST_NS) & (pub[k] >= 0)
     latency = r[got] - pub[k[got]]
+    # On time: the answer to joint state k in before tick k.
+    tick = _publication_times(plant["tick"])  # tick[k] = time of the tick stepping [k, k+1]
+    received = np.full(tick.size, np.iinfo(np.int64).max)
+    kk = k[got]
+    inside = kk < tick.size
+    received[kk[inside]] = r[got][inside]
+    ticked = np.flatnonzero(tick >= 0)
+    on_time = received[ticked] < tick[ticked]
+    first = np.flatnonzero(on_time)
+    s = _success_figures(on_time[first[0]:] if first.size else np.zeros(0, bool))
     w = controller["wrench_recv"]
     wk = w[:, 0] // NS_PER_SAMPLE
     _, first = np.unique(wk, return_index=True)  # the first receipt of each stamp
@@ -137,6 +168,12 @@ def loop_figures(plant, controller) -> dict:
         "latency_us": _pcts(latency),
         "unanswered": n_js - int(got.sum()),
         "joint_states": n_js,
+        "late_cycle_ratio": s["ratio"],
+        "min_success_rate": s["min_success_rate"],
+        "mean_success_rate": s["mean_success_rate"],
+        # runs of >= MAX_MISSED late cycles: communication_constraints_violation reflexes a
+        # Panda would raise (the benchmark's plant has the reflex off to measure the whole run)
+        "reflexes": s["reflexes"],
         "observer_latency_us": _pcts(wt[wok] - pub[wk[wok]], (50, 99)),
     }
 
@@ -456,11 +493,15 @@ def format_graph_benchmark(r: dict) -> str:
         lines.append(f"  {label} p50 {lat['p50']:8.1f}  p99 {lat['p99']:8.1f}  "
                      f"p99.9 {lat['p999']:8.1f}  max {lat['max']:8.1f} us")
         if "period_us" in f:
-            lines.append(f"  late cycles {100 * f['late_cycle_ratio']:.3f} %, success rate over "
-                         f"{WINDOW}-cycle windows min {f['min_success_rate']:.2f} mean "
+            lines.append(f"  late cycles {100 * f['late_cycle_ratio']:.3f} % (the command for "
+                         f"joint state k not in before tick k), success rate over {WINDOW}-cycle "
+                         f"windows min {f['min_success_rate']:.2f} mean "
                          f"{f['mean_success_rate']:.4f}; {f['unanswered']} of "
                          f"{f['joint_states']} joint states unanswered; "
-                         f"{f['reflexes']} runs of >= {MAX_MISSED} missing cycles (reflexes)")
+                         f"{f['reflexes']} runs of >= {MAX_MISSED} late cycles (reflexes)")
+            lines.append(f"  cycles without any command {100 * f['no_command_cycle_ratio']:.3f} % "
+                         f"(what the plant counts), min success rate "
+                         f"{f['no_command_min_success_rate']:.2f}")
             o = f["observer_latency_us"]
             lines.append(f"  observer latency         p50 {o['p50']:8.1f}  p99 {o['p99']:8.1f} us")
         lines.append(_cpu_line(f))

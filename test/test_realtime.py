@@ -140,25 +140,42 @@ def test_timing_log_keeps_rows_up_to_its_capacity(tmp_path):
 
 
 def test_figures_from_synthetic_timing_files():
+    """Cycle k's tick steps from joint state k; its command must be in before it. Here the
+    commands for samples 500-529 come one cycle late: the plant still receives one command in
+    every cycle but the first of them (it cannot tell which sample a command answers), while
+    the benchmark, pairing each command with its joint state, counts 30 late cycles."""
     n = 1000
     k = np.arange(n)
-    pub = 1_000_000_000 + k * 1_000_000
+    pub = 1_000_000_000 + k * 1_000_000  # joint state k published
+    tick = pub + 990_000  # the tick stepping [k, k+1]
+    recv = pub + 300_000
+    late = (k >= 500) & (k < 530)
+    recv[late] = pub[late] + 1_100_000  # after tick k, before tick k+1
     n_cmd = np.ones(n, dtype=np.int64)
-    n_cmd[500:530] = 0  # one run of 30 missing cycles
-    plant = {"tick": np.c_[k, pub - 10_000], "commands": np.c_[k, n_cmd],
-             "js_pub": np.c_[k, pub], "cmd_recv": np.c_[k, pub + 300_000],
+    n_cmd[500] = 0  # the cycle in which the late run starts receives nothing
+    n_cmd[530] = 2  # and the one after it two
+    plant = {"tick": np.c_[k, tick], "commands": np.c_[k, n_cmd],
+             "js_pub": np.c_[k, pub], "cmd_recv": np.c_[k, recv],
              "reflex": np.zeros((0, 2), dtype=np.int64)}
     ctrl = {"cmd_pub": np.c_[k * 1_000_000, pub + 200_000],
             "wrench_recv": np.c_[k * 1_000_000, pub + 150_000]}
     f = plant_figures(plant)
-    assert f["late_cycle_ratio"] == pytest.approx(30 / n)
-    assert f["min_success_rate"] == pytest.approx(0.7)
-    assert f["reflexes"] == 1 and _reflexes(np.ones(10, bool)) == 0
+    assert f["no_command_cycle_ratio"] == pytest.approx(1 / n)
+    assert f["no_command_min_success_rate"] == pytest.approx(0.99)
     assert f["period_us"]["p50"] == pytest.approx(1000.0)
     g = loop_figures(plant, ctrl)
-    assert g["latency_us"]["p99"] == pytest.approx(300.0)
+    assert g["late_cycle_ratio"] == pytest.approx(30 / n)
+    assert g["min_success_rate"] == pytest.approx(0.7)
+    assert g["reflexes"] == 1 and _reflexes(np.ones(10, bool)) == 0
+    assert g["latency_us"]["p50"] == pytest.approx(300.0)
+    assert g["latency_us"]["max"] == pytest.approx(1100.0)
     assert g["observer_latency_us"]["p50"] == pytest.approx(150.0)
     assert g["unanswered"] == 0
+    # A command lost on the way (the best-effort stream): unanswered, and its cycle late.
+    kept = k != 700
+    g = loop_figures({**plant, "cmd_recv": np.c_[k[kept], recv[kept]]}, ctrl)
+    assert g["unanswered"] == 1 and g["late_cycle_ratio"] == pytest.approx(31 / n)
+    assert g["latency_us"]["max"] == pytest.approx(1100.0)
 
 
 def test_graph_benchmark_reports_finite_figures(tmp_path):
