@@ -224,6 +224,53 @@ def test_pid_stability_check_passes_the_paper_gains_and_names_an_unstable_joint(
             assert (pid_loop_spectral_radius(c / DT ** 2, a / DT, 0.0, 1.0, DT) < 1.0) == jury
 
 
+def _simulate_lagged_pid(kp, kd, ki, b, lag, n=300):
+    """|qd| over n samples of one joint, b qdd = tau, the plant's semi-implicit Euler, each
+    command applied ``lag`` samples after the state it was computed from."""
+    qd, q, iq = 0.0, 1e-3, 0.0
+    pending = [0.0] * lag
+    out = []
+    for _ in range(n):
+        pending.append(-(kd * qd + kp * q + ki * iq))
+        tau = pending.pop(0)
+        qd += DT * tau / b
+        q += DT * qd
+        iq += DT * q
+        out.append(abs(qd))
+    return np.array(out)
+
+
+def test_lag_tolerance_of_the_paper_gains_matches_a_simulation():
+    """Joint 7's PID (kd dt / b = 1.5) is stable with the nominal one-sample computation delay
+    and unstable when commands lag one more cycle (the plant holding old ones): the root the
+    analysis gives is the growth a direct simulation shows."""
+    from sensorless_impedance.core.position_controller import (
+        joint_inertia_range,
+        lag_tolerance,
+        pid_loop_lag_spectral_radius,
+    )
+
+    low, high = joint_inertia_range()
+    kp, kd, ki = (np.array(g) for g in PAPER_PID)
+    tolerance, root = lag_tolerance(kp, kd, ki, low, high, DT)
+    assert tolerance.tolist() == [3, 3, 3, 3, 1, 3, 0]
+    assert root[6] == pytest.approx(1.232, abs=0.002) and np.all(root[:6] < 1.0)
+    assert float(pid_loop_lag_spectral_radius(kp[6], kd[6], ki[6], low[6], DT, 0)) < 1.0
+    for lag in (1, 2):  # growing: the largest root dominates after a few samples
+        rho = float(pid_loop_lag_spectral_radius(kp[6], kd[6], ki[6], low[6], DT, lag))
+        x = _simulate_lagged_pid(kp[6], kd[6], ki[6], low[6], lag)
+        growth = (x[-1] / x[-101]) ** (1 / 100)  # per sample, once the largest root dominates
+        assert growth == pytest.approx(rho, rel=0.01), (lag, growth, rho)
+    nominal = _simulate_lagged_pid(kp[6], kd[6], ki[6], low[6], 0)
+    lagged = _simulate_lagged_pid(kp[6], kd[6], ki[6], low[6], 1)
+    assert nominal[-1] < 0.2 * nominal.max()
+    assert lagged[-1] > 1e6 * lagged[:10].max()
+    # Halving joint 7's kd buys one cycle of lag.
+    kd_half = kd.copy()
+    kd_half[6] /= 2.0
+    assert lag_tolerance(kp, kd_half, ki, low, high, DT)[0][6] >= 1
+
+
 def test_wrench_rate_limiter_ramps_a_step_and_passes_a_push_exactly():
     rate = WrenchRateLimiter(max_force_rate=5000.0, max_torque_rate=1000.0)
     # A person's push (25 N over a 0.5 s raised-cosine ramp) with estimator-like noise passes

@@ -139,6 +139,51 @@ def pid_loop_spectral_radius(kp, kd, ki, inertia, dt: float) -> np.ndarray:
     return np.where(np.broadcast_to(np.asarray(ki, dtype=float), full.shape) == 0.0, pd, full)
 
 
+def pid_loop_lag_spectral_radius(kp, kd, ki, inertia, dt: float, lag: int = 1) -> np.ndarray:
+    """Largest root magnitude (broadcast shape) of the joint PID loop of
+    :func:`pid_loop_matrices` when every command is applied ``lag`` samples late: the plant
+    holds an older command (realtime mode, a loop running behind). The state is [qd, q, iq]
+    and the ``lag`` commands computed but not applied yet; < 1 iff stable. ``lag`` 0 is
+    :func:`pid_loop_spectral_radius` (with ki > 0)."""
+    kp, kd, ki, b = np.broadcast_arrays(*(np.asarray(v, dtype=float)
+                                          for v in (kp, kd, ki, inertia)))
+    if lag == 0:
+        return pid_loop_spectral_radius(kp, kd, ki, b, dt)
+    n = 3 + lag
+    A = np.zeros(b.shape + (n, n))
+    A[..., 0, 0] = 1.0
+    A[..., 0, n - 1] = dt / b  # the oldest command is the one applied
+    A[..., 1, :] = dt * A[..., 0, :]
+    A[..., 1, 1] += 1.0
+    A[..., 2, :] = dt * A[..., 1, :]
+    A[..., 2, 2] += 1.0
+    A[..., 3, 0], A[..., 3, 1], A[..., 3, 2] = -kd, -kp, -ki  # the command of this sample
+    for j in range(1, lag):
+        A[..., 3 + j, 2 + j] = 1.0
+    return np.abs(np.linalg.eigvals(A)).max(axis=-1)
+
+
+def lag_tolerance(kp, kd, ki, inertia_low, inertia_high, dt: float, max_lag: int = 3,
+                  n_points: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """Per joint, the largest command lag (0..``max_lag`` samples) up to which the PID loop of
+    :func:`pid_loop_lag_spectral_radius` stays stable on every joint inertia of
+    [inertia_low, inertia_high] (7,) [kg m^2], and the largest root magnitude with one sample
+    of lag (7,). A joint with tolerance 0 turns a run of late cycles into a growing oscillation
+    at half the sampling rate (with the paper's gains on the identified Panda model: joint 7,
+    kd dt / b = 1.5, root 1.23 per sample)."""
+    b = np.geomspace(np.asarray(inertia_low, dtype=float), np.asarray(inertia_high, dtype=float),
+                     n_points)  # (n_points, 7)
+    tolerance = np.full(N_JOINTS, max_lag)
+    one = np.zeros(N_JOINTS)
+    for lag in range(1, max_lag + 1):
+        rho = pid_loop_lag_spectral_radius(kp, kd, ki, b, dt, lag).max(axis=0)
+        if lag == 1:
+            one = rho
+        failing = (rho >= 1.0) & (tolerance == max_lag)
+        tolerance[failing] = lag - 1
+    return tolerance, one
+
+
 def joint_inertia_range(armature=(0.0,) * N_JOINTS, n: int = 64, seed: int = 0
                         ) -> tuple[np.ndarray, np.ndarray]:
     """Bounds (b_min, b_max) (7,) each [kg m^2] of the diagonal of B(q) (the model's, with

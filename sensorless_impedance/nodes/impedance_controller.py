@@ -43,7 +43,11 @@ from sensorless_impedance.core.conventions import (
     Q_READY,
     Topics,
 )
-from sensorless_impedance.core.position_controller import check_pid_stability, joint_inertia_range
+from sensorless_impedance.core.position_controller import (
+    check_pid_stability,
+    joint_inertia_range,
+    lag_tolerance,
+)
 from sensorless_impedance.core.robot_model import RobotModel
 from sensorless_impedance.core.safety import (
     EquilibriumLimiter,
@@ -103,6 +107,18 @@ class ImpedanceControllerNode(Node):
         self.model = RobotModel(armature=cfg.armature)
         self.controller = ImpedanceController(self.model, cfg, DT)
         self._warm_up(cfg)
+        #: Per joint, how many samples of command lag its PID loop survives (0..3), and its
+        #: largest root magnitude with one (core.position_controller.lag_tolerance).
+        self.lag_tolerance, self.lag_root = lag_tolerance(cfg.kp, cfg.kd, cfg.ki,
+                                                          *joint_inertia_range(cfg.armature), DT)
+        fragile = np.flatnonzero(self.lag_tolerance == 0)
+        if self.mode == "realtime" and fragile.size:
+            self.log.warning(
+                "the PID loop of " + ", ".join(f"joint {j + 1} (root {self.lag_root[j]:.3g})"
+                                                for j in fragile)
+                + " is unstable while commands lag a cycle: a run of late cycles grows an "
+                "oscillation at half the sampling rate, which the plant's joint velocity "
+                "reflex stops; keep late cycles rare (benchmark --graph) or lower kd")
 
         stream = qos.stream_qos(self.mode)
         self._pub_cmd = self.create_publisher(Float64MultiArray, Topics.EFFORT_COMMAND, stream)
