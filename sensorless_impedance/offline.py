@@ -31,7 +31,7 @@ import yaml
 
 from .core.bag import CONFIG_KEY, CONFIG_RECORD, BagWriter, _mcap_files, _normalise_type, read_bag
 from .core.cdr import SCHEMAS, JointStateEncoder, MsgType, WrenchStampedEncoder
-from .core.controller import jacobian_transpose_pinv
+from .core.controller import wrench_from_joint_torques
 from .core.conventions import BASE_FRAME, JOINT_NAMES, OBSERVER_PREFIX, Topics
 from .core.ekf import PaperEKF
 from .core.ekf_commanded import CommandedTorqueEKF
@@ -181,7 +181,7 @@ def estimate(bag, observer: str, *, calibration: str | None = None,
             tau[k] = te if correction is None else te - correction(q[k], qd[k])
     wrench = np.empty((n, 6))
     for k in range(n):
-        wrench[k] = jacobian_transpose_pinv(kin.jacobian(q[k])) @ tau[k]
+        wrench_from_joint_torques(kin.jacobian(q[k]), tau[k], out=wrench[k])  # as the nodes
     prefix = OBSERVER_PREFIX[observer]
     if observer == "momentum" and k_o is not None:
         prefix = f"momentum_observer_ko{k_o:g}"

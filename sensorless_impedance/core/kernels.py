@@ -438,3 +438,63 @@ def is_spd(P, rel_tol):
             if abs(P[i, j] - P[j, i]) > tol:
                 return False
     return cholesky_into(P, np.zeros((n, n)))
+
+
+@njit(cache=True)
+def filter_state_code(x, P, rel_tol):
+    """The health of a filter's state: 0 if x (n,) and P (n, n) are finite and P is symmetric
+    (to ``rel_tol`` relative to max |P|, at least 1) and positive-definite; 1 if x or P is not
+    finite; 2 if P is finite but not symmetric positive-definite. One pass for the check an EKF
+    runs every sample (the NumPy checks cost ~3x more)."""
+    for v in x:
+        if not math.isfinite(v):
+            return 1
+    n = P.shape[0]
+    for i in range(n):
+        for j in range(n):
+            if not math.isfinite(P[i, j]):
+                return 1
+    return 0 if is_spd(P, rel_tol) else 2
+
+
+@njit(cache=True)
+def damped_wrench(J, tau, damping2, out):
+    """h = (J J^T + damping2 I)^-1 J tau into out (m,), for J (m, n), tau (n,): the wrench whose
+    J^T h is closest to the joint torques (damped least squares), without forming J^-T.
+    Returns False (out undefined) if the damped J J^T is not positive-definite."""
+    m, n = J.shape
+    A = np.empty((m, m))
+    b = np.empty((m, 1))
+    for i in range(m):
+        s = 0.0
+        for k in range(n):
+            s += J[i, k] * tau[k]
+        b[i, 0] = s
+        for j in range(i + 1):
+            s = 0.0
+            for k in range(n):
+                s += J[i, k] * J[j, k]
+            A[i, j] = s
+            A[j, i] = s
+        A[i, i] += damping2
+    X, ok = cholesky_solve(A, b)
+    if ok:
+        for i in range(m):
+            out[i] = X[i, 0]
+    return ok
+
+
+@njit(cache=True)
+def all_finite3(a, b, c):
+    """Whether the 1-D arrays a, b and c are all finite (one call instead of three NumPy
+    reductions: ~0.4 us against ~4 us)."""
+    for v in a:
+        if not math.isfinite(v):
+            return False
+    for v in b:
+        if not math.isfinite(v):
+            return False
+    for v in c:
+        if not math.isfinite(v):
+            return False
+    return True

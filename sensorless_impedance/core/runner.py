@@ -26,7 +26,7 @@ from typing import Callable
 
 import numpy as np
 
-from .controller import ImpedanceController, jacobian_transpose_pinv
+from .controller import ImpedanceController, wrench_from_joint_torques
 from .conventions import DT, N_JOINTS
 from .ekf import PaperEKF
 from .ekf_commanded import PREFIX as EKF_COMMANDED_PREFIX
@@ -187,10 +187,11 @@ class ClosedLoop:
         if self.ekf_commanded is not None:
             te_cmd = self.ekf_commanded.step(qd, q, effort)
         t_cmd = perf_counter_ns() - t3
-        JtInv = jacobian_transpose_pinv(self.model.jacobian(q))
-        h_ekf = JtInv @ te_ekf
-        h_mo = JtInv @ te_mo
-        h_cmd = None if te_cmd is None else JtInv @ te_cmd
+        # The wrench of each estimate, J^-T tau, as the observer nodes compute it.
+        J = self.model.jacobian(q)
+        h_ekf = wrench_from_joint_torques(J, te_ekf)
+        h_mo = wrench_from_joint_torques(J, te_mo)
+        h_cmd = None if te_cmd is None else wrench_from_joint_torques(J, te_cmd)
         t = k * dt
         h_true = self.wrench_fn(t)
         q_true = plant.q.copy()

@@ -68,6 +68,8 @@ class JointStateGate:
         self._gap = False
         self._names: tuple[str, ...] = tuple(JOINT_NAMES)
         self._perm: np.ndarray | None = None  # positions in the message of URDF joints i
+        z = np.zeros(N_JOINTS)
+        kernels.all_finite3(z, z, z)  # loaded now, not at the first sample of a 1 kHz loop
 
     def _refuse(self, kind: str, reason: str) -> None:
         self.rejected[kind] += 1
@@ -118,7 +120,7 @@ class JointStateGate:
         q = np.array(position, dtype=float)
         qd = np.array(velocity, dtype=float)
         tau = np.array(effort, dtype=float) if n_eff else np.zeros(N_JOINTS)
-        if not (np.isfinite(q).all() and np.isfinite(qd).all() and np.isfinite(tau).all()):
+        if not kernels.all_finite3(q, qd, tau):
             self._refuse("finite", "not finite")
             return None
         if self.last_stamp_ns is not None and stamp_ns <= self.last_stamp_ns:
@@ -259,12 +261,13 @@ class EkfHealth:
     def check(self, kf, qd: np.ndarray, q: np.ndarray) -> str | None:
         """Check ``kf`` after its step with measurement (qd, q); recover it in place if needed.
         Returns the reason of a recovery (None if the filter is healthy)."""
-        if not (np.all(np.isfinite(kf.x)) and np.all(np.isfinite(kf.P))):
+        code = kernels.filter_state_code(kf.x, kf.P, 1e-9)  # one pass, ~2 us
+        if code == 1:
             kf.reset(qd, q)
             self.resets += 1
             self._clear()
             return self._say("state or covariance not finite: filter reset at the measurement")
-        if not kf.update_ok or not is_spd(kf.P):
+        if not kf.update_ok or code == 2:
             P = 0.5 * (kf.P + kf.P.T)
             w, V = np.linalg.eigh(P)
             kf.P = (V * np.maximum(w, self.min_eigenvalue)) @ V.T

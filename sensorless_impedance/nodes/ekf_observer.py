@@ -49,7 +49,7 @@ from std_msgs.msg import Float64MultiArray
 
 from sensorless_impedance.core import cdr
 from sensorless_impedance.core.config_file import NODE_GROUPS, NODE_ONLY_PARAMS, node_specs
-from sensorless_impedance.core.controller import jacobian_transpose_pinv
+from sensorless_impedance.core.controller import wrench_from_joint_torques
 from sensorless_impedance.core.conventions import (
     BASE_FRAME,
     DT,
@@ -160,6 +160,7 @@ class ObserverNode(Node):
         #: References that did not decode or had the wrong length, and why the last one.
         self.refused_references = 0
         self.last_reference_fault = ""
+        self._h = np.zeros(6)  # the wrench estimate of the sample [N, Nm] (encoded at once)
 
     # --- set-up ---------------------------------------------------------------------------
     def _setup_ekf(self, cfg, controller_node: str, stream) -> None:
@@ -205,7 +206,7 @@ class ObserverNode(Node):
             observer = MomentumObserver(self.model, self.momentum.k_o, DT)
             for _ in range(2):
                 observer.step(*momentum_terms(self.model, q, z), z)
-        jacobian_transpose_pinv(self.model.jacobian(q)) @ z
+        wrench_from_joint_torques(self.model.jacobian(q), z)
 
     def _setup_diagnostics(self, stream) -> None:
         opts = self.params.active.node
@@ -403,7 +404,7 @@ class ObserverNode(Node):
             p, beta = momentum_terms(self.model, q, qd)
             tau = self.momentum.step(p, beta, effort)
         self._first = False
-        h = jacobian_transpose_pinv(self.model.jacobian(q)) @ tau
+        h = wrench_from_joint_torques(self.model.jacobian(q), tau, out=self._h)
         self.cycles += 1
 
         stamp_ns = self._stamp_ns
