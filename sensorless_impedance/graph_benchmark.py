@@ -88,7 +88,7 @@ def _publication_times(js_pub: np.ndarray) -> np.ndarray:
 
 
 def _reflexes(fresh: np.ndarray, max_missed: int = MAX_MISSED) -> int:
-    """Runs of at least ``max_missed`` consecutive cycles without a command."""
+    """Runs of at least ``max_missed`` consecutive cycles that are not ``fresh``."""
     edges = np.diff(np.concatenate(([1], fresh.astype(np.int8), [1])))
     starts, ends = np.flatnonzero(edges == -1), np.flatnonzero(edges == 1)
     return int(((ends - starts) >= max_missed).sum())
