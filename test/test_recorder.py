@@ -9,6 +9,7 @@ from __future__ import annotations
 import threading
 import time
 
+import numpy as np
 import pytest
 
 pytest.importorskip("rclpy")
@@ -176,3 +177,37 @@ def test_flush_waits_for_the_writer_and_close_drains_the_queue(make_graph, execu
     assert recorder.flush(timeout=0.0)
     recorder.close()  # idempotent
     assert read_bag(tmp_path / "bag").counts == {A: 231, B: 210}
+
+
+def test_best_effort_streams_are_taken_in_batches_with_their_reception_times(
+        ros_context, executor, nodes, tmp_path):
+    """A best-effort stream (the realtime streams) is read by the recorder's take timer, not
+    dispatched by the executor message by message: every message is in the bag, in order, with
+    the middleware's reception time (system clock) as its log time."""
+    be = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT,
+                    durability=DurabilityPolicy.VOLATILE)
+    talker = Node("test_recorder_be_talker", context=ros_context)
+    pub = talker.create_publisher(Float64MultiArray, A, be)
+    recorder = Recorder(context=ros_context, output=tmp_path / "bag",
+                        parameter_overrides=[Parameter("topics", value=[A])])
+    nodes.add(talker, recorder)
+    assert spin_until(executor, lambda: A in recorder.subscribed
+                      and pub.get_subscription_count() == 1, TIMEOUT_S)
+    assert not list(recorder.subscriptions)  # no executor-dispatched subscription for it
+    t0 = time.time_ns()
+    n = 0
+    for burst in range(BURSTS):  # faster than the take period: several per take
+        for _ in range(BURST):
+            pub.publish(Float64MultiArray(data=[float(n)]))
+            n += 1
+        executor.spin_once(timeout_sec=0.0005)
+    assert spin_until(executor, lambda: recorder.received.get(A) == n, TIMEOUT_S), \
+        recorder.received
+    t1 = time.time_ns()
+    recorder.close()
+    bag = read_bag(tmp_path / "bag", strict=True)
+    series = bag.topics[A]
+    assert bag.counts[A] == n
+    assert series.data[:, 0].tolist() == [float(k) for k in range(n)]
+    log_ns = series.log_time_ns
+    assert t0 <= log_ns[0] and log_ns[-1] <= t1 and (np.diff(log_ns) >= 0).all()

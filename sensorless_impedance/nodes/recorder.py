@@ -12,6 +12,15 @@ The log time of a message is the node's clock when it is received (the simulated
 ``use_sim_time``). Only the types the bag format supports are recorded (JointState,
 WrenchStamped, Float64MultiArray, PoseStamped, Clock); another type is reported once and skipped.
 
+A best-effort stream (the realtime mode's 1 kHz streams) is not dispatched message by message:
+its subscription is not handed to the executor, and a steady timer (every
+:data:`TAKE_PERIOD_S`) takes all that arrived from the middleware's reader queue. In a realtime
+graph that is ~10 000 executor events a second fewer (the recorder's executor thread went from
+0.24 to ~0.05 of a core); the log time of such a message is its reception time by the middleware
+(``received_timestamp``, the system clock), or the node's clock when it is taken under
+``use_sim_time``. A reliable stream (lockstep) keeps a subscription callback, whose log time is
+the node's clock at the callback.
+
 The subscription callback only appends (topic, bytes, log time) to a bounded queue of
 ``queue_capacity`` messages; a writer thread of the node takes them off the queue, cuts off what
 the middleware may leave after the message's exact CDR length (after an empty trailing array,
@@ -40,8 +49,10 @@ from pathlib import Path
 
 from geometry_msgs.msg import PoseStamped, WrenchStamped
 from rclpy.clock import Clock, ClockType
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
+from rclpy.type_support import check_is_valid_msg_type
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
@@ -65,6 +76,9 @@ MESSAGE_CLASSES = {
     MsgType.CLOCK: ClockMsg,
 }
 _DISCOVERY_PERIOD_S = 0.05  # wall-clock period of the look for publishers [s]
+#: Wall-clock period at which the best-effort streams are taken from their reader queues [s]
+#: (~20 messages of a realtime graph per take; their queues hold RECORDER_BEST_EFFORT_DEPTH).
+TAKE_PERIOD_S = 0.002
 _REPORT_PERIOD_S = 1.0  # wall-clock period of the report of dropped and failed messages [s]
 _WRITER_PERIOD_S = 0.01  # longest the writer sleeps with messages queued [s]
 # The writer holds the interpreter lock for at most ~_WRITER_SLICE_S of work, then sleeps
@@ -90,7 +104,7 @@ class Recorder(Node):
         failed: messages taken off the queue but not written per topic: malformed, or the
             write raised (a snapshot).
         dropped: messages received but not queued per topic because the queue was full.
-        received: messages the subscription callbacks handed over per topic (queued or dropped).
+        received: messages the subscriptions handed over per topic (queued or dropped).
         pending: messages queued and not yet written.
     """
 
@@ -107,6 +121,9 @@ class Recorder(Node):
         self.subscribed: dict[str, str] = {}
         self._skipped: set[str] = set()
         self._subs = []
+        # Best-effort streams: (topic, type name, message class, rcl subscription handle), read
+        # by _take (not dispatched by the executor).
+        self._taken: list[tuple[str, str, type, object]] = []
         # Queue of (topic, type, bytes, log time [ns]): appended by the subscription callbacks
         # (the executor's thread), popped by the writer; deque appends and pops are atomic.
         self._queue: collections.deque[tuple[str, str, bytes, int]] = collections.deque()
@@ -132,6 +149,8 @@ class Recorder(Node):
                                         clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._report_timer = self.create_timer(_REPORT_PERIOD_S, self._report,
                                                clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self._take_timer = self.create_timer(TAKE_PERIOD_S, self._take,
+                                             clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._writer = threading.Thread(target=self._write_loop, name=f"{node_name}_writer",
                                         daemon=True)
         self._writer.start()
@@ -217,27 +236,57 @@ class Recorder(Node):
                 "reliable" if reliable else "best_effort",
                 "transient_local" if latched else "volatile")))
             self._received[topic] = self._dropped[topic] = 0
-            self._subs.append(self.create_subscription(
-                MESSAGE_CLASSES[msg_type], topic,
-                lambda data, topic=topic, msg_type=msg_type: self._enqueue(topic, msg_type, data),
-                qos.recorder_qos(reliable, latched), raw=True))
+            profile = qos.recorder_qos(reliable, latched)
+            cls = MESSAGE_CLASSES[msg_type]
+            if reliable:
+                self._subs.append(self.create_subscription(
+                    cls, topic,
+                    lambda data, topic=topic, msg_type=msg_type: self._enqueue(topic, msg_type,
+                                                                                data),
+                    profile, raw=True))
+            else:  # a reader only, taken by _take (rclpy's subscription, without the executor)
+                check_is_valid_msg_type(cls)  # imports its type support
+                with self.handle:
+                    handle = _rclpy.Subscription(self.handle, cls, topic,
+                                                 profile.get_c_qos_profile())
+                self._taken.append((topic, msg_type, cls, handle))
             self.subscribed[topic] = msg_type
         if len(self.subscribed) + len(self._skipped) == len(self.topics):
             self._timer.cancel()
 
-    def _enqueue(self, topic: str, msg_type: str, data: bytes) -> None:
-        """The subscription callback: O(1), never waits for the writer."""
+    def _enqueue(self, topic: str, msg_type: str, data: bytes, t_ns: int | None = None) -> None:
+        """The subscription callback: O(1), never waits for the writer. ``t_ns``: the log time
+        (default: the node's clock now)."""
         if self._closing:
             return
         self._received[topic] += 1
         if len(self._queue) >= self._capacity:
             self._dropped[topic] += 1
             return
-        clock = self._clock_handle
-        with clock:
-            t_ns = clock.get_now().nanoseconds
+        if t_ns is None:
+            clock = self._clock_handle
+            with clock:
+                t_ns = clock.get_now().nanoseconds
         self._queue.append((topic, msg_type, data, t_ns))
         self._queued += 1
+
+    def _take(self) -> None:
+        """Take every message waiting in the best-effort streams' reader queues."""
+        if not self._taken or self._closing:
+            return
+        sim_time = self.get_clock().ros_time_is_active
+        enqueue = self._enqueue
+        for topic, msg_type, cls, handle in self._taken:
+            with handle:
+                while True:
+                    got = handle.take_message(cls, True)
+                    if got is None:
+                        break
+                    data, info = got
+                    enqueue(topic, msg_type, data,
+                            None if sim_time else info["received_timestamp"])
+        if self._queue:
+            self._wake.set()
 
     def _report(self) -> None:
         """Log what was dropped or failed since the last report (one line each, if any)."""
@@ -318,7 +367,12 @@ class Recorder(Node):
         """Write every message received, then close the bag (idempotent)."""
         if self.bag.closed:
             return
+        try:
+            self._take()  # what the best-effort readers still hold
+        except Exception as e:  # noqa: BLE001 (e.g. the context is already shut down)
+            self.log.warning(f"the best-effort streams' last messages were not taken: {e!r}")
         self._closing = True
+        self._take_timer.cancel()
         self._wake.set()
         self._writer.join()  # drains the queue
         self._drain()  # what a callback running in another thread meanwhile may have queued
@@ -326,6 +380,8 @@ class Recorder(Node):
         self._report_timer.cancel()
         with self._lock:
             self.bag.close()
+        for *_, handle in self._taken:
+            handle.destroy_when_not_in_use()
         self.log.info(f"closed {self.summary()}")
 
     def destroy_node(self):
