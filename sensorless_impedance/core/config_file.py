@@ -169,8 +169,9 @@ NODE_ONLY_PARAMS: dict[str, tuple[ParamSpec, ...]] = {
                   "arrives (it is published right after the command for k) instead of at once, "
                   "so that in one process the filter never runs between a joint state and its "
                   "command (bringup p99 latency 0.43 ms in its best run, 0.8-1.3 ms without), but "
-                  "its estimate comes later and with more jitter: 6 of 9 bringup runs went "
-                  "unstable with it, 1 of 9 without. Ignored in lockstep", read_only=True),
+                  "its estimate comes later and with more jitter: of the bringup runs measured "
+                  "(2026-12-16), 6 of 9 went unstable with it, 3 of 12 without. Ignored in "
+                  "lockstep", read_only=True),
         _max_gap(),
         *_nis_specs(),
     ),
