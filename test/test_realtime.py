@@ -127,6 +127,32 @@ def test_the_reflex_brakes_ignores_commands_and_needs_recovery(loop, executor):
     assert len(data["reflex"]) == 1 and len(data["tick"]) == sim.k
 
 
+def test_the_plant_applies_a_command_waiting_in_its_reader_at_its_tick(loop, executor):
+    """A command that has reached the plant's reader when its tick runs is applied in that
+    tick, even though the executor has not dispatched its event yet (in one process the event
+    can sit behind the timer's): the cycle is fresh, not a held command. The event then finds
+    no message: the command counts once."""
+    sim, ctrl, ctrl_executor, status, cmd_pub, recovery = loop
+    assert spin_until(executor, lambda: sim._connected() and cmd_pub.get_subscription_count(),
+                      timeout_s=30.0)
+    sim.start()
+    sim._rt_timer.cancel()  # the test ticks the plant itself
+    command = Float64MultiArray()
+    for i in range(20):
+        tau = sim.plant.tau_applied + 0.01 * (i + 1)  # within the torque-rate limit
+        command.data = tau.tolist()
+        cmd_pub.publish(command)  # same process: in the plant's reader at once, not dispatched
+        missing = sim.missing_commands
+        sim._on_tick()
+        assert sim.missing_commands == missing, f"cycle {i}: the waiting command was not taken"
+        np.testing.assert_array_equal(sim.plant.tau_applied, tau)
+    received = sim.timing._n["cmd_recv"]
+    for _ in range(20):  # the commands' events, dispatched now, find nothing
+        executor.spin_once(timeout_sec=0.001)
+    assert sim._commands_in_cycle == 0 and sim.timing._n["cmd_recv"] == received == 20
+    assert sim.late_commands == 0
+
+
 def test_timing_log_keeps_rows_up_to_its_capacity(tmp_path):
     log = TimingLog(str(tmp_path / "t.npz"), ("a", "b"), capacity=3)
     for k in range(5):

@@ -16,7 +16,9 @@ Modes (parameter ``mode``):
   stamped t_k, and go on with k+1. This is :class:`~sensorless_impedance.core.runner.ClosedLoop`'s
   order, so a run gives the runner's numbers for the same seed and scenario, whatever the load.
 - ``realtime``: a 1 kHz wall-clock timer steps the plant with a zero-order hold on the last
-  command. A cycle is fresh if a command arrived since the last joint state; cycles without one
+  command; each tick first takes the commands already in the subscription's reader, whether or
+  not the executor has dispatched them yet (a robot uses the newest command that has arrived).
+  A cycle is fresh if a command arrived since the last joint state; cycles without one
   are counted as missing, extra commands in a cycle as late. Every 100 cycles the share of the
   last 100 that were fresh (Franka's control_command_success_rate) is published as a
   std_msgs/Float64 on /panda_sim/control_command_success_rate. With ``autostart`` the timer starts
@@ -315,7 +317,23 @@ class PandaSim(Node):
                 cmd = self.plant.brake_torque(self._q_hold)
             self._advance(cmd)
 
+    def _take_waiting_commands(self) -> None:
+        """Realtime: hand every command already in the subscription's reader queue to
+        :meth:`_on_command` now. At its tick the plant uses the newest command that has
+        arrived, as a robot does, whether or not the executor has dispatched its event yet: in
+        one process (bringup) the command's event can sit behind the timer's in the executor's
+        queue, and the plant would hold the previous command although the new one is there.
+        (An event whose message was taken here finds none and calls nothing.)"""
+        sub = self._sub_cmd
+        with sub.handle:
+            while True:
+                got = sub.handle.take_message(sub.msg_type, sub.raw)
+                if got is None:
+                    return
+                self._on_command(got[0])
+
     def _on_tick(self) -> None:
+        self._take_waiting_commands()
         n = self._commands_in_cycle
         self._commands_in_cycle = 0
         if self.timing is not None:
