@@ -156,8 +156,8 @@ def loop_figures(plant, controller) -> dict:
     received[kk[inside]] = r[got][inside]
     ticked = np.flatnonzero(tick >= 0)
     on_time = received[ticked] < tick[ticked]
-    first = np.flatnonzero(on_time)
-    s = _success_figures(on_time[first[0]:] if first.size else np.zeros(0, bool))
+    answered = np.flatnonzero(on_time)
+    s = _success_figures(on_time[answered[0]:] if answered.size else np.zeros(0, bool))
     w = controller["wrench_recv"]
     wk = w[:, 0] // NS_PER_SAMPLE
     _, first = np.unique(wk, return_index=True)  # the first receipt of each stamp

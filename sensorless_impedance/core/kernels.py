@@ -445,16 +445,19 @@ def filter_state_code(x, P, rel_tol):
     """The health of a filter's state: 0 if x (n,) and P (n, n) are finite and P is symmetric
     (to ``rel_tol`` relative to max |P|, at least 1) and positive-definite; 1 if x or P is not
     finite; 2 if P is finite but not symmetric positive-definite. One pass for the check an EKF
-    runs every sample (the NumPy checks cost ~3x more)."""
+    runs every sample (the NumPy checks cost ~3x more): :func:`is_spd` already refuses a
+    non-finite P, so P is scanned again only when it fails."""
     for v in x:
         if not math.isfinite(v):
             return 1
+    if is_spd(P, rel_tol):
+        return 0
     n = P.shape[0]
     for i in range(n):
         for j in range(n):
             if not math.isfinite(P[i, j]):
                 return 1
-    return 0 if is_spd(P, rel_tol) else 2
+    return 2
 
 
 @njit(cache=True)

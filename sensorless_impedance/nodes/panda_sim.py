@@ -71,7 +71,7 @@ from sensorless_impedance.core.safety import JointLimitMonitor, command_fault
 
 from . import qos
 from .parameters import ParameterSet, Settings
-from .runtime import FastLogger, Throttle, TimingLog, parse_args, run
+from .runtime import FastLogger, Throttle, TimingLog, parse_args, run, take_waiting
 
 NODE = "panda_sim"
 #: Window of the control command success rate [cycles].
@@ -324,13 +324,8 @@ class PandaSim(Node):
         one process (bringup) the command's event can sit behind the timer's in the executor's
         queue, and the plant would hold the previous command although the new one is there.
         (An event whose message was taken here finds none and calls nothing.)"""
-        sub = self._sub_cmd
-        with sub.handle:
-            while True:
-                got = sub.handle.take_message(sub.msg_type, sub.raw)
-                if got is None:
-                    return
-                self._on_command(got[0])
+        for data, _ in take_waiting(self._sub_cmd.handle, self._sub_cmd.msg_type):
+            self._on_command(data)
 
     def _on_tick(self) -> None:
         self._take_waiting_commands()

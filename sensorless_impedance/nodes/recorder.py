@@ -16,7 +16,7 @@ A best-effort stream (the realtime mode's 1 kHz streams) is not dispatched messa
 its subscription is not handed to the executor, and a steady timer (every
 :data:`TAKE_PERIOD_S`) takes all that arrived from the middleware's reader queue. In a realtime
 graph that is ~10 000 executor events a second fewer (the recorder's executor thread went from
-0.24 to ~0.05 of a core); the log time of such a message is its reception time by the middleware
+0.24 to 0.17 of a core); the log time of such a message is its reception time by the middleware
 (``received_timestamp``, the system clock), or the node's clock when it is taken under
 ``use_sim_time``. A reliable stream (lockstep) keeps a subscription callback, whose log time is
 the node's clock at the callback.
@@ -64,7 +64,7 @@ from sensorless_impedance.core.config_file import node_specs
 
 from . import qos
 from .parameters import ParameterSet
-from .runtime import FastLogger, parse_args, run
+from .runtime import FastLogger, parse_args, run, take_waiting
 
 NODE = "recorder"
 #: Python message class of each type the bag format supports.
@@ -277,14 +277,8 @@ class Recorder(Node):
         sim_time = self.get_clock().ros_time_is_active
         enqueue = self._enqueue
         for topic, msg_type, cls, handle in self._taken:
-            with handle:
-                while True:
-                    got = handle.take_message(cls, True)
-                    if got is None:
-                        break
-                    data, info = got
-                    enqueue(topic, msg_type, data,
-                            None if sim_time else info["received_timestamp"])
+            for data, info in take_waiting(handle, cls):
+                enqueue(topic, msg_type, data, None if sim_time else info["received_timestamp"])
         if self._queue:
             self._wake.set()
 

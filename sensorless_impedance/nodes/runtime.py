@@ -249,6 +249,18 @@ def run(make_nodes: Callable[[], list[Node]], argv: Sequence[str] | None = None)
         rclpy.try_shutdown()
 
 
+def take_waiting(handle, msg_type):
+    """Yield (CDR bytes, message info) for every message waiting in the reader queue of the rcl
+    subscription ``handle`` (``Subscription.handle``, or one made with ``_rclpy.Subscription``),
+    without the executor: what the executor itself calls to take one message."""
+    with handle:
+        while True:
+            got = handle.take_message(msg_type, True)
+            if got is None:
+                return
+            yield got
+
+
 def stamp_to_ns(stamp) -> int:
     """builtin_interfaces/Time -> int ns."""
     return stamp.sec * 1_000_000_000 + stamp.nanosec
