@@ -158,6 +158,10 @@ class PandaSim(Node):
         self.missing_commands = 0
         self.late_commands = 0
         self._commands_in_cycle = 0
+        #: Realtime: the encoded ground truth of the last step, published once the command for
+        #: the joint state after it is in (or at the next tick), not between that joint state
+        #: and its command.
+        self._truth_pending: tuple[bytes, bytes] | None = None
         self._fresh = deque(maxlen=SUCCESS_WINDOW)
         #: Realtime deadline: consecutive cycles without a command (counted once armed by a
         #: first command), the active reflex (None, or its message) and commands it ignored.
@@ -271,6 +275,7 @@ class PandaSim(Node):
                 return
             self._tau = tau.copy()
             self._commands_in_cycle += 1
+            self._publish_truth()
             return
         if not self.started or self.done or self._cmd is not None:
             if self._say_unexpected():
@@ -329,6 +334,7 @@ class PandaSim(Node):
 
     def _on_tick(self) -> None:
         self._take_waiting_commands()
+        self._publish_truth()  # no command came for the last joint state: the truth now
         n = self._commands_in_cycle
         self._commands_in_cycle = 0
         if self.timing is not None:
@@ -387,13 +393,25 @@ class PandaSim(Node):
         last = self.n_steps is not None and self.k >= self.n_steps
         if not last:
             self._publish_sample()
-        if truth is not None:
-            self._pub_truth_tau.publish(truth[0])
-            self._pub_truth_wrench.publish(truth[1])
-            self.published[Topics.TRUTH_TORQUES] += 1
-            self.published[Topics.TRUTH_WRENCH] += 1
+        self._truth_pending = truth
+        if last or self.mode != "realtime":
+            self._publish_truth()
         if last:
             self._finish()
+
+    def _publish_truth(self) -> None:
+        """Publish the pending ground truth (torques, wrench), if any. Lockstep: right after
+        the joint state. Realtime: once the command for that joint state is in (or at the next
+        tick): two publications (~50 us each here with the recorder subscribed) less between a
+        joint state and its command, which in one process (bringup) delayed the controller's
+        callback, and in the graph the plant's receipt of the command."""
+        truth, self._truth_pending = self._truth_pending, None
+        if truth is None:
+            return
+        self._pub_truth_tau.publish(truth[0])
+        self._pub_truth_wrench.publish(truth[1])
+        self.published[Topics.TRUTH_TORQUES] += 1
+        self.published[Topics.TRUTH_WRENCH] += 1
 
     def _publish_sample(self) -> None:
         """/clock t_k, then /joint_states k (the measurement of the current state)."""
