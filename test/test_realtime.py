@@ -16,7 +16,9 @@ import pytest
 
 pytest.importorskip("rclpy")
 
+from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 from rosgraph_utils import spin_until  # noqa: E402
+from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import Float64MultiArray, String  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 
@@ -151,6 +153,43 @@ def test_the_plant_applies_a_command_waiting_in_its_reader_at_its_tick(loop, exe
         executor.spin_once(timeout_sec=0.001)
     assert sim._commands_in_cycle == 0 and sim.timing._n["cmd_recv"] == received == 20
     assert sim.late_commands == 0
+
+
+def test_the_ground_truth_waits_for_the_command_not_the_joint_state(loop, executor):
+    """Realtime: the truth of a step is published once the command for the joint state after
+    it is in, not between that joint state and its command (the loop's critical path); with no
+    command, at the next tick. None is lost and each carries its step's stamp."""
+    from sensorless_impedance.core import cdr
+    from sensorless_impedance.core.conventions import Topics
+
+    sim, ctrl, ctrl_executor, status, cmd_pub, recovery = loop
+    stamps: list[int] = []
+    deep = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)
+    sub = sim.create_subscription(JointState, Topics.TRUTH_TORQUES,
+                                  lambda data: stamps.append(cdr.header_stamp(data)), deep,
+                                  raw=True)
+    assert spin_until(executor, lambda: sim._connected() and cmd_pub.get_subscription_count(),
+                      timeout_s=30.0)
+    sim.start()
+    sim._rt_timer.cancel()  # the test ticks the plant itself
+    n0 = sim.published[Topics.TRUTH_TORQUES]
+    command = Float64MultiArray()
+    for k in range(3):  # a command answers each joint state
+        sim._on_tick()  # steps sample k, publishes joint state k+1
+        assert sim.published[Topics.TRUTH_TORQUES] == n0 + k, \
+            f"cycle {k}: the truth went out between the joint state and its command"
+        command.data = sim.plant.tau_applied.tolist()
+        cmd_pub.publish(command)
+        assert spin_until(executor, lambda: sim._commands_in_cycle > 0, timeout_s=10.0)
+        assert sim.published[Topics.TRUTH_TORQUES] == n0 + k + 1
+    for k in range(3, 5):  # no command: the truth of the last step goes out at the next tick
+        sim._on_tick()
+        assert sim.published[Topics.TRUTH_TORQUES] == n0 + k
+    sim._on_tick()
+    assert sim.published[Topics.TRUTH_TORQUES] == n0 + 5
+    assert spin_until(executor, lambda: len(stamps) >= 5, timeout_s=10.0)
+    assert stamps[:5] == [k * 1_000_000 for k in range(5)]  # step k's truth, stamped t_k
+    sim.destroy_subscription(sub)
 
 
 def test_timing_log_keeps_rows_up_to_its_capacity(tmp_path):
@@ -410,3 +449,83 @@ def test_no_kernel_is_compiled_or_loaded_in_the_loop(ros_domain):
     assert result["samples"] == 300
     assert result["kernels"] >= 10  # the warm-ups loaded them
     assert result["new"] == {}, result["new"]
+
+
+def test_a_reference_after_the_next_joint_state_steps_the_ekf_behind_it(ros_context, executor):
+    """``process_on_reference``: when the reference of k comes after joint state k+1 is out
+    (a late cycle), the EKF steps k behind what is already queued (in one process: the
+    controller's callback for k+1), not in front of it; the estimates stay those of the
+    undeferred filter, step for step."""
+    from sensor_msgs.msg import JointState as JointStateMsg
+
+    at_once, deferred = _observer(ros_context, False), _observer(ros_context, True)
+    executor.add_node(deferred)
+    probe = __import__("rclpy").create_node("js_probe", context=ros_context)
+    js_pub = probe.create_publisher(JointStateMsg, "/joint_states", qos.REALTIME_STREAM)
+    try:
+        assert spin_until(executor, lambda: js_pub.get_subscription_count() >= 2, timeout_s=30.0)
+        samples = list(_free_motion(0.2))
+        taken_early = False
+        for k, (js, ref) in enumerate(samples):
+            at_once._on_joint_state(js)
+            if not taken_early:
+                deferred._on_joint_state(js)
+            taken_early = False
+            at_once._on_reference(ref)
+            late = k % 10 == 5 and k + 1 < len(samples) and bool(deferred._js)
+            if late:  # joint state k+1 is out before the reference of k: in the reader
+                js_pub.publish(samples[k + 1][0])
+                before = deferred.cycles
+            deferred._on_reference(ref)
+            if late:
+                assert deferred.cycles == before, f"sample {k}: stepped in front of k+1"
+                assert spin_until(executor, lambda: deferred.cycles == before + 1,
+                                  timeout_s=10.0)
+                taken_early = True  # the EKF took joint state k+1 from its reader
+            assert deferred.cycles == at_once.cycles, f"sample {k}"
+            np.testing.assert_array_equal(deferred.ekf.tau_ext, at_once.ekf.tau_ext)
+        assert deferred.postponed_steps == sum(1 for k in range(len(samples) - 1)
+                                               if k % 10 == 5)
+    finally:
+        for node in (probe, at_once, deferred):
+            node.destroy_node()
+
+
+def test_the_controller_commands_before_it_publishes_its_records(ros_context, executor):
+    """Realtime: the command goes out in the joint state's callback; the reference and the
+    TCP pose at the executor's next turn, so that in one process the plant's command callback
+    (queued by the command) runs before those two publications."""
+    from rclpy.parameter import Parameter
+
+    from sensorless_impedance.core import cdr
+    from sensorless_impedance.core.conventions import JOINT_NAMES, Q_READY, Topics
+
+    ctrl = ImpedanceControllerNode(context=ros_context, parameter_overrides=[
+        Parameter("mode", value="realtime"), Parameter("wrench_topic", value="")])
+    executor.add_node(ctrl)
+    probe = __import__("rclpy").create_node("ref_probe", context=ros_context)
+    decode = cdr.Float64MultiArrayDecoder(21).decode
+    got: list[np.ndarray] = []
+    probe.create_subscription(Float64MultiArray, Topics.REFERENCE,
+                              lambda data: got.append(decode(data).copy()),
+                              QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT),
+                              raw=True)
+    executor.add_node(probe)
+    try:
+        assert spin_until(executor, lambda: ctrl._pub_ref.get_subscription_count() >= 1,
+                          timeout_s=30.0)
+        enc = cdr.JointStateEncoder(JOINT_NAMES)
+        q, zero = np.array(Q_READY), np.zeros(len(JOINT_NAMES))
+        for k in range(3):
+            ctrl._on_joint_state(enc.encode(k * 1_000_000, q, zero, zero))
+            assert ctrl.published[Topics.EFFORT_COMMAND] == k + 1
+            assert ctrl.published[Topics.REFERENCE] == k, "the reference went out before"
+            ref = ctrl.controller.position.ref.copy()
+            assert spin_until(executor, lambda: ctrl.published[Topics.REFERENCE] == k + 1,
+                              timeout_s=10.0)
+            assert ctrl.published[Topics.CURRENT_POSE] == k + 1
+            assert spin_until(executor, lambda: len(got) == k + 1, timeout_s=10.0)
+            np.testing.assert_array_equal(got[k], ref)  # the reference of that command
+    finally:
+        for node in (probe, ctrl):
+            node.destroy_node()

@@ -69,7 +69,7 @@ from sensorless_impedance.core.safety import EkfHealth, JointStateGate
 
 from . import qos
 from .parameters import ParameterSet, descriptor
-from .runtime import FastLogger, Throttle, parse_args, run
+from .runtime import FastLogger, Throttle, parse_args, run, take_waiting
 
 NODE = "ekf_observer"
 #: config/panda.yaml section (= topic prefix) and core group of each observer kind.
@@ -148,8 +148,11 @@ class ObserverNode(Node):
             self.momentum = MomentumObserver(self.model, cfg.k_o, DT)
         # The 1 kHz streams travel as CDR bytes (raw=True, and bytes published): rclpy's
         # conversion between its message objects and C structs costs 10-30 us per message here.
-        self.create_subscription(JointState, Topics.JOINT_STATES, self._on_joint_state, stream,
-                                 raw=True)
+        self._sub_js = self.create_subscription(JointState, Topics.JOINT_STATES,
+                                                self._on_joint_state, stream, raw=True)
+        #: Realtime with ``process_on_reference``: steps postponed behind the controller's
+        #: turn because the next joint state was already out (see _on_reference).
+        self.postponed_steps = 0
         self._warm_up(cfg)
         self._js_decoder = cdr.JointStateDecoder(JOINT_NAMES)
         self._tau_encoder = cdr.JointStateEncoder(JOINT_NAMES)
@@ -305,8 +308,23 @@ class ObserverNode(Node):
         if self.mode == "realtime":
             if self._deferred and self._js and self._refs:
                 # This is (normally) the reference of the pending joint state k, published right
-                # after its command: process k now, with the reference of k-1.
-                self._process_pending(self._refs[0])
+                # after its command: process k now, with the reference of k-1. If joint state
+                # k+1 is already out (this reference came late in the cycle), the controller's
+                # callback for it is already queued: step behind it, not in front (in one
+                # process, ~300 us in front of the controller's command).
+                sample, u_prev = self._js.popleft(), self._refs[0]
+                newer = list(take_waiting(self._sub_js.handle, self._sub_js.msg_type))
+                executor = self.executor
+                if len(newer) == 1 and executor is not None and self.gains_known:
+                    self.postponed_steps += 1
+                    executor.create_task(self._process, sample, u_prev)
+                elif self.gains_known:
+                    self._process(sample, u_prev)
+                self._refs.clear()
+                self._refs.append(u)
+                for data, _ in newer:  # k+1 pending (or, two or more behind, processed)
+                    self._on_joint_state(data)
+                return
             self._refs.clear()
         self._refs.append(u)
         if not self._deferred:

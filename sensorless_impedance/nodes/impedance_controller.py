@@ -340,14 +340,29 @@ class ImpedanceControllerNode(Node):
         self.cycles += 1
 
         self._pub_cmd.publish(self._cmd_encoder.encode(tau))
+        self.published[Topics.EFFORT_COMMAND] += 1
         if self.timing is not None:
             self.timing.add("cmd_pub", stamp_ns)
         pc = self.controller.position
-        self._pub_ref.publish(self._ref_encoder.encode(pc.ref))
-        self._pub_pose.publish(self._pose_encoder.encode(
-            stamp_ns, pc.p_meas, kernels.quaternion_xyzw(pc.R_meas, self._quat)))
-        for topic in self.published:
-            self.published[topic] += 1
+        ref = self._ref_encoder.encode(pc.ref)
+        pose = self._pose_encoder.encode(stamp_ns, pc.p_meas,
+                                         kernels.quaternion_xyzw(pc.R_meas, self._quat))
+        executor = self.executor
+        if self.mode == "realtime" and executor is not None:
+            # The command first: in one process (bringup) the plant's command callback, queued
+            # by the command, then runs before these two publications (~50 us each here with
+            # the recorder subscribed); the executor runs them at its next turn, long before
+            # the next joint state.
+            executor.create_task(self._publish_records, ref, pose)
+        else:
+            self._publish_records(ref, pose)
+
+    def _publish_records(self, ref: bytes, pose: bytes) -> None:
+        """The reference (the EKF's input) and the TCP pose of the cycle just commanded."""
+        self._pub_ref.publish(ref)
+        self._pub_pose.publish(pose)
+        self.published[Topics.REFERENCE] += 1
+        self.published[Topics.CURRENT_POSE] += 1
 
     def destroy_node(self) -> None:
         if self.timing is not None:
