@@ -168,10 +168,11 @@ NODE_ONLY_PARAMS: dict[str, tuple[ParamSpec, ...]] = {
                   "realtime mode: process joint state k when the controller's reference of k "
                   "arrives (it is published right after the command for k) instead of at once, "
                   "so that in one process the filter never runs between a joint state and its "
-                  "command (bringup p99 latency 0.43 ms in its best run, 0.8-1.3 ms without), but "
-                  "its estimate comes later and with more jitter: of the bringup runs measured "
-                  "(2026-12-16), 6 of 9 went unstable with it, 3 of 12 without. Ignored in "
-                  "lockstep", read_only=True),
+                  "command; its estimate comes ~0.2 ms later. Bringup, 2026-12-17: latency p50 "
+                  "0.25-0.26 ms with it, 0.47-0.50 ms without; p99 0.82-1.13 and 0.83-0.96 ms; 5 of 5 "
+                  "runs stable (on 2026-12-16, before the plant took the commands waiting at its "
+                  "tick, 6 of 9 went unstable with it, 3 of 12 without). Ignored in lockstep",
+                  read_only=True),
         _max_gap(),
         *_nis_specs(),
     ),
