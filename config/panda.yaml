@@ -92,7 +92,7 @@ ekf_observer:
     mode: "lockstep"
     # node whose kp, kd, ki the EKF's model follows (read at start, then from /parameter_events); '' to use the default gains of core/params.py (read-only)
     controller_node: "/impedance_controller"
-    # realtime mode: process joint state k when the controller's reference of k arrives (it is published right after the command for k) instead of at once, so that in one process the filter never runs between a joint state and its command; its estimate comes ~0.2 ms later. Bringup, 2026-12-17: latency p50 0.25-0.26 ms with it, 0.47-0.50 ms without; p99 0.82-1.13 and 0.83-0.96 ms; 5 of 5 runs stable (on 2026-12-16, before the plant took the commands waiting at its tick, 6 of 9 went unstable with it, 3 of 12 without). Ignored in lockstep (read-only)
+    # realtime mode: process joint state k when the controller's reference of k arrives (it is published right after the command for k) instead of at once, so that in one process the filter never runs between a joint state and its command; its estimate comes ~0.2 ms later. Bringup, 2026-12-17: latency p50 0.25-0.26 ms with it, 0.47-0.50 ms without; p99 0.82-1.13 and 0.83-0.96 ms; 6 of 6 runs stable (on 2026-12-16, before the plant took the commands waiting at its tick, 6 of 9 went unstable with it, 3 of 12 without). Ignored in lockstep (read-only)
     process_on_reference: false
     # a joint state stamped more than this many samples (1 ms each) after the last valid one is refused as a gap (a filter restarts at the next one; a single lost best-effort sample is not a gap) [samples] (read-only)
     max_joint_state_gap: 5

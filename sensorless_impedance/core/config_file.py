@@ -169,7 +169,7 @@ NODE_ONLY_PARAMS: dict[str, tuple[ParamSpec, ...]] = {
                   "arrives (it is published right after the command for k) instead of at once, "
                   "so that in one process the filter never runs between a joint state and its "
                   "command; its estimate comes ~0.2 ms later. Bringup, 2026-12-17: latency p50 "
-                  "0.25-0.26 ms with it, 0.47-0.50 ms without; p99 0.82-1.13 and 0.83-0.96 ms; 5 of 5 "
+                  "0.25-0.26 ms with it, 0.47-0.50 ms without; p99 0.82-1.13 and 0.83-0.96 ms; 6 of 6 "
                   "runs stable (on 2026-12-16, before the plant took the commands waiting at its "
                   "tick, 6 of 9 went unstable with it, 3 of 12 without). Ignored in lockstep",
                   read_only=True),
