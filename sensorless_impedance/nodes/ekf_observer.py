@@ -305,6 +305,7 @@ class ObserverNode(Node):
                                  f"far): {e}")
             return
         u = u.copy()
+        newer = []
         if self.mode == "realtime":
             if self._deferred and self._js and self._refs:
                 # This is (normally) the reference of the pending joint state k, published right
@@ -312,21 +313,12 @@ class ObserverNode(Node):
                 # k+1 is already out (this reference came late in the cycle), the controller's
                 # callback for it is already queued: step behind it, not in front (in one
                 # process, ~300 us in front of the controller's command).
-                sample, u_prev = self._js.popleft(), self._refs[0]
                 newer = list(take_waiting(self._sub_js.handle, self._sub_js.msg_type))
-                executor = self.executor
-                if len(newer) == 1 and executor is not None and self.gains_known:
-                    self.postponed_steps += 1
-                    executor.create_task(self._process, sample, u_prev)
-                elif self.gains_known:
-                    self._process(sample, u_prev)
-                self._refs.clear()
-                self._refs.append(u)
-                for data, _ in newer:  # k+1 pending (or, two or more behind, processed)
-                    self._on_joint_state(data)
-                return
+                self._process_pending(self._refs[0], postpone=len(newer) == 1)
             self._refs.clear()
         self._refs.append(u)
+        for data, _ in newer:  # k+1 pending (or, two or more behind, processed)
+            self._on_joint_state(data)
         if not self._deferred:
             self._try_process()
 
@@ -362,10 +354,17 @@ class ObserverNode(Node):
                 u = None
             self._process(self._js.popleft(), u)
 
-    def _process_pending(self, u: np.ndarray) -> None:
-        """Realtime with ``process_on_reference``: the pending joint state, with input u."""
-        if self.gains_known:
-            self._process(self._js.popleft(), u)
+    def _process_pending(self, u: np.ndarray, postpone: bool = False) -> None:
+        """Realtime with ``process_on_reference``: the pending joint state, with input u; with
+        ``postpone``, at the executor's next turn (behind the callbacks already queued)."""
+        if not self.gains_known:
+            return
+        sample, executor = self._js.popleft(), self.executor
+        if postpone and executor is not None:
+            self.postponed_steps += 1
+            executor.create_task(self._process, sample, u)
+        else:
+            self._process(sample, u)
 
     def _apply_pending(self) -> None:
         """At a cycle boundary: new parameters, and the PID gains now in the commands."""
