@@ -96,6 +96,8 @@ ekf_observer:
     process_on_reference: false
     # a joint state stamped more than this many samples (1 ms each) after the last valid one is refused as a gap (a filter restarts at the next one; a single lost best-effort sample is not a gap) [samples] (read-only)
     max_joint_state_gap: 5
+    # publish ~/diagnostics (innovation norms and NIS of that step) every this many filter steps; 1: every step. The health monitor checks every step whatever this is. Default 10 (100 Hz): one 1 kHz publication less (~50 us of the observer's cycle here with a recorder subscribed) [steps] (read-only)
+    diagnostics_period: 10
     # samples of the windowed NIS divergence test [samples] (read-only)
     nis_window: 100
     # false-alarm probability per window of the chi-square bound on the windowed NIS of a consistent filter [-] (read-only)
@@ -131,6 +133,8 @@ ekf_commanded_torque_observer:
     mode: "lockstep"
     # a joint state stamped more than this many samples (1 ms each) after the last valid one is refused as a gap (a filter restarts at the next one; a single lost best-effort sample is not a gap) [samples] (read-only)
     max_joint_state_gap: 5
+    # publish ~/diagnostics (innovation norms and NIS of that step) every this many filter steps; 1: every step. The health monitor checks every step whatever this is. Default 10 (100 Hz): one 1 kHz publication less (~50 us of the observer's cycle here with a recorder subscribed) [steps] (read-only)
+    diagnostics_period: 10
     # samples of the windowed NIS divergence test [samples] (read-only)
     nis_window: 100
     # false-alarm probability per window of the chi-square bound on the windowed NIS of a consistent filter [-] (read-only)
@@ -187,6 +191,8 @@ panda_sim:
     scenario: "paper"
     # simulated time to run [s]; 0: the scenario's duration (without a scenario: until stopped) (read-only)
     duration: 0.0
+    # publish /clock (the simulated time t_k, before joint state k) for the nodes on use_sim_time. Realtime: false when every node runs on the wall clock, as with a robot, which publishes no /clock: one 1 kHz publication less (~50 us of the plant's cycle here with a recorder subscribed). Lockstep needs it (its nodes follow /clock): false is refused there (read-only)
+    publish_clock: true
     # publish /panda_sim/external_joint_torques and /panda_sim/external_wrench_in_base_frame
     publish_ground_truth: true
     # how long a wrench received on /panda_sim/apply_wrench is applied [s]; 0: until the next message

@@ -2,8 +2,9 @@
 
 Four runs on this machine, one after the other, each with a ROS_DOMAIN_ID of its own (unique on
 the machine, held with a lock file as the tests do) and discovery confined to localhost. In the
-realtime runs the nodes use the wall clock (``use_sim_time`` false, as on a robot; ``sim_time``
-makes them follow the plant's /clock):
+realtime runs the nodes use the wall clock (``use_sim_time`` false, as on a robot, and the plant
+publishes no /clock, ``publish_clock`` false, as a robot publishes none; ``sim_time`` makes them
+follow the plant's /clock):
 
 1. the graph: panda_sim (``mode: realtime``), ekf_observer, impedance_controller and the recorder,
    each a separate process (the installed console scripts, as ``ros2 run`` starts them);
@@ -317,7 +318,9 @@ def _run_graph(tmp: Path, seconds: float, scenario: str, rt: str, one_process: b
         plant_p = ["mode:=realtime", f"scenario:={scenario}", f"duration:={seconds}",
                    "exit_when_done:=true", f"stats_file:={plant_stats}",
                    "max_missed_cycles:=1000000", f"autostart_subscribers:={2 + int(record)}",
-                   "autostart_delay:=1.0"]
+                   "autostart_delay:=1.0",
+                   # On the wall clock the nodes need no /clock, and a robot publishes none.
+                   f"publish_clock:={'true' if sim_time else 'false'}"]
         ctrl_p = ["mode:=realtime", f"stats_file:={ctrl_stats}", clock]
         ekf_p = ["mode:=realtime", clock]
         try:

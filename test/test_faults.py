@@ -592,6 +592,26 @@ def test_diverged_ekf_is_reset_reported_and_recovers(ros_context, executor, node
     assert np.abs(est[-200:] - truth[-200:]).max() < 1.0  # tracking again
 
 
+def test_bringup_refuses_sim_time_nodes_without_clock(ros_context):
+    """Realtime bringup with ``publish_clock`` false: a node on use_sim_time would get no time
+    (its stale-joint-state check would never fire), so the graph is refused, naming it; with
+    every node on the wall clock it is built."""
+    plant = {"mode": "realtime", "scenario": "none", "autostart": False, "publish_clock": False}
+    with pytest.raises(ValueError, match="impedance_controller run on use_sim_time"):
+        make_graph(context=ros_context, momentum=False, overrides={
+            "panda_sim": plant, "impedance_controller": {"mode": "realtime", "use_sim_time": True},
+            "ekf_observer": {"mode": "realtime"}})
+    graph = make_graph(context=ros_context, momentum=False, overrides={
+        "panda_sim": plant, "impedance_controller": {"mode": "realtime"},
+        "ekf_observer": {"mode": "realtime"}})
+    try:
+        assert [n.get_name() for n in graph] == ["panda_sim", "impedance_controller",
+                                                 "ekf_observer"]
+    finally:
+        for node in graph:
+            node.destroy_node()
+
+
 # --------------------------------------------------------------------------------------------
 # Start-up: a bad parameter or file ends the process with code 2 and a message naming it
 # --------------------------------------------------------------------------------------------
@@ -607,6 +627,8 @@ BAD_FILES = {
                               "measurement_noise_position[0]: 0.0 is below the minimum"),
     "does_not_parse": ("impedance_controller", "impedance_controller", "k_pc: [1.0\n  x: : :",
                        "near line 3"),
+    "clock_off_in_lockstep": ("panda_sim", "panda_sim", "publish_clock: false",
+                              "publish_clock: false is refused in lockstep mode"),
     "unstable_pid": ("impedance_controller", "impedance_controller",
                      "kd: [32.0, 40.0, 30.0, 45.0, 20.0, 20.0, 30.0]",
                      "joint PID of joint 7 (panda_joint7): kp 150, kd 30, ki 40"),

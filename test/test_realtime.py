@@ -529,3 +529,89 @@ def test_the_controller_commands_before_it_publishes_its_records(ros_context, ex
     finally:
         for node in (probe, ctrl):
             node.destroy_node()
+
+
+@pytest.mark.parametrize("publish_clock", [True, False])
+def test_a_realtime_plant_publishes_clock_only_when_asked(ros_context, executor, publish_clock):
+    """Realtime ``publish_clock``: /clock t_k before each joint state k when true; none when
+    false (nodes on the wall clock, as with a robot), the joint states unchanged."""
+    from rclpy.parameter import Parameter
+    from rosgraph_msgs.msg import Clock as ClockMsg
+
+    from sensorless_impedance.core.conventions import Topics
+
+    sim = PandaSim(context=ros_context, parameter_overrides=[
+        Parameter("mode", value="realtime"), Parameter("scenario", value="none"),
+        Parameter("autostart", value=False), Parameter("publish_clock", value=publish_clock)])
+    probe = __import__("rclpy").create_node("clock_probe", context=ros_context)
+    clocks: list[int] = []
+    states: list[int] = []
+    deep = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)
+    probe.create_subscription(ClockMsg, Topics.CLOCK, lambda m: clocks.append(
+        m.clock.sec * 1_000_000_000 + m.clock.nanosec), deep)
+    probe.create_subscription(JointState, Topics.JOINT_STATES, lambda m: states.append(
+        m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec), deep)
+    executor.add_node(sim)
+    executor.add_node(probe)
+    try:
+        assert spin_until(executor, lambda: sim._pub_js.get_subscription_count() > 0
+                          and sim._pub_clock.get_subscription_count() > 0, timeout_s=30.0)
+        sim.start()
+        sim._rt_timer.cancel()  # the test ticks the plant itself
+        for _ in range(4):
+            sim._on_tick()
+            executor.spin_once(timeout_sec=0.001)
+        assert spin_until(executor, lambda: len(states) >= 5, timeout_s=10.0)
+        for _ in range(50):  # let any /clock in flight arrive
+            executor.spin_once(timeout_sec=0.001)
+        assert states == [k * 1_000_000 for k in range(5)]
+        assert clocks == (states if publish_clock else [])
+        assert sim.published[Topics.CLOCK] == len(clocks)
+    finally:
+        executor.remove_node(probe)
+        executor.remove_node(sim)
+        probe.destroy_node()
+        sim.destroy_node()
+
+
+@pytest.mark.parametrize("period", [1, 4])
+def test_the_ekf_publishes_the_diagnostics_of_every_nth_step(ros_context, executor, period):
+    """``diagnostics_period``: the diagnostics of the first step, then of every period-th, each
+    the filter's own innovation norms and NIS of that step; the estimates go out every step."""
+    from rclpy.parameter import Parameter
+
+    from sensorless_impedance.core.conventions import Topics
+    from sensorless_impedance.nodes.ekf_observer import ObserverNode
+
+    ekf = ObserverNode(context=ros_context, parameter_overrides=[
+        Parameter("mode", value="realtime"), Parameter("controller_node", value=""),
+        Parameter("diagnostics_period", value=period)])
+    probe = __import__("rclpy").create_node("diagnostics_probe", context=ros_context)
+    received: list[np.ndarray] = []
+    deep = QoSProfile(depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT)
+    probe.create_subscription(Float64MultiArray, Topics.diagnostics("ekf_observer"),
+                              lambda m: received.append(np.array(m.data)), deep)
+    executor.add_node(probe)
+    try:
+        assert spin_until(executor, lambda: ekf._pub_diag.get_subscription_count() > 0,
+                          timeout_s=30.0)
+        expected = []
+        for js, ref in _free_motion(0.1):
+            before = ekf.cycles
+            ekf._on_joint_state(js)
+            ekf._on_reference(ref)
+            if ekf.cycles > before and (ekf.cycles - 1) % period == 0:
+                y = ekf.ekf.y
+                expected.append([np.linalg.norm(y[:7]), np.linalg.norm(y[7:]), ekf.ekf.nis])
+            executor.spin_once(timeout_sec=0.0005)
+        assert ekf.cycles > 90
+        n = len(expected)
+        assert n == -(-ekf.cycles // period)
+        assert spin_until(executor, lambda: len(received) >= n, timeout_s=10.0)
+        assert ekf.published[Topics.diagnostics("ekf_observer")] == n
+        assert ekf.published[Topics.estimate_torques("ekf_observer")] == ekf.cycles
+        np.testing.assert_allclose(np.array(received), np.array(expected), rtol=1e-12, atol=0)
+    finally:
+        executor.remove_node(probe)
+        probe.destroy_node()
+        ekf.destroy_node()

@@ -20,6 +20,7 @@ from rosgraph_utils import Probe, runner_log, spin_until  # noqa: E402
 
 from sensorless_impedance.analysis import analyze_bag  # noqa: E402
 from sensorless_impedance.core.bag import read_bag  # noqa: E402
+from sensorless_impedance.core.config_file import node_specs  # noqa: E402
 from sensorless_impedance.core.conventions import Topics  # noqa: E402
 from sensorless_impedance.core.recording import config_yaml_text, write_run_bag  # noqa: E402
 from sensorless_impedance.core.resources import config_dir  # noqa: E402
@@ -33,6 +34,11 @@ TOPICS = (Topics.CLOCK, Topics.JOINT_STATES, Topics.EFFORT_COMMAND, Topics.REFER
           Topics.diagnostics("ekf_observer"), Topics.estimate_torques("momentum_observer"),
           Topics.estimate_wrench("momentum_observer"))
 OBSERVERS = ("ekf_observer", "momentum_observer")
+#: Messages of n samples on the topics not published every sample: the EKF's diagnostics, of its
+#: first step and then of every diagnostics_period-th.
+_DIAG_PERIOD = next(s.default for s in node_specs("ekf_observer")
+                    if s.name == "diagnostics_period")
+EVERY = {Topics.diagnostics("ekf_observer"): lambda n: -(-n // _DIAG_PERIOD)}
 
 
 @pytest.fixture
@@ -104,7 +110,7 @@ def test_separate_processes_reproduce_the_runner(ros_context, executor, nodes, p
     for name in ("bag_int", "bag_term"):
         bag = read_bag(tmp_path / name, strict=True)
         for topic in TOPICS:
-            assert bag.counts[topic] == n, (name, topic)
+            assert bag.counts[topic] == EVERY.get(topic, lambda n: n)(n), (name, topic)
         js = bag.topics[Topics.JOINT_STATES]
         np.testing.assert_array_equal(js.position, log.q)
         np.testing.assert_array_equal(js.velocity, log.qd)

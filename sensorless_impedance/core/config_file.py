@@ -91,8 +91,14 @@ def _max_gap() -> ParamSpec:
 
 
 def _nis_specs() -> tuple[ParamSpec, ...]:
-    """The EKF health monitor's (core.safety.EkfHealth)."""
+    """The EKF health monitor's (core.safety.EkfHealth) and the filter's diagnostics topic."""
     return (
+        ParamSpec("diagnostics_period", 10,
+                  "publish ~/diagnostics (innovation norms and NIS of that step) every this "
+                  "many filter steps; 1: every step. The health monitor checks every step "
+                  "whatever this is. Default 10 (100 Hz): one 1 kHz publication less (~50 us "
+                  "of the observer's cycle here with a recorder subscribed) [steps]",
+                  1, 100000, read_only=True),
         ParamSpec("nis_window", 100, "samples of the windowed NIS divergence test [samples]",
                   10, 100000, read_only=True),
         ParamSpec("nis_false_alarm", 1e-6, "false-alarm probability per window of the "
@@ -197,6 +203,12 @@ NODE_ONLY_PARAMS: dict[str, tuple[ParamSpec, ...]] = {
         ParamSpec("duration", 0.0,
                   "simulated time to run [s]; 0: the scenario's duration (without a scenario: "
                   "until stopped)", 0.0, 1e6, read_only=True),
+        ParamSpec("publish_clock", True,
+                  "publish /clock (the simulated time t_k, before joint state k) for the nodes "
+                  "on use_sim_time. Realtime: false when every node runs on the wall clock, as "
+                  "with a robot, which publishes no /clock: one 1 kHz publication less (~50 us "
+                  "of the plant's cycle here with a recorder subscribed). Lockstep needs it "
+                  "(its nodes follow /clock): false is refused there", read_only=True),
         ParamSpec("publish_ground_truth", True,
                   "publish /panda_sim/external_joint_torques and "
                   "/panda_sim/external_wrench_in_base_frame"),

@@ -67,6 +67,14 @@ def make_graph(*, momentum: bool = True, commanded_torque_ekf: bool = False,
         nodes.append(ObserverNode(name, parameter_overrides=params(name), **kwargs))
     if record:
         nodes.append(Recorder(output=record, parameter_overrides=params("recorder"), **kwargs))
+    if not plant.params.active.node["publish_clock"]:
+        on_sim_time = [n.get_name() for n in nodes[1:] if n.get_parameter("use_sim_time").value]
+        if on_sim_time:
+            for node in reversed(nodes):
+                node.destroy_node()
+            raise ValueError(f"panda_sim: publish_clock is false but {', '.join(on_sim_time)} "
+                             "run on use_sim_time and would get no time: set their "
+                             "use_sim_time false (the wall clock) or publish_clock true")
     return nodes
 
 

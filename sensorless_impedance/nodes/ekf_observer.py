@@ -21,7 +21,8 @@ header.stamp:
 - external_wrench_in_base_frame (geometry_msgs/WrenchStamped, J^-T tau_ext, base frame, at the
   TCP [N, Nm]);
 - diagnostics (EKFs only; std_msgs/Float64MultiArray, data = [|innovation of qd| [rad/s],
-  |innovation of q| [rad], NIS [-]], labelled in layout.dim), published right after the estimate.
+  |innovation of q| [rad], NIS [-]] of one filter step, labelled in layout.dim), published right
+  after the estimate of the first step and then of every ``diagnostics_period``-th (default 10).
 
 The paper's EKF processes joint state k with the reference of sample k-1: in lockstep it takes
 the references in order (one per joint state, reliable), in realtime the newest one. A filter
@@ -222,6 +223,8 @@ class ObserverNode(Node):
         self.published[Topics.diagnostics(self.prefix)] = 0
         self._diag_encoder = cdr.Float64MultiArrayEncoder(3, DIAGNOSTICS_DIMS)
         self._diag = np.zeros(3)
+        self._diag_period = opts["diagnostics_period"]
+        self._diag_countdown = 1  # filter steps until the next diagnostics message
 
     def _set_controller(self, config) -> None:
         """The controller's configuration is known: its compensation error model, if needed."""
@@ -431,7 +434,11 @@ class ObserverNode(Node):
         self.published[Topics.estimate_torques(self.prefix)] += 1
         self.published[Topics.estimate_wrench(self.prefix)] += 1
         kf = self.ekf if self.ekf is not None else self.ekf_commanded
-        if kf is not None:
+        if kf is None:
+            return
+        self._diag_countdown -= 1
+        if self._diag_countdown == 0:  # the first step's, then every diagnostics_period-th
+            self._diag_countdown = self._diag_period
             y, d = kf.y, self._diag
             d[0] = np.sqrt(y[:N_JOINTS] @ y[:N_JOINTS])
             d[1] = np.sqrt(y[N_JOINTS:] @ y[N_JOINTS:])

@@ -1,10 +1,11 @@
 """``panda_sim``: the MuJoCo Panda as "hardware" with a franka-like joint torque interface.
 
 Subscribes /effort_command (std_msgs/Float64MultiArray, 7 torques [Nm]) and
-/panda_sim/apply_wrench (geometry_msgs/WrenchStamped, base frame, at the TCP); publishes /clock,
-/joint_states (q [rad], qd [rad/s], effort = the torque applied over the last period [Nm]), the
-ground truth /panda_sim/external_joint_torques (JointState, effort = tau_ext [Nm], the torque the
-environment applies to the joints) and /panda_sim/external_wrench_in_base_frame (WrenchStamped,
+/panda_sim/apply_wrench (geometry_msgs/WrenchStamped, base frame, at the TCP); publishes /clock
+(unless ``publish_clock`` is false, realtime only), /joint_states (q [rad], qd [rad/s], effort =
+the torque applied over the last period [Nm]), the ground truth
+/panda_sim/external_joint_torques (JointState, effort = tau_ext [Nm], the torque the environment
+applies to the joints) and /panda_sim/external_wrench_in_base_frame (WrenchStamped,
 the environment's wrench on the robot at the TCP), both of the period [t_k, t_k+1] stamped t_k.
 
 Modes (parameter ``mode``):
@@ -79,6 +80,14 @@ SUCCESS_WINDOW = 100
 _START_POLL_S = 0.01  # wall-clock period of the start check in lockstep [s]
 
 
+def _check_clock(settings) -> None:
+    """Lockstep's nodes follow the plant's /clock: it cannot be switched off there."""
+    if settings.node["mode"] == "lockstep" and not settings.node["publish_clock"]:
+        raise ValueError("publish_clock: false is refused in lockstep mode, whose nodes follow "
+                         "the plant's /clock (use mode: realtime with the nodes on the wall "
+                         "clock)")
+
+
 class PandaSim(Node):
     """The simulated robot node. ``finished`` is a Future done at the end of the run when
     ``exit_when_done`` is set (``main()`` then returns)."""
@@ -87,9 +96,11 @@ class PandaSim(Node):
         super().__init__(node_name, **kwargs)
         #: The node's logger without rclpy's per-call frame inspection (runtime.FastLogger).
         self.log = FastLogger(self.get_logger())
-        self.params = ParameterSet(self, node_specs(NODE), group="plant")
+        self.params = ParameterSet(self, node_specs(NODE), group="plant",
+                                   check=_check_clock)
         opts = self.params.active.node
         self.mode = opts["mode"]
+        self._publish_clock = opts["publish_clock"]
         name = opts["scenario"]
         self.scenario = None if name == "none" else load_scenario(name)
         self._operator = ScriptedOperator(self.scenario) if self.scenario is not None else None
@@ -418,12 +429,13 @@ class PandaSim(Node):
         t = self.k * DT
         self._stamp_ns = stamp_ns = int(round(t * 1e9))
         self._missing = set(self._observers)
-        self._pub_clock.publish(cdr.encode_clock(stamp_ns))
+        if self._publish_clock:
+            self._pub_clock.publish(cdr.encode_clock(stamp_ns))
+            self.published[Topics.CLOCK] += 1
         q, qd, effort = self.plant.measure()
         self._pub_js.publish(self._js_encoder.encode(stamp_ns, q, qd, effort))
         if self.timing is not None:
             self.timing.add("js_pub", self.k)
-        self.published[Topics.CLOCK] += 1
         self.published[Topics.JOINT_STATES] += 1
 
     # --- the reflexes: joint limits (both modes), deadline (realtime) ---------------------
