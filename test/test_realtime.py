@@ -451,11 +451,12 @@ def test_no_kernel_is_compiled_or_loaded_in_the_loop(ros_domain):
     assert result["new"] == {}, result["new"]
 
 
-def test_a_reference_after_the_next_joint_state_steps_the_ekf_behind_it(ros_context, executor):
-    """``process_on_reference``: when the reference of k comes after joint state k+1 is out
-    (a late cycle), the EKF steps k behind what is already queued (in one process: the
-    controller's callback for k+1), not in front of it; the estimates stay those of the
-    undeferred filter, step for step."""
+def test_a_late_reference_steps_the_ekf_at_the_next_reference(ros_context, executor):
+    """``process_on_reference``: when joint state k+1 is out before the reference of k (a late
+    cycle), the EKF steps k at the next reference, not in a callback that in one process can
+    come before the controller's for k+1 or the plant's for its command: (a) k+1 waits in its
+    reader when the reference of k comes, (b) k+1's callback comes first. Its estimates stay
+    those of the undeferred filter fed the same messages in the same order, step for step."""
     from sensor_msgs.msg import JointState as JointStateMsg
 
     at_once, deferred = _observer(ros_context, False), _observer(ros_context, True)
@@ -465,27 +466,40 @@ def test_a_reference_after_the_next_joint_state_steps_the_ekf_behind_it(ros_cont
     try:
         assert spin_until(executor, lambda: js_pub.get_subscription_count() >= 2, timeout_s=30.0)
         samples = list(_free_motion(0.2))
-        taken_early = False
+        delivered = {at_once: set(), deferred: set()}  # joint states each already has
+        behind = False  # a step of the deferred EKF waits for the next reference
         for k, (js, ref) in enumerate(samples):
-            at_once._on_joint_state(js)
-            if not taken_early:
-                deferred._on_joint_state(js)
-            taken_early = False
-            at_once._on_reference(ref)
-            late = k % 10 == 5 and k + 1 < len(samples) and bool(deferred._js)
-            if late:  # joint state k+1 is out before the reference of k: in the reader
+            last = k + 1 == len(samples)
+            for node in (at_once, deferred):
+                if k not in delivered[node]:
+                    node._on_joint_state(js)
+            if k % 10 == 8 and not last and deferred._js:  # (b): k+1's callback first
+                before = deferred.cycles
+                for node in (at_once, deferred):
+                    node._on_joint_state(samples[k + 1][0])
+                assert deferred.cycles == before, f"sample {k}: stepped in a joint state's call"
+                delivered[at_once].add(k + 1)
+                delivered[deferred].add(k + 1)
+                behind = True
+            elif k % 10 == 5 and not last and deferred._js:  # (a): k+1 in the reader
                 js_pub.publish(samples[k + 1][0])
                 before = deferred.cycles
-            deferred._on_reference(ref)
-            if late:
+                deferred._on_reference(ref)
+                at_once._on_reference(ref)
+                for _ in range(20):  # k+1's event, dispatched: the EKF took its message
+                    executor.spin_once(timeout_sec=0.001)
                 assert deferred.cycles == before, f"sample {k}: stepped in front of k+1"
-                assert spin_until(executor, lambda: deferred.cycles == before + 1,
-                                  timeout_s=10.0)
-                taken_early = True  # the EKF took joint state k+1 from its reader
+                delivered[deferred].add(k + 1)
+                behind = True
+                continue
+            at_once._on_reference(ref)
+            deferred._on_reference(ref)
             assert deferred.cycles == at_once.cycles, f"sample {k}"
-            np.testing.assert_array_equal(deferred.ekf.tau_ext, at_once.ekf.tau_ext)
-        assert deferred.postponed_steps == sum(1 for k in range(len(samples) - 1)
-                                               if k % 10 == 5)
+            np.testing.assert_array_equal(deferred.ekf.x, at_once.ekf.x)
+            behind = False
+        assert not behind and at_once.cycles > 150
+        lates = sum(1 for k in range(len(samples) - 1) if k % 10 in (5, 8))
+        assert deferred.postponed_steps == lates
     finally:
         for node in (probe, at_once, deferred):
             node.destroy_node()

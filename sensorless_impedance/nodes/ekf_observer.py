@@ -151,9 +151,11 @@ class ObserverNode(Node):
         # conversion between its message objects and C structs costs 10-30 us per message here.
         self._sub_js = self.create_subscription(JointState, Topics.JOINT_STATES,
                                                 self._on_joint_state, stream, raw=True)
-        #: Realtime with ``process_on_reference``: steps postponed behind the controller's
-        #: turn because the next joint state was already out (see _on_reference).
+        #: Realtime with ``process_on_reference``: steps postponed to the next reference (the
+        #: next joint state was already out, see _on_reference and _on_joint_state), and the
+        #: steps waiting there now: (sample, input), in order.
         self.postponed_steps = 0
+        self._postponed: list[tuple] = []
         self._warm_up(cfg)
         self._js_decoder = cdr.JointStateDecoder(JOINT_NAMES)
         self._tau_encoder = cdr.JointStateEncoder(JOINT_NAMES)
@@ -312,12 +314,15 @@ class ObserverNode(Node):
         if self.mode == "realtime":
             if self._deferred and self._js and self._refs:
                 # This is (normally) the reference of the pending joint state k, published right
-                # after its command: process k now, with the reference of k-1. If joint state
-                # k+1 is already out (this reference came late in the cycle), the controller's
-                # callback for it is already queued: step behind it, not in front (in one
-                # process, ~300 us in front of the controller's command).
+                # after its command (so in one process after the plant's receipt of it): process
+                # k now, with the reference of k-1. If joint state k+1 is already out (this
+                # reference came late in the cycle), the controller's callback for k+1 and then
+                # the plant's for its command are still to come: step k at the next reference,
+                # not in front of them (in one process, ~150-300 us on the command's path).
                 newer = list(take_waiting(self._sub_js.handle, self._sub_js.msg_type))
                 self._process_pending(self._refs[0], postpone=len(newer) == 1)
+            elif self._deferred and self._postponed:
+                self._run_postponed()
             self._refs.clear()
         self._refs.append(u)
         for data, _ in newer:  # k+1 pending (or, two or more behind, processed)
@@ -334,7 +339,10 @@ class ObserverNode(Node):
         if self.mode == "realtime":
             if self._js:
                 if self._deferred and self._refs:
-                    self._process_pending(self._refs[0])  # its reference never came: now
+                    # Its reference has not come (yet, or lost): with the input it has, at the
+                    # next reference, not here, where in one process the controller's callback
+                    # for this joint state and the plant's for its command may still be queued.
+                    self._process_pending(self._refs[0], postpone=True)
                 self._js.clear()  # never process behind time
             if self.ekf is not None and not self._refs:
                 return  # no reference of a previous sample yet: the filter starts later
@@ -358,16 +366,24 @@ class ObserverNode(Node):
             self._process(self._js.popleft(), u)
 
     def _process_pending(self, u: np.ndarray, postpone: bool = False) -> None:
-        """Realtime with ``process_on_reference``: the pending joint state, with input u; with
-        ``postpone``, at the executor's next turn (behind the callbacks already queued)."""
+        """Realtime with ``process_on_reference``: the pending joint state, with input u, after
+        the steps postponed before it; with ``postpone``, at the next reference (or the next step
+        not postponed). At most one step waits: a second one runs the first now."""
         if not self.gains_known:
             return
-        sample, executor = self._js.popleft(), self.executor
-        if postpone and executor is not None:
+        sample = self._js.popleft()
+        if postpone:
             self.postponed_steps += 1
-            executor.create_task(self._process, sample, u)
+            if self._postponed:
+                self._run_postponed()  # two behind: the older one now
+            self._postponed.append((sample, u))
         else:
+            self._run_postponed()
             self._process(sample, u)
+
+    def _run_postponed(self) -> None:
+        while self._postponed:
+            self._process(*self._postponed.pop(0))
 
     def _apply_pending(self) -> None:
         """At a cycle boundary: new parameters, and the PID gains now in the commands."""
