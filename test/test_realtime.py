@@ -294,7 +294,7 @@ def _observer(ros_context, deferred: bool):
 
     return ObserverNode(context=ros_context, parameter_overrides=[
         Parameter("mode", value="realtime"), Parameter("controller_node", value=""),
-        Parameter("process_on_reference", value=deferred)])
+        Parameter("process_on_reference", value="always" if deferred else "never")])
 
 
 @pytest.mark.parametrize("deferred", [False, True])
@@ -502,6 +502,45 @@ def test_a_late_reference_steps_the_ekf_at_the_next_reference(ros_context, execu
         assert deferred.postponed_steps == lates
     finally:
         for node in (probe, at_once, deferred):
+            node.destroy_node()
+
+
+@pytest.mark.parametrize("shared", [True, False])
+def test_process_on_reference_auto_is_on_with_the_controller_on_the_same_executor(
+        ros_context, executor, shared):
+    """'auto' (the default): the EKF processes on the reference when the controller node shares
+    its executor (one process: bringup), and at once when the controller is on another
+    executor (as in its own process)."""
+    from rclpy.parameter import Parameter
+
+    from sensorless_impedance.nodes.ekf_observer import ObserverNode
+
+    ekf = ObserverNode(context=ros_context, parameter_overrides=[
+        Parameter("mode", value="realtime")])
+    ctrl = ImpedanceControllerNode(context=ros_context, parameter_overrides=[
+        Parameter("mode", value="realtime")])
+    other = make_executor(ros_context)
+    executor.add_node(ekf)
+    (executor if shared else other).add_node(ctrl)
+
+    def spin() -> bool:
+        other.spin_once(timeout_sec=0.001)
+        return ekf.gains_known
+    try:
+        assert spin_until(executor, spin, timeout_s=30.0)  # the controller's PID gains
+        samples = _free_motion(0.01)
+        js, ref = next(samples)
+        ekf._on_joint_state(js)
+        ekf._on_reference(ref)
+        js, ref = next(samples)
+        ekf._on_joint_state(js)  # the filter has a reference: steps now unless deferred
+        assert ekf._deferred is shared
+        assert ekf.cycles == (0 if shared else 1)
+        ekf._on_reference(ref)
+        assert ekf.cycles == 1
+    finally:
+        other.shutdown()
+        for node in (ctrl, ekf):
             node.destroy_node()
 
 

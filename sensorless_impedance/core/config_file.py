@@ -170,15 +170,17 @@ NODE_ONLY_PARAMS: dict[str, tuple[ParamSpec, ...]] = {
                   "node whose kp, kd, ki the EKF's model follows (read at start, then from "
                   "/parameter_events); '' to use the default gains of core/params.py",
                   read_only=True),
-        ParamSpec("process_on_reference", False,
+        ParamSpec("process_on_reference", "auto",
                   "realtime mode: process joint state k when the controller's reference of k "
-                  "arrives (it is published right after the command for k) instead of at once, "
-                  "so that in one process the filter never runs between a joint state and its "
-                  "command; its estimate comes ~0.2 ms later. Bringup, 2026-12-17: latency p50 "
-                  "0.25-0.26 ms with it, 0.47-0.50 ms without; p99 0.82-1.13 and 0.83-0.96 ms; 6 of 6 "
-                  "runs stable (on 2026-12-16, before the plant took the commands waiting at its "
-                  "tick, 6 of 9 went unstable with it, 3 of 12 without). Ignored in lockstep",
-                  read_only=True),
+                  "arrives (published right after the command for k, so in one process after "
+                  "the plant's receipt of it) instead of at once: 'always', 'never', or 'auto': "
+                  "when the controller_node shares this node's executor (one process, e.g. "
+                  "bringup), else not. Its estimate comes ~0.2 ms later. Measured 2026-12-17 "
+                  "(60 s): bringup latency p50 257-268 us and p99 369-397 us with it, p50 "
+                  "411-455 and p99 627-761 without (in one executor the filter's step sits "
+                  "between the command and the plant's receipt); the graph of separate "
+                  "processes 0.58 and 0.85 % late cycles with it, 0.05 % without. Ignored in "
+                  "lockstep", read_only=True, choices=("auto", "always", "never")),
         _max_gap(),
         *_nis_specs(),
     ),

@@ -131,9 +131,12 @@ class ObserverNode(Node):
                                    max_gap_samples=settings.node["max_joint_state_gap"])
         #: Restarts of the filter at the first sample after a gap in the joint states.
         self.restarts = 0
-        #: Realtime, paper EKF: joint state k is processed when the reference of k arrives.
+        #: Realtime, paper EKF: joint state k is processed when the reference of k arrives
+        #: (process_on_reference; 'auto' is decided at the first joint state, see _decide_deferred).
+        self._deferred_choice = settings.node.get("process_on_reference", "never")  # paper EKF
         self._deferred = (kind == "ekf" and self.mode == "realtime"
-                          and settings.node["process_on_reference"])
+                          and self._deferred_choice == "always")
+        self._deferred_decided = self._deferred_choice != "auto"
 
         self.ekf: PaperEKF | None = None
         self.ekf_commanded: CommandedTorqueEKF | None = None
@@ -330,7 +333,24 @@ class ObserverNode(Node):
         if not self._deferred:
             self._try_process()
 
+    def _decide_deferred(self) -> None:
+        """process_on_reference 'auto': on when the controller node is on this node's executor
+        (one process, one thread of callbacks), where the filter's step would otherwise run
+        between the controller's command and the plant's receipt of it."""
+        self._deferred_decided = True
+        executor = self.executor
+        if not (self.ekf is not None and self.mode == "realtime" and executor is not None
+                and self.controller_node):
+            return
+        local = {n.get_fully_qualified_name() for n in executor.get_nodes()}
+        self._deferred = self.controller_node in local
+        if self._deferred:
+            self.log.info(f"{self.controller_node} shares this executor: each joint state is "
+                          "processed when its reference arrives (process_on_reference 'auto')")
+
     def _on_joint_state(self, data: bytes) -> None:
+        if not self._deferred_decided:
+            self._decide_deferred()
         sample = self.gate.check_message(self._js_decoder, data)
         if sample is None:
             if self._say_refused():
