@@ -668,3 +668,52 @@ def test_the_ekf_publishes_the_diagnostics_of_every_nth_step(ros_context, execut
         executor.remove_node(probe)
         probe.destroy_node()
         ekf.destroy_node()
+
+
+def test_a_command_taken_before_its_publish_call_returns_counts_as_answered(
+        ros_context, executor, tmp_path):
+    """The benchmark's pairing of commands with receipts: the plant (another process, a higher
+    priority) can take a command and log it before the controller's publish() returns. Here the
+    plant takes every command inside that call; each must still count as answered, on time."""
+    from rclpy.parameter import Parameter
+
+    sim = PandaSim(context=ros_context, parameter_overrides=[
+        Parameter("mode", value="realtime"), Parameter("scenario", value="none"),
+        Parameter("autostart", value=False), Parameter("stats_file",
+                                                       value=str(tmp_path / "plant.npz"))])
+    ctrl = ImpedanceControllerNode(context=ros_context, parameter_overrides=[
+        Parameter("mode", value="realtime"), Parameter("wrench_topic", value=""),
+        Parameter("stats_file", value=str(tmp_path / "controller.npz"))])
+    taken = []
+
+    class PlantTakesDuringTheCall:
+        def __init__(self, pub):
+            self._pub = pub
+
+        def publish(self, msg):
+            self._pub.publish(msg)
+            before = sim._commands_in_cycle
+            sim._take_waiting_commands()  # the plant runs before publish() returns
+            taken.append(sim._commands_in_cycle > before)
+
+    ctrl._pub_cmd = PlantTakesDuringTheCall(ctrl._pub_cmd)
+    executor.add_node(sim)
+    executor.add_node(ctrl)
+    n = 30
+    try:
+        assert spin_until(executor, lambda: sim._connected(), timeout_s=30.0)
+        sim.start()
+        sim._rt_timer.cancel()  # the test ticks the plant itself
+        for k in range(n):
+            assert spin_until(executor, lambda: len(taken) > k, timeout_s=10.0), k
+            sim._on_tick()
+        assert all(taken), "the plant did not find the command in its reader during the call"
+    finally:
+        for node in (ctrl, sim):
+            executor.remove_node(node)
+            node.destroy_node()
+    with np.load(tmp_path / "plant.npz") as plant, np.load(tmp_path / "controller.npz") as c:
+        figures = loop_figures(plant, c)
+    # every joint state answered but the last one published (its command was not awaited)
+    assert figures["joint_states"] == n + 1 and figures["unanswered"] == 1, figures
+    assert figures["late_cycle_ratio"] == 0.0, figures

@@ -339,10 +339,14 @@ class ImpedanceControllerNode(Node):
         self._prev_stamp_ns = stamp_ns
         self.cycles += 1
 
-        self._pub_cmd.publish(self._cmd_encoder.encode(tau))
-        self.published[Topics.EFFORT_COMMAND] += 1
+        command = self._cmd_encoder.encode(tau)
         if self.timing is not None:
+            # Before the call: the plant (another process, a higher priority) may receive the
+            # command and log it before publish() returns here (measured: up to 2.8 ms later,
+            # the controller preempted), and a receipt must not precede its publication.
             self.timing.add("cmd_pub", stamp_ns)
+        self._pub_cmd.publish(command)
+        self.published[Topics.EFFORT_COMMAND] += 1
         pc = self.controller.position
         ref = self._ref_encoder.encode(pc.ref)
         pose = self._pose_encoder.encode(stamp_ns, pc.p_meas,

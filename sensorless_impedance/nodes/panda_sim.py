@@ -433,9 +433,10 @@ class PandaSim(Node):
             self._pub_clock.publish(cdr.encode_clock(stamp_ns))
             self.published[Topics.CLOCK] += 1
         q, qd, effort = self.plant.measure()
-        self._pub_js.publish(self._js_encoder.encode(stamp_ns, q, qd, effort))
+        state = self._js_encoder.encode(stamp_ns, q, qd, effort)
         if self.timing is not None:
-            self.timing.add("js_pub", self.k)
+            self.timing.add("js_pub", self.k)  # before the call, as the ping-pong's send time
+        self._pub_js.publish(state)
         self.published[Topics.JOINT_STATES] += 1
 
     # --- the reflexes: joint limits (both modes), deadline (realtime) ---------------------
