@@ -178,9 +178,10 @@ NODE_ONLY_PARAMS: dict[str, tuple[ParamSpec, ...]] = {
                   "bringup), else not. Its estimate comes ~0.2 ms later. Measured 2026-12-17 "
                   "(60 s): bringup latency p50 257-268 us and p99 369-397 us with it, p50 "
                   "411-455 and p99 627-761 without (in one executor the filter's step sits "
-                  "between the command and the plant's receipt); the graph of separate "
-                  "processes 0.58 and 0.85 % late cycles with it, 0.05 % without. Ignored in "
-                  "lockstep", read_only=True, choices=("auto", "always", "never")),
+                  "between the command and the plant's receipt); in the graph of separate "
+                  "processes it only delays the estimate (observer latency p50 715 against "
+                  "491-505 us). Ignored in lockstep", read_only=True,
+                  choices=("auto", "always", "never")),
         _max_gap(),
         *_nis_specs(),
     ),
