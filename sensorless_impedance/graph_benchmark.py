@@ -28,8 +28,9 @@ the processes of the machine), written at shutdown to ``stats_file`` (.npz, see
   published for joint state k (the first receipt after its publication: commands arrive in
   order) minus the plant's publication of joint state k. Both publication times are taken just
   before the ``publish`` call, as the ping-pong's send time: the plant, at a higher priority,
-  can take a command before the controller's call returns (measured: up to 2.8 ms later); a joint state the controller never
-  answered (dropped by the best-effort stream) counts in ``unanswered``;
+  can take a command before the controller's call returns (measured: up to 2.8 ms before). A
+  joint state the controller never answered (dropped by the best-effort stream) counts in
+  ``unanswered``;
 - late cycles: cycles (from the first answered joint state on) whose tick came before the
   command for the joint state it steps from: the plant then held an older command. The success
   rate is the share of on-time cycles in every sliding window of 100 cycles (min and mean).
