@@ -133,10 +133,9 @@ class ObserverNode(Node):
         self.restarts = 0
         #: Realtime, paper EKF: joint state k is processed when the reference of k arrives
         #: (process_on_reference; 'auto' is decided at the first joint state, see _decide_deferred).
-        self._deferred_choice = settings.node.get("process_on_reference", "never")  # paper EKF
-        self._deferred = (kind == "ekf" and self.mode == "realtime"
-                          and self._deferred_choice == "always")
-        self._deferred_decided = self._deferred_choice != "auto"
+        choice = settings.node.get("process_on_reference", "never")  # the paper EKF's only
+        self._deferred = kind == "ekf" and self.mode == "realtime" and choice == "always"
+        self._deferred_decided = choice != "auto"
 
         self.ekf: PaperEKF | None = None
         self.ekf_commanded: CommandedTorqueEKF | None = None
