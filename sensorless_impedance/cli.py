@@ -4,6 +4,7 @@
     sensorless-impedance analyze BAG [--out DIR]
     sensorless-impedance benchmark [--json]
     sensorless-impedance benchmark --graph [--seconds 60] [--json]
+    sensorless-impedance stability [--q Q] [--sample N] [--params-file F] [--json]
     sensorless-impedance params-file
     sensorless-impedance observe BAG --observer NAME [--calibration FILE] --out BAG2
     sensorless-impedance calibrate BAG --out FILE.yaml [--level LEVEL]
@@ -106,6 +107,24 @@ def _cmd_mismatch_report(args) -> int:
     return 0
 
 
+def _cmd_stability(args) -> int:
+    from .core.stability import OBSERVERS
+    from .stability_report import format_stability, stability_report
+
+    observers = OBSERVERS if args.observer == "all" else (args.observer,)
+    q = None
+    if args.q is not None:
+        try:
+            q = [float(v) for v in args.q.replace(",", " ").split()]
+        except ValueError:
+            raise ValueError(f"--q: expected 7 joint positions [rad], got {args.q!r}") from None
+    report = stability_report(q=q, sample=args.sample, seed=args.seed,
+                              params_file=args.params_file, observers=observers,
+                              figure=args.figure, progress=not args.no_progress and not args.json)
+    print(json.dumps(report, indent=2) if args.json else format_stability(report))
+    return 0 if all(r["all_have_margin"] for r in report["observers"].values()) else 1
+
+
 def _cmd_params_file(args) -> int:
     from .core.config_file import params_file_text
 
@@ -162,6 +181,23 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--keep", default=None, metavar="DIR",
                    help="with --graph: keep each run's timing files (.npz), logs and bag in DIR")
     b.set_defaults(func=_cmd_benchmark)
+    st = sub.add_parser("stability", help="margin of the linearised 1 kHz loop at a configuration "
+                                          "or over a sample of the workspace")
+    st.add_argument("--q", default=None, metavar="Q",
+                    help="7 joint positions [rad], e.g. '0 -0.785 0 -2.356 0 1.571 0.785' "
+                         "(default: the ready pose)")
+    st.add_argument("--sample", type=int, default=None, metavar="N",
+                    help="analyse N configurations of the regular workspace instead")
+    st.add_argument("--seed", type=int, default=0, help="seed of the sample")
+    st.add_argument("--observer", default="ekf", choices=["ekf", "ekf_commanded_torque",
+                                                          "momentum", "none", "all"],
+                    help="the observer whose wrench closes the impedance loop ('none': stiff "
+                         "position hold)")
+    st.add_argument("--params-file", default=None, help="gains (default config/panda.yaml)")
+    st.add_argument("--figure", default=None, metavar="PNG", help="write the figure there")
+    st.add_argument("--json", action="store_true", help="print the whole report as JSON")
+    st.add_argument("--no-progress", action="store_true", help="no progress bar")
+    st.set_defaults(func=_cmd_stability)
     f = sub.add_parser("params-file", help="print config/panda.yaml generated from the defaults")
     f.set_defaults(func=_cmd_params_file)
     o = sub.add_parser("observe", help="replay a bag's /joint_states through an observer")

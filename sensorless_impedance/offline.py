@@ -173,7 +173,8 @@ def estimate(bag, observer: str, *, calibration: str | None = None,
                              f"with the same log time")
         u = ref.data[np.array(rows)]
         ctrl = make_config("controller", _stored(config.get("controller"), params.get("controller")))
-        ekf = PaperEKF(model, cfg, (ctrl.kp, ctrl.kd, ctrl.ki), dt)
+        ekf = PaperEKF(model, cfg, (ctrl.kp, ctrl.kd, ctrl.ki), dt,
+                       pid_model=RobotModel(armature=ctrl.armature))
         correction = (CompensationResidual(RobotModel(armature=ctrl.armature), model, ctrl)
                       if model.calibration is not None else None)
         for k in range(n):

@@ -77,14 +77,16 @@ def test_transition_jacobian_matches_central_differences(ekf):
 
 
 def test_transition_is_semi_implicit_euler_of_the_pid_closed_loop(ekf, gains):
-    """qd+ = qd + dt B^-1 (tau_PID + tau_ext), q+ = q + dt qd+, int q+ = int q + dt q+."""
+    """qd+ = qd + dt B^-1 (tau_PID + tau_ext), q+ = q + dt qd+, int q+ = int q + dt q+, with the
+    inertia-shaped tau_PID = B(q) (Kd e_qd + Kp e_q + Ki e_iq)."""
     kp, kd, ki = gains
     model = RobotModel()
     rng = np.random.default_rng(6)
     for _ in range(5):
         x, u = _random_state(rng)
         qd, q, iq, tau = x[:N], x[N:2 * N], x[2 * N:3 * N], x[3 * N:]
-        tau_pid = kd * (u[:N] - qd) + kp * (u[N:2 * N] - q) + ki * (u[2 * N:] - iq)
+        tau_pid = model.mass_matrix(q) @ (kd * (u[:N] - qd) + kp * (u[N:2 * N] - q)
+                                          + ki * (u[2 * N:] - iq))
         qd1 = qd + DT * np.linalg.solve(model.mass_matrix(q), tau_pid + tau)
         q1 = q + DT * qd1
         expected = np.concatenate([qd1, q1, iq + DT * q1, tau])

@@ -182,93 +182,95 @@ def test_limit_wrench_scales_down_to_the_force_limit():
     assert np.linalg.norm(out[:3]) == pytest.approx(150.0) and "300 N above" in reason
 
 
-#: The paper's joint PID gains (Kp, Kd, Ki), the package's defaults.
-PAPER_PID = ([1000.0, 1500.0, 1500.0, 1500.0, 400.0, 200.0, 150.0],
-             [32.0, 40.0, 30.0, 45.0, 20.0, 20.0, 10.0],
-             [15.0, 15.0, 20.0, 40.0, 40.0, 30.0, 40.0])
+#: The package's joint PID gains (Kp [1/s^2], Kd [1/s], Ki [1/s^3]), and joint 7's derivative
+#: gain of the paper (10 Nm s/rad on the hand's 0.0067 kg m^2: dt kd = 1.5).
+DEFAULT_PID = tuple(np.array(getattr(make_config("controller"), n)) for n in ("kp", "kd", "ki"))
+PAPER_KD7 = 10.0 / 0.006684
 
 
-def test_pid_stability_check_passes_the_paper_gains_and_names_an_unstable_joint():
+def test_pid_stability_check_passes_the_defaults_and_names_an_unstable_joint():
     from sensorless_impedance.core.position_controller import (
         check_pid_stability,
-        joint_inertia_range,
         pid_loop_spectral_radius,
     )
 
-    low, high = joint_inertia_range()
-    assert np.all(low > 0.0) and np.all(high >= low)
-    assert low[6] < 0.01  # joint 7 moves the hand only: ~0.0067 kg m^2
-    kp, kd, ki = (np.array(g) for g in PAPER_PID)
-    check_pid_stability(kp, kd, ki, low, high, DT)
-    # Joint 7's derivative gain past dt kd / b = 2: refused, naming the joint and its gains.
+    kp, kd, ki = (g.copy() for g in DEFAULT_PID)
+    check_pid_stability(kp, kd, ki, DT)
+    # The paper's joint 7 damping: stable with the command on time, unstable one sample late.
     bad_kd = kd.copy()
-    bad_kd[6] = 2.5 * low[6] / DT
-    with pytest.raises(ValueError, match=r"joint 7 \(panda_joint7\): kp 150, kd 16.7"):
-        check_pid_stability(kp, bad_kd, ki, low, high, DT)
-    # An integral gain the proportional and derivative ones cannot carry on joint 1's largest
-    # inertia (the continuous-time bound is ki < kp kd / b).
+    bad_kd[6] = PAPER_KD7
+    check_pid_stability(kp, bad_kd, ki, DT, required_lag=0)
+    with pytest.raises(ValueError, match=r"joint 7 \(panda_joint7\): kp 22000, kd 1496.1.* 1 sample late"):
+        check_pid_stability(kp, bad_kd, ki, DT)
+    # Past dt kd = 2 the loop fails even on time.
+    bad_kd[6] = 2.5 / DT
+    with pytest.raises(ValueError, match=r"joint 7 .*on time"):
+        check_pid_stability(kp, bad_kd, ki, DT, required_lag=0)
+    # An integral gain the proportional and derivative ones cannot carry (the continuous-time
+    # bound is ki < kp kd).
     bad_ki = ki.copy()
-    bad_ki[0] = 2.0 * kp[0] * kd[0] / high[0]
-    with pytest.raises(ValueError, match=r"joint 1 .*ki 17568.7 .*inertia b = 3.643"):
-        check_pid_stability(kp, kd, bad_ki, low, high, DT)
+    bad_ki[0] = 2.0 * kp[0] * kd[0]
+    with pytest.raises(ValueError, match=r"joint 1 .*ki 228000"):
+        check_pid_stability(kp, kd, bad_ki, DT)
     bad_kp = kp.copy()
     bad_kp[2] = -1.0
     with pytest.raises(ValueError, match="kp: joint 3 has a negative gain"):
-        check_pid_stability(bad_kp, kd, ki, low, high, DT)
+        check_pid_stability(bad_kp, kd, ki, DT)
     # The root test agrees with Jury's conditions of the PD loop (ki = 0), z^2 - (2 - a - c) z
-    # + 1 - a with a = dt kd / b, c = dt^2 kp / b: stable iff 0 < a < 2 and c < 4 - 2 a.
+    # + 1 - a with a = dt kd, c = dt^2 kp: stable iff 0 < a < 2 and c < 4 - 2 a.
     rng = np.random.default_rng(0)
     for a, c in rng.uniform([0.01, 0.0], [2.5, 4.0], size=(200, 2)):
         jury = a < 2.0 and c < 4.0 - 2.0 * a
         if min(abs(a - 2.0), abs(c - 4.0 + 2.0 * a)) > 1e-6:
-            assert (pid_loop_spectral_radius(c / DT ** 2, a / DT, 0.0, 1.0, DT) < 1.0) == jury
+            assert (pid_loop_spectral_radius(c / DT ** 2, a / DT, 0.0, DT) < 1.0) == jury
 
 
-def _simulate_lagged_pid(kp, kd, ki, b, lag, n=300):
-    """|qd| over n samples of one joint, b qdd = tau, the plant's semi-implicit Euler, each
-    command applied ``lag`` samples after the state it was computed from."""
+def _simulate_lagged_pid(kp, kd, ki, lag, n=300):
+    """|qd| over n samples of one joint, qdd = e (the inertia-shaped PID's acceleration), the
+    plant's semi-implicit Euler, each command applied ``lag`` samples after the state it was
+    computed from."""
     qd, q, iq = 0.0, 1e-3, 0.0
     pending = [0.0] * lag
     out = []
     for _ in range(n):
         pending.append(-(kd * qd + kp * q + ki * iq))
-        tau = pending.pop(0)
-        qd += DT * tau / b
+        acc = pending.pop(0)
+        qd += DT * acc
         q += DT * qd
         iq += DT * q
         out.append(abs(qd))
     return np.array(out)
 
 
-def test_lag_tolerance_of_the_paper_gains_matches_a_simulation():
-    """Joint 7's PID (kd dt / b = 1.5) is stable with the nominal one-sample computation delay
-    and unstable when commands lag one more cycle (the plant holding old ones): the root the
-    analysis gives is the growth a direct simulation shows."""
+def test_lag_tolerance_matches_a_simulation_and_the_defaults_tolerate_two_late_samples():
+    """The paper's joint 7 damping (dt kd = 1.5) is stable with the command on time and unstable
+    when commands lag one cycle (the plant holding old ones): the root the analysis gives is the
+    growth a direct simulation shows. The defaults tolerate at least two samples on every joint."""
     from sensorless_impedance.core.position_controller import (
-        joint_inertia_range,
         lag_tolerance,
         pid_loop_lag_spectral_radius,
     )
 
-    low, high = joint_inertia_range()
-    kp, kd, ki = (np.array(g) for g in PAPER_PID)
-    tolerance, root = lag_tolerance(kp, kd, ki, low, high, DT)
-    assert tolerance.tolist() == [3, 3, 3, 3, 1, 3, 0]
-    assert root[6] == pytest.approx(1.232, abs=0.002) and np.all(root[:6] < 1.0)
-    assert float(pid_loop_lag_spectral_radius(kp[6], kd[6], ki[6], low[6], DT, 0)) < 1.0
+    kp, kd, ki = (g.copy() for g in DEFAULT_PID)
+    tolerance, root = lag_tolerance(kp, kd, ki, DT)
+    assert np.all(tolerance >= 2) and np.all(root < 1.0)
+    kd[6] = PAPER_KD7
+    tolerance, root = lag_tolerance(kp, kd, ki, DT)
+    assert tolerance[6] == 0 and np.all(tolerance[:6] >= 2)
+    assert root[6] == pytest.approx(1.232, abs=0.002)
+    assert float(pid_loop_lag_spectral_radius(kp[6], kd[6], ki[6], DT, 0)) < 1.0
     for lag in (1, 2):  # growing: the largest root dominates after a few samples
-        rho = float(pid_loop_lag_spectral_radius(kp[6], kd[6], ki[6], low[6], DT, lag))
-        x = _simulate_lagged_pid(kp[6], kd[6], ki[6], low[6], lag)
+        rho = float(pid_loop_lag_spectral_radius(kp[6], kd[6], ki[6], DT, lag))
+        x = _simulate_lagged_pid(kp[6], kd[6], ki[6], lag)
         growth = (x[-1] / x[-101]) ** (1 / 100)  # per sample, once the largest root dominates
         assert growth == pytest.approx(rho, rel=0.01), (lag, growth, rho)
-    nominal = _simulate_lagged_pid(kp[6], kd[6], ki[6], low[6], 0)
-    lagged = _simulate_lagged_pid(kp[6], kd[6], ki[6], low[6], 1)
+    nominal = _simulate_lagged_pid(kp[6], kd[6], ki[6], 0)
+    lagged = _simulate_lagged_pid(kp[6], kd[6], ki[6], 1)
     assert nominal[-1] < 0.2 * nominal.max()
     assert lagged[-1] > 1e6 * lagged[:10].max()
     # Halving joint 7's kd buys one cycle of lag.
-    kd_half = kd.copy()
-    kd_half[6] /= 2.0
-    assert lag_tolerance(kp, kd_half, ki, low, high, DT)[0][6] >= 1
+    kd[6] /= 2.0
+    assert lag_tolerance(kp, kd, ki, DT)[0][6] >= 1
 
 
 def test_wrench_rate_limiter_ramps_a_step_and_passes_a_push_exactly():
@@ -527,11 +529,11 @@ class FakeObserver(Node):
 
 
 def test_invalid_wrench_estimate_holds_position_and_ramps_back(ros_context, executor, nodes):
-    n = 1200
+    n = 1500
     push = np.array([0.0, 0.0, -20.0, 0.0, 0.0, 0.0])
 
     def wrench(k):
-        return np.full(6, math.nan) if 400 <= k < 700 else push
+        return np.full(6, math.nan) if 500 <= k < 900 else push
 
     sim = PandaSim(context=ros_context, parameter_overrides=_params(
         scenario="none", duration=n * DT, lockstep_observers=[""]))
@@ -552,13 +554,14 @@ def test_invalid_wrench_estimate_holds_position_and_ramps_back(ros_context, exec
     z = np.array(poses)
     k_z = make_config("controller").stiffness[2]
     z0 = z[:5].mean()
-    # Compliant (yields F/K), stiff hold while the estimate is invalid, compliant again.
-    assert z[300:400].mean() - z0 == pytest.approx(-20.0 / k_z, rel=0.05)
-    assert abs(z[650:700].mean() - z0) <= 0.1 * 20.0 / k_z
-    assert z[1000:1200].mean() - z0 == pytest.approx(-20.0 / k_z, rel=0.05)
+    # Compliant (yields F/K once the impedance, 14 rad/s critically damped, has settled), stiff
+    # hold while the estimate is invalid, compliant again.
+    assert z[400:500].mean() - z0 == pytest.approx(-20.0 / k_z, rel=0.05)
+    assert abs(z[850:900].mean() - z0) <= 0.1 * 20.0 / k_z
+    assert z[1300:1500].mean() - z0 == pytest.approx(-20.0 / k_z, rel=0.05)
     step = np.abs(np.diff(np.array(cmds), axis=0)).max(axis=1)
-    # Back to compliance (from sample 701, ramped over 0.1 s) without a jump in the command.
-    assert step[695:900].max() <= 2.0 * step[300:400].max() + 0.05, step[695:900].max()
+    # Back to compliance (from sample 901, ramped over 0.1 s) without a jump in the command.
+    assert step[895:1100].max() <= 2.0 * step[400:500].max() + 0.05, step[895:1100].max()
 
 
 def test_diverged_ekf_is_reset_reported_and_recovers(ros_context, executor, nodes):
@@ -630,8 +633,8 @@ BAD_FILES = {
     "clock_off_in_lockstep": ("panda_sim", "panda_sim", "publish_clock: false",
                               "publish_clock: false is refused in lockstep mode"),
     "unstable_pid": ("impedance_controller", "impedance_controller",
-                     "kd: [32.0, 40.0, 30.0, 45.0, 20.0, 20.0, 30.0]",
-                     "joint PID of joint 7 (panda_joint7): kp 150, kd 30, ki 40"),
+                     "kd: [60.0, 26.0, 30.0, 47.0, 230.0, 370.0, 1500.0]",
+                     "joint PID of joint 7 (panda_joint7): kp 22000, kd 1500, ki 6000"),
 }
 
 
@@ -756,26 +759,29 @@ def test_unstable_pid_gains_are_refused_at_run_time_naming_the_joint(ros_context
     nodes.add(controller, probe)
     client = AsyncParameterClient(probe, "impedance_controller")
     assert spin_until(executor, client.services_are_ready, timeout_s=10.0)
-    kp, kd, ki = PAPER_PID
-    unstable = [  # (values, the joint and gains named)
-        ({"kd": kd[:6] + [30.0]}, "joint 7 (panda_joint7): kp 150, kd 30, ki 40"),  # dt kd/b 4.5
-        # ki above kp kd / b on joint 1's largest inertia (3.6 kg m^2): one change of two gains.
+    kp, kd, ki = (g.tolist() for g in DEFAULT_PID)
+    unstable = [  # (values, the joint and gains named, when it fails)
+        # The paper's joint 7 damping on the hand: stable on time, not one sample late.
+        ({"kd": kd[:6] + [1500.0]}, "joint 7 (panda_joint7): kp 22000, kd 1500, ki 6000",
+         "1 sample late"),
+        # ki above kp kd on joint 1: one change of two gains.
         ({"kp": [10.0] + kp[1:], "ki": [1000.0] + ki[1:]},
-         "joint 1 (panda_joint1): kp 10, kd 32, ki 1000"),
+         "joint 1 (panda_joint1): kp 10, kd 60, ki 1000", "on time"),
     ]
-    for values, named in unstable:
+    for values, named, when in unstable:
         future = client.set_parameters_atomically(
             [Parameter(k, value=v) for k, v in values.items()])
         assert spin_until(executor, future.done, timeout_s=10.0)
         result = future.result().result
         assert not result.successful, values
-        assert f"joint PID of {named} make the 1000 Hz position loop unstable" in result.reason, \
-            result.reason
-    # The old values stay, and the paper's gains (in force) are accepted.
-    for name, value in zip(("kp", "kd", "ki"), PAPER_PID):
+        assert (f"joint PID of {named} make the 1000 Hz position loop unstable with its "
+                f"commands {when}"
+                in result.reason), result.reason
+    # The old values stay, and the defaults (in force) are accepted.
+    for name, value in zip(("kp", "kd", "ki"), (kp, kd, ki)):
         assert list(controller.get_parameter(name).value) == value
         assert list(getattr(controller.params.active.core, name)) == value
-    future = client.set_parameters([Parameter("kd", value=kd[:6] + [12.0])])
+    future = client.set_parameters([Parameter("kd", value=kd[:6] + [300.0])])
     assert spin_until(executor, future.done, timeout_s=10.0)
     assert future.result().results[0].successful
 
@@ -909,9 +915,10 @@ def test_joint_limit_reflex_brakes_reports_and_needs_recovery(limit, ros_context
 
 @pytest.mark.parametrize("bounded", [True, False])
 def test_wrench_step_is_followed_at_a_bounded_rate(bounded, ros_context, executor, nodes):
-    """A 400 N step of the estimate after a person's push: with the rate bound (default) the TCP
-    yields the force limit's 150 N / K and no further; without it (rates 0) the arm jumps. The
-    push before it, noise included, reaches the impedance law unchanged, bit for bit."""
+    """A 400 N step of the estimate after a person's push: with the rate bound (default) the
+    impedance law gets it at 5 N a sample and the TCP yields the force limit's 150 N / K and no
+    further; without it (rates 0) the law gets the whole step in one sample. The push before it,
+    noise included, reaches the impedance law unchanged, bit for bit."""
     n, k_step = 1600, 1000
     rng = np.random.default_rng(0)
     noise = rng.normal(0.0, [0.5] * 3 + [0.05] * 3, size=(n, 6))  # [N, Nm], estimator-like
@@ -948,7 +955,7 @@ def test_wrench_step_is_followed_at_a_bounded_rate(bounded, ros_context, executo
         assert yielded == pytest.approx((150.0 - 25.0) / k_z, rel=0.1)  # to the limit: no jump
     else:
         assert rate.limited_samples == 0
-        assert yielded > 3.0 * (150.0 - 25.0) / k_z, yielded  # the arm jumps
+        assert np.abs(np.diff(used[:, 2])).max() > 100.0  # [N] in one sample
 
 
 # --------------------------------------------------------------------------------------------

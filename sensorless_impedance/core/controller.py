@@ -37,8 +37,64 @@ def wrench_from_joint_torques(J: np.ndarray, tau: np.ndarray, damping: float = 1
     return out
 
 
+def wrench_conditioning(J: np.ndarray, sigma_threshold: float) -> np.ndarray:
+    """C (6, 6) = U diag(min(1, (s_i / sigma_threshold)^2)) U^T for J = U diag(s) V^T (6, 7).
+
+    The wrench an observer gives is ``h = J^-T tau_hat = U diag(1/s) V^T tau_hat``: along a left
+    singular direction u_i with a small s_i, a torque error of 1 Nm becomes 1/s_i N, and the
+    joint torques cannot tell that component apart from noise. ``C h`` keeps the components
+    with s_i >= sigma_threshold unchanged and scales the others by (s_i / sigma_threshold)^2, so
+    the torque-to-wrench gain along them, s_i / sigma_threshold^2, is at most 1 / sigma_threshold
+    and falls to 0 at the singularity: the impedance does not yield along a direction the joint
+    torques cannot resolve. Continuous in J (no step as the arm crosses the threshold)."""
+    U, s, _ = np.linalg.svd(J, full_matrices=False)
+    scale = np.minimum(1.0, (s / sigma_threshold) ** 2) if sigma_threshold > 0.0 else np.ones(6)
+    return (U * scale) @ U.T
+
+
+class WrenchConditioner:
+    """Applies :func:`wrench_conditioning` to the wrench the impedance yields to.
+
+    Attributes:
+        sigma_min: smallest singular value of the last J (only computed below the threshold;
+            otherwise ``>= sigma_threshold`` is all that is known and it holds NaN).
+        reduced: the last call scaled some component down (compliance reduced).
+    """
+
+    def __init__(self, sigma_threshold: float):
+        self.sigma_threshold = float(sigma_threshold)
+        self.sigma_min = float("nan")
+        self.reduced = False
+        self._buf = np.empty((6, 6))
+
+    def __call__(self, J: np.ndarray, h: np.ndarray) -> np.ndarray:
+        """h (6,) [N, Nm] conditioned for the TCP Jacobian J (6, 7)."""
+        s0 = self.sigma_threshold
+        if s0 <= 0.0 or kernels.singular_values_above(J, s0, self._buf):
+            self.reduced = False
+            self.sigma_min = float("nan")
+            return h
+        C = wrench_conditioning(J, s0)
+        self.sigma_min = float(np.linalg.svd(J, compute_uv=False)[-1])
+        self.reduced = True
+        return C @ h
+
+    def status(self) -> str:
+        """Why compliance is reduced ('' when it is not)."""
+        if not self.reduced:
+            return ""
+        return (f"compliance reduced near a singularity: smallest singular value of the TCP "
+                f"Jacobian {self.sigma_min:.4f} < wrench_sigma_threshold {self.sigma_threshold:g}; "
+                f"the impedance yields less along the directions the joint torques cannot "
+                f"resolve")
+
+
 class ImpedanceController:
-    """Outer impedance law closing on h_ext, inner position controller tracking it."""
+    """Outer impedance law closing on h_ext, inner position controller tracking it.
+
+    The wrench is conditioned first (:class:`WrenchConditioner`, J at the reference q_d of the
+    last sample, the configuration the CLIK inverts): where the TCP Jacobian is near singular the
+    impedance yields less, and ``conditioner.status()`` says so."""
 
     def __init__(self, model: RobotModel, config: ControllerConfig, dt: float):
         self.model = model
@@ -46,6 +102,7 @@ class ImpedanceController:
         self.config = config
         self.position = PositionController(model, config, dt)
         self.impedance: ImpedanceLaw | None = None
+        self.conditioner = WrenchConditioner(config.wrench_sigma_threshold)
 
     def reset(self, q: np.ndarray) -> None:
         """Equilibrium x^d = the TCP pose at q; compliant frame at rest there."""
@@ -58,6 +115,7 @@ class ImpedanceController:
         """Apply a new (validated) gain set at the next sample."""
         self.config = config
         self.position.set_config(config)
+        self.conditioner.sigma_threshold = float(config.wrench_sigma_threshold)
         if self.impedance is not None:
             self.impedance.set_gains(config.mass, config.stiffness, config.damping)
 
@@ -72,7 +130,8 @@ class ImpedanceController:
 
     def step(self, q: np.ndarray, qd: np.ndarray, h_ext: np.ndarray) -> np.ndarray:
         imp = self.impedance
-        imp.step(h_ext, self.dt)
+        J = self.model.jacobian(self.position.q_d)
+        imp.step(self.conditioner(J, h_ext), self.dt)
         return self.position.step(q, qd, imp.p_c, imp.R_c, imp.twist)
 
     def reference(self) -> np.ndarray:

@@ -62,6 +62,9 @@ class Topics:
     APPLY_WRENCH = "/panda_sim/apply_wrench"
     CONTROL_SUCCESS_RATE = "/panda_sim/control_command_success_rate"
     CLOCK = "/clock"
+    #: diagnostic_msgs/DiagnosticStatus of the controller: one message when compliance is
+    #: reduced near a singularity or back to full, and one a second while it is reduced.
+    CONTROLLER_STATUS = "/impedance_controller/status"
 
     @staticmethod
     def estimate_torques(prefix: str) -> str:

@@ -4,11 +4,13 @@ State (28,) ``x = [qd, q, int q, tau_ext]``, input (21,) ``u = [qd_d, q_d, int q
 position controller's reference), measurement (14,) ``z = [qd, q]``.
 
 The closed loop of the position controller with dynamics compensation is
-``B(q) qdd = tau_PID + tau_ext`` with ``tau_PID = Kd (qd_d - qd) + Kp (q_d - q) + Ki (int q_d -
-int q)`` and ``tau_ext`` the torque the environment applies to the joints (random walk). Its
+``B(q) qdd = tau_PID + tau_ext`` with ``tau_PID = B_c(q) [Kd (qd_d - qd) + Kp (q_d - q) + Ki (int q_d -
+int q)]`` (the controller's inertia-shaped PID, :mod:`.position_controller`; B_c is the
+controller's model, the filter's own B unless it is calibrated) and ``tau_ext`` the torque the environment applies to the joints (random walk). Its
 discretisation at the control period is semi-implicit Euler, as the plant integrates:
 
-    qd+     = qd + dt B(q)^-1 (tau_PID(x, u) + tau_ext)
+    qd+     = qd + dt B(q)^-1 (tau_PID(x, u) + tau_ext)     (= qd + dt (e + B^-1 tau_ext) when
+                                                    B_c = B, e the PID's acceleration)
     q+      = q + dt qd+
     int q+  = int q + dt q+
     tau_ext+ = tau_ext  (+ w)
@@ -25,6 +27,7 @@ Diagnostics after each :meth:`step` (filterpy-style): ``x_prior``, ``P_prior``, 
 from __future__ import annotations
 
 import numpy as np
+import pinocchio as pin
 
 from .conventions import N_JOINTS
 from . import kernels
@@ -34,6 +37,14 @@ from .robot_model import RobotModel
 N = N_JOINTS
 NX = 4 * N
 NZ = 2 * N
+_EYE = np.eye(N)
+_ZERO = np.zeros(N)
+
+
+def same_dynamics(a: RobotModel, b: RobotModel) -> bool:
+    """Whether two models have the same B(q): both uncalibrated with equal armature."""
+    return (a is b) or (a.calibration is None and b.calibration is None
+                        and np.array_equal(a.model.armature, b.model.armature))
 
 
 class JointTorqueEKF:
@@ -136,16 +147,27 @@ class PaperEKF(JointTorqueEKF):
 
     NX = NX
 
-    def __init__(self, model: RobotModel, config: EkfConfig, pid_gains, dt: float):
+    def __init__(self, model: RobotModel, config: EkfConfig, pid_gains, dt: float,
+                 pid_model: RobotModel | None = None):
         self.set_pid_gains(*pid_gains)
         super().__init__(model, config, dt)
+        self.set_pid_model(pid_model)
+
+    def set_pid_model(self, pid_model: RobotModel | None) -> None:
+        """The controller's model, whose B(q) shapes its PID (None: the filter's own)."""
+        #: None when the controller's B(q) is the filter's own.
+        self.pid_model = None if pid_model is None or same_dynamics(pid_model, self.model) \
+            else pid_model
+        if self.pid_model is not None:
+            self._pid_data = self.pid_model.model_nograv.createData()
 
     def _process_noise_blocks(self, config: EkfConfig) -> list[np.ndarray]:
         return [config.process_noise_velocity, config.process_noise_position,
                 config.process_noise_integral, config.process_noise_tau_ext]
 
     def set_pid_gains(self, kp, kd, ki) -> None:
-        """The controller's PID gains (7,) each, used from the NEXT :meth:`step` on.
+        """The controller's PID gains (7,) each (accelerations: kp [1/s^2], kd [1/s], ki [1/s^3]),
+        used from the NEXT :meth:`step` on.
 
         Contract: call it between the step that receives the last reference the controller
         computed with the old gains and the step that receives the first reference computed
@@ -177,10 +199,22 @@ class PaperEKF(JointTorqueEKF):
     # --- model ----------------------------------------------------------------------------
     def transition(self, x: np.ndarray, u: np.ndarray, with_jacobian: bool = True):
         """f(x, u) (28,) and, if asked, F = df/dx (28, 28) (see :func:`.kernels.ekf_transition`)."""
-        y = kernels.pid_torque(x, u, self._gains)
-        a, Binv, da_dq = self.model.inverse_mass_times(x[N:2 * N], y)
+        e = kernels.pid_acceleration(x, u, self._gains)
+        q = x[N:2 * N]
+        if self.pid_model is None:
+            # a = e + B^-1 tau_ext: its q-derivative is that of B^-1 tau_ext at fixed tau_ext.
+            a_tau, Binv, da_dq = self.model.inverse_mass_times(q, x[3 * N:])
+            a = e + a_tau
+            BinvBc = _EYE
+        else:
+            Bc = self.pid_model.mass_matrix(q)
+            a, Binv, da_dq = self.model.inverse_mass_times(q, Bc @ e + x[3 * N:])
+            BinvBc = Binv @ Bc
+            pm = self.pid_model.model_nograv
+            dBe_dq, _, _ = pin.computeRNEADerivatives(pm, self._pid_data, q, _ZERO, e)
+            da_dq = da_dq + Binv @ dBe_dq
         F = np.empty((NX, NX))
-        xn = kernels.ekf_transition(x, a, Binv, da_dq, self._gains, self.dt, F)
+        xn = kernels.ekf_transition(x, a, Binv, BinvBc, da_dq, self._gains, self.dt, F)
         if not with_jacobian:
             return xn, None
         self.F = F

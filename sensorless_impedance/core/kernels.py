@@ -20,22 +20,25 @@ N = 7
 
 
 @njit(cache=True)
-def pid_torque(x, u, gains):
-    """y = Kd (qd_d - qd) + Kp (q_d - q) + Ki (iq_d - iq) + tau_ext for the EKF state x (28,),
-    the reference u (21,) and gains = [Kd; Kp; Ki] (21,)."""
+def pid_acceleration(x, u, gains):
+    """e = Kd (qd_d - qd) + Kp (q_d - q) + Ki (iq_d - iq) (7,) [rad/s^2] for the EKF state x
+    (28,), the reference u (21,) and the acceleration gains = [Kd; Kp; Ki] (21,); the PID torque
+    is B(q) e (:mod:`.position_controller`)."""
     y = np.empty(N)
     for i in range(N):
         y[i] = (gains[i] * (u[i] - x[i]) + gains[N + i] * (u[N + i] - x[N + i])
-                + gains[2 * N + i] * (u[2 * N + i] - x[2 * N + i]) + x[3 * N + i])
+                + gains[2 * N + i] * (u[2 * N + i] - x[2 * N + i]))
     return y
 
 
 @njit(cache=True)
-def ekf_transition(x, a, Binv, da_dq, gains, dt, F):
+def ekf_transition(x, a, Binv, BinvBc, da_dq, gains, dt, F):
     """Semi-implicit Euler step of the closed loop and its Jacobian.
 
-    x (28,) state, a = B^-1 y (7,), Binv (7, 7), da_dq (7, 7) = d(B^-1 y)/dq at fixed y,
-    gains [Kd; Kp; Ki] (21,). Writes F = df/dx (28, 28) into ``F``; returns f(x) (28,).
+    x (28,) state, a = qdd = B^-1 (Bc e + tau_ext) (7,), Binv (7, 7) the filter's B^-1, BinvBc
+    (7, 7) = B^-1 Bc (Bc the controller's inertia, which shapes its PID: the identity when the
+    two models agree), da_dq (7, 7) = d a / dq, gains [Kd; Kp; Ki] (21,) [1/s, 1/s^2, 1/s^3].
+    Writes F = df/dx (28, 28) into ``F``; returns f(x) (28,).
     """
     xn = x.copy()
     for i in range(N):
@@ -47,14 +50,14 @@ def ekf_transition(x, a, Binv, da_dq, gains, dt, F):
     F[:, :] = 0.0
     for i in range(4 * N):
         F[i, i] = 1.0
-    # d qd+/dx = [I 0 0 0] + dt B^-1 [-Kd, -Kp, -Ki, I] + dt [0 da/dq 0 0]
+    # d qd+/dx = [I 0 0 0] + dt B^-1 Bc [-Kd, -Kp, -Ki, 0] + dt [0 da/dq 0 B^-1]
     for r in range(N):
         for c in range(N):
-            b = dt * Binv[r, c]
+            b = dt * BinvBc[r, c]
             F[r, c] -= b * gains[c]
             F[r, N + c] += dt * da_dq[r, c] - b * gains[N + c]
             F[r, 2 * N + c] -= b * gains[2 * N + c]
-            F[r, 3 * N + c] += b
+            F[r, 3 * N + c] += dt * Binv[r, c]
     # q+ = q + dt qd+, int q+ = int q + dt q+
     for r in range(N):
         for c in range(4 * N):
@@ -268,10 +271,11 @@ def gaz_friction(qd, p1, p2, p3, offset, scale):
 
 
 @njit(cache=True)
-def clik_pid(ref, meas, q, qd, p_c, R_c, twist, p, R, J, gains, k_pc, k_null, q_null, lam, dt,
-             e_pc, tau_pid):
+def clik_pid(ref, meas, q, qd, p_c, R_c, twist, p, R, J, B, gains, k_pc, k_null, q_null, lam,
+             dt, e_pc, tau_pid):
     """CLIK (eq. 4) and PID (eq. 5) of one sample; updates ref = [qd_d; q_d; iq_d] and
-    meas = [qd; q; iq] in place, writes e_pc (6,) and tau_pid (7,).
+    meas = [qd; q; iq] in place, writes e_pc (6,) and tau_pid (7,) = B (G (ref - meas)), B (7, 7)
+    the inertia at the measured q and G the acceleration gains [Kd; Kp; Ki] (21,).
 
     qd_d = J^# (twist + k_pc e_pc) + (I - J^# J) k_null (q_null - q_d), with
     J^# = J^T (J J^T + lam^2 I)^-1 evaluated at q_d (J given), so that
@@ -306,9 +310,15 @@ def clik_pid(ref, meas, q, qd, p_c, R_c, twist, p, R, J, gains, k_pc, k_null, q_
         meas[i] = qd[i]
         meas[n + i] = q[i]
         meas[2 * n + i] += dt * q[i]
+    e = np.empty(n)
     for i in range(n):
-        tau_pid[i] = (gains[i] * (ref[i] - meas[i]) + gains[n + i] * (ref[n + i] - meas[n + i])
-                      + gains[2 * n + i] * (ref[2 * n + i] - meas[2 * n + i]))
+        e[i] = (gains[i] * (ref[i] - meas[i]) + gains[n + i] * (ref[n + i] - meas[n + i])
+                + gains[2 * n + i] * (ref[2 * n + i] - meas[2 * n + i]))
+    for i in range(n):
+        acc = 0.0
+        for j in range(n):
+            acc += B[i, j] * e[j]
+        tau_pid[i] = acc
 
 
 @njit(cache=True)
@@ -485,6 +495,25 @@ def damped_wrench(J, tau, damping2, out):
         for i in range(m):
             out[i] = X[i, 0]
     return ok
+
+
+@njit(cache=True)
+def singular_values_above(J, s0, buf):
+    """Whether every singular value of J (m, n), m <= n, is above s0: J J^T - s0^2 I is
+    positive-definite (a Cholesky factorisation into ``buf`` (m, m) succeeds; ~0.5 us against
+    ~15 us for an SVD)."""
+    m, n = J.shape
+    A = np.empty((m, m))
+    for i in range(m):
+        for j in range(i + 1):
+            s = 0.0
+            for k in range(n):
+                s += J[i, k] * J[j, k]
+            A[i, j] = s
+            A[j, i] = s
+        A[i, i] -= s0 * s0
+    buf[:, :] = 0.0
+    return cholesky_into(A, buf)
 
 
 @njit(cache=True)

@@ -6,8 +6,17 @@ xd_imp from the impedance law:
     e_pc   = [p_c - p(q);  log(R_c R(q)^T)]                 (MEASURED pose, base frame)
     qd_d   = J(q_d)^# (xd_imp + K_pc e_pc) + N (k_null (q_0 - q_d))
     q_d   += dt qd_d ;  int q_d += dt q_d ;  int q += dt q
-    tau_PID = Kp (q_d - q) + Kd (qd_d - qd) + Ki (int q_d - int q)
+    tau_PID = B(q) [Kp (q_d - q) + Kd (qd_d - qd) + Ki (int q_d - int q)]
     tau     = tau_PID + C(q, qd) qd + g(q) + tau_f(qd)      (clipped to Franka's limits)
+
+The PID gains are accelerations (Kp [1/s^2], Kd [1/s], Ki [1/s^3], diagonal) shaped by the
+joint-space inertia B(q): with the compensation exact, the closed loop is
+``qdd = Kp e + Kd e_dot + Ki int e + B(q)^-1 tau_ext``, the same seven decoupled loops at every
+configuration. (Constant joint-torque gains give loops whose speed follows B(q): about a
+stretched arm the heavy joints' loops slow down below the CLIK's, and where joints 1 and 3 align
+the light mode between them makes the derivative gain too large for a late command;
+:mod:`.stability` shows both.) It is still the paper's structure, ``B qdd = tau_PID + tau_ext``
+with tau_PID known from the reference and the state, which the EKF models.
 
 ``J^#`` is the damped pseudo-inverse ``J^T (J J^T + lambda^2 I)^-1`` and ``N = I - J^# J``.
 The reference (qd_d, q_d, int q_d) is what the EKF takes as input; ``int q`` starts at 0 at the
@@ -16,11 +25,9 @@ first sample, as the EKF's does (see :mod:`.ekf`).
 
 from __future__ import annotations
 
-import functools
-
 import numpy as np
 
-from .conventions import N_JOINTS, Q_MAX, Q_MIN, Q_READY, TAU_MAX, TAU_RATE_MAX
+from .conventions import N_JOINTS, TAU_MAX, TAU_RATE_MAX
 from . import kernels
 from .params import ControllerConfig
 from .robot_model import RobotModel
@@ -88,7 +95,8 @@ class PositionController:
         #: TCP pose of the measured q (base frame) of the last step: for the node's current_pose.
         self.p_meas, self.R_meas = p, R
         J = m.jacobian(self.ref[N_JOINTS:2 * N_JOINTS])
-        kernels.clik_pid(self.ref, self.meas, q, qd, p_c, R_c, twist_c, p, R, J, self._gains,
+        B = m.mass_matrix(q)
+        kernels.clik_pid(self.ref, self.meas, q, qd, p_c, R_c, twist_c, p, R, J, B, self._gains,
                          c.k_pc, c.k_null, self.q_null, c.pinv_damping, self.dt, self.e_pc,
                          self.tau_pid)
         tau = self.tau_pid + m.nonlinear_effects(q, qd)
@@ -104,23 +112,21 @@ class PositionController:
 
 # --- stability of the joint PID loop -----------------------------------------------------------
 
-def pid_loop_matrices(kp, kd, ki, inertia, dt: float) -> np.ndarray:
-    """Transition matrices (..., 3, 3) of the joint PID loop, one per joint and inertia.
+def pid_loop_matrices(kp, kd, ki, dt: float) -> np.ndarray:
+    """Transition matrices (..., 3, 3) of one joint's PID loop, gains broadcast against each other.
 
-    With the dynamics compensated, joint i obeys b qdd = tau_PID (b a diagonal entry of B(q)
-    [kg m^2]), integrated by the plant's semi-implicit Euler. The PID of :func:`.kernels.clik_pid`
-    at sample k uses the measured qd_k, q_k and iq_k = iq_{k-1} + dt q_k, so about a still
-    reference the state x = [qd, q, iq] evolves as
+    With the dynamics compensated and the PID shaped by B(q), joint i obeys qdd = e_i (the PID's
+    acceleration), integrated by the plant's semi-implicit Euler. The PID of
+    :func:`.kernels.clik_pid` at sample k uses the measured qd_k, q_k and iq_k = iq_{k-1} + dt q_k,
+    so about a still reference the state x = [qd, q, iq] evolves as
 
-        qd+ = qd - dt/b (kd qd + kp q + ki iq),  q+ = q + dt qd+,  iq+ = iq + dt q+
+        qd+ = qd - dt (kd qd + kp q + ki iq),  q+ = q + dt qd+,  iq+ = iq + dt q+
 
-    (the EKF's transition, :func:`.kernels.ekf_transition`). ``kp``, ``kd``, ``ki``, ``inertia``
-    broadcast against each other (e.g. (7,) gains and (n, 7) inertias give (n, 7, 3, 3)).
+    (the EKF's transition, :func:`.kernels.ekf_transition`), the same at every configuration.
     """
-    kp, kd, ki, b = np.broadcast_arrays(*(np.asarray(v, dtype=float)
-                                          for v in (kp, kd, ki, inertia)))
-    row = np.stack([1.0 - dt * kd / b, -dt * kp / b, -dt * ki / b], axis=-1)  # d qd+ / d x
-    A = np.zeros(b.shape + (3, 3))
+    kp, kd, ki = np.broadcast_arrays(*(np.asarray(v, dtype=float) for v in (kp, kd, ki)))
+    row = np.stack([1.0 - dt * kd, -dt * kp, -dt * ki], axis=-1)  # d qd+ / d x
+    A = np.zeros(kp.shape + (3, 3))
     A[..., 0, :] = row
     A[..., 1, :] = dt * row
     A[..., 1, 1] += 1.0
@@ -129,30 +135,29 @@ def pid_loop_matrices(kp, kd, ki, inertia, dt: float) -> np.ndarray:
     return A
 
 
-def pid_loop_spectral_radius(kp, kd, ki, inertia, dt: float) -> np.ndarray:
+def pid_loop_spectral_radius(kp, kd, ki, dt: float) -> np.ndarray:
     """Largest root magnitude (broadcast shape) of the closed joint PID loop of
     :func:`pid_loop_matrices`; < 1 iff the loop is asymptotically stable. With ki = 0 the
     integral is not in the loop (its open integrator, a root at 1, is left out)."""
-    A = pid_loop_matrices(kp, kd, ki, inertia, dt)
+    A = pid_loop_matrices(kp, kd, ki, dt)
     full = np.abs(np.linalg.eigvals(A)).max(axis=-1)
     pd = np.abs(np.linalg.eigvals(A[..., :2, :2])).max(axis=-1)
     return np.where(np.broadcast_to(np.asarray(ki, dtype=float), full.shape) == 0.0, pd, full)
 
 
-def pid_loop_lag_spectral_radius(kp, kd, ki, inertia, dt: float, lag: int = 1) -> np.ndarray:
+def pid_loop_lag_spectral_radius(kp, kd, ki, dt: float, lag: int = 1) -> np.ndarray:
     """Largest root magnitude (broadcast shape) of the joint PID loop of
     :func:`pid_loop_matrices` when every command is applied ``lag`` samples late: the plant
     holds an older command (realtime mode, a loop running behind). The state is [qd, q, iq]
     and the ``lag`` commands computed but not applied yet; < 1 iff stable. ``lag`` 0 is
     :func:`pid_loop_spectral_radius` (with ki > 0)."""
-    kp, kd, ki, b = np.broadcast_arrays(*(np.asarray(v, dtype=float)
-                                          for v in (kp, kd, ki, inertia)))
+    kp, kd, ki = np.broadcast_arrays(*(np.asarray(v, dtype=float) for v in (kp, kd, ki)))
     if lag == 0:
-        return pid_loop_spectral_radius(kp, kd, ki, b, dt)
+        return pid_loop_spectral_radius(kp, kd, ki, dt)
     n = 3 + lag
-    A = np.zeros(b.shape + (n, n))
+    A = np.zeros(kp.shape + (n, n))
     A[..., 0, 0] = 1.0
-    A[..., 0, n - 1] = dt / b  # the oldest command is the one applied
+    A[..., 0, n - 1] = dt  # the oldest command (an acceleration) is the one applied
     A[..., 1, :] = dt * A[..., 0, :]
     A[..., 1, 1] += 1.0
     A[..., 2, :] = dt * A[..., 1, :]
@@ -163,20 +168,16 @@ def pid_loop_lag_spectral_radius(kp, kd, ki, inertia, dt: float, lag: int = 1) -
     return np.abs(np.linalg.eigvals(A)).max(axis=-1)
 
 
-def lag_tolerance(kp, kd, ki, inertia_low, inertia_high, dt: float, max_lag: int = 3,
-                  n_points: int = 8) -> tuple[np.ndarray, np.ndarray]:
+def lag_tolerance(kp, kd, ki, dt: float, max_lag: int = 3) -> tuple[np.ndarray, np.ndarray]:
     """Per joint, the largest command lag (0..``max_lag`` samples) up to which the PID loop of
-    :func:`pid_loop_lag_spectral_radius` stays stable on every joint inertia of
-    [inertia_low, inertia_high] (7,) [kg m^2], and the largest root magnitude with one sample
-    of lag (7,). A joint with tolerance 0 turns a run of late cycles into a growing oscillation
-    at half the sampling rate (with the paper's gains on the identified Panda model: joint 7,
-    kd dt / b = 1.5, root 1.23 per sample)."""
-    b = np.geomspace(np.asarray(inertia_low, dtype=float), np.asarray(inertia_high, dtype=float),
-                     n_points)  # (n_points, 7)
+    :func:`pid_loop_lag_spectral_radius` stays stable, and the largest root magnitude with one
+    sample of lag (7,). A joint with tolerance 0 turns a run of late cycles into a growing
+    oscillation at half the sampling rate (dt kd = 1.5: root 1.23 per sample)."""
+    kp, kd, ki = (np.broadcast_to(np.asarray(v, dtype=float), (N_JOINTS,)) for v in (kp, kd, ki))
     tolerance = np.full(N_JOINTS, max_lag)
     one = np.zeros(N_JOINTS)
     for lag in range(1, max_lag + 1):
-        rho = pid_loop_lag_spectral_radius(kp, kd, ki, b, dt, lag).max(axis=0)
+        rho = pid_loop_lag_spectral_radius(kp, kd, ki, dt, lag)
         if lag == 1:
             one = rho
         failing = (rho >= 1.0) & (tolerance == max_lag)
@@ -184,37 +185,17 @@ def lag_tolerance(kp, kd, ki, inertia_low, inertia_high, dt: float, max_lag: int
     return tolerance, one
 
 
-def joint_inertia_range(armature=(0.0,) * N_JOINTS, n: int = 64, seed: int = 0
-                        ) -> tuple[np.ndarray, np.ndarray]:
-    """Bounds (b_min, b_max) (7,) each [kg m^2] of the diagonal of B(q) (the model's, with
-    ``armature`` on its diagonal) over the ready pose and ``n`` configurations drawn uniformly
-    within the joint limits (seeded: the same bounds every call). Cached per armature."""
-    return _joint_inertia_range(tuple(float(a) for a in np.broadcast_to(armature, (N_JOINTS,))),
-                                int(n), int(seed))
+#: Command lag [samples] every joint's PID loop must tolerate (a late cycle).
+PID_REQUIRED_LAG = 1
 
 
-@functools.lru_cache(maxsize=8)
-def _joint_inertia_range(armature: tuple, n: int, seed: int):
-    model = RobotModel(armature=np.array(armature))
-    rng = np.random.default_rng(seed)
-    qs = np.vstack([Q_READY, Q_MIN + (Q_MAX - Q_MIN) * rng.random((n, N_JOINTS))])
-    diag = np.array([np.diag(model.mass_matrix(q)) for q in qs])
-    low, high = diag.min(axis=0), diag.max(axis=0)
-    low.setflags(write=False)
-    high.setflags(write=False)
-    return low, high
-
-
-def check_pid_stability(kp, kd, ki, inertia_low, inertia_high, dt: float,
-                        n_points: int = 8) -> None:
-    """Refuse joint PID gains (7,) each (kp [Nm/rad], kd [Nm s/rad], ki [Nm/(rad s)]) that are
-    negative or make the discrete loop of :func:`pid_loop_matrices` unstable (a root on or
-    outside the unit circle) for some joint inertia in [inertia_low, inertia_high] (7,) [kg m^2]
-    (checked at ``n_points`` geometrically spaced inertias per joint, the bounds included: a
-    small inertia bounds the derivative and proportional gains, a large one the integral gain).
+def check_pid_stability(kp, kd, ki, dt: float, required_lag: int = PID_REQUIRED_LAG) -> None:
+    """Refuse joint PID gains (7,) each (kp [1/s^2], kd [1/s], ki [1/s^3]) that are negative or
+    make a joint's discrete loop (:func:`pid_loop_lag_spectral_radius`) unstable with its
+    commands on time or up to ``required_lag`` samples late.
 
     Raises:
-        ValueError: naming the joint, its gains and the inertia at which the loop fails.
+        ValueError: naming the joint, its gains, the lag at which the loop fails and its root.
     """
     gains = {"kp": np.asarray(kp, dtype=float), "kd": np.asarray(kd, dtype=float),
              "ki": np.asarray(ki, dtype=float)}
@@ -224,16 +205,16 @@ def check_pid_stability(kp, kd, ki, inertia_low, inertia_high, dt: float,
         if np.any(g < 0.0):
             j = int(np.flatnonzero(g < 0.0)[0])
             raise ValueError(f"{name}: joint {j + 1} has a negative gain {g[j]:g}")
-    low = np.asarray(inertia_low, dtype=float)
-    high = np.asarray(inertia_high, dtype=float)
-    b = np.geomspace(low, high, n_points)  # (n_points, 7)
-    rho = pid_loop_spectral_radius(gains["kp"], gains["kd"], gains["ki"], b, dt)
-    bad = rho >= 1.0
-    if bad.any():
-        i, j = (int(v) for v in np.argwhere(bad)[np.argmax(rho[bad])])
-        raise ValueError(
-            f"joint PID of joint {j + 1} (panda_joint{j + 1}): kp {gains['kp'][j]:g}, kd "
-            f"{gains['kd'][j]:g}, ki {gains['ki'][j]:g} make the {1 / dt:g} Hz position loop "
-            f"unstable at the joint inertia b = {b[i, j]:.4g} kg m^2 (largest root magnitude "
-            f"{rho[i, j]:.4g} >= 1, dt kd / b = {dt * gains['kd'][j] / b[i, j]:.3g}, which "
-            f"must be < 2; inertias checked [{low[j]:.4g}, {high[j]:.4g}] kg m^2)")
+    for lag in range(required_lag + 1):
+        rho = pid_loop_lag_spectral_radius(gains["kp"], gains["kd"], gains["ki"], dt, lag)
+        bad = rho >= 1.0
+        if bad.any():
+            j = int(np.argmax(np.where(bad, rho, -1.0)))
+            when = "with its commands on time" if lag == 0 else \
+                f"with its commands {lag} sample{'s' if lag > 1 else ''} late"
+            raise ValueError(
+                f"joint PID of joint {j + 1} (panda_joint{j + 1}): kp {gains['kp'][j]:g}, kd "
+                f"{gains['kd'][j]:g}, ki {gains['ki'][j]:g} make the {1 / dt:g} Hz position loop "
+                f"unstable {when} (largest root magnitude {rho[j]:.4g} >= 1, dt kd = "
+                f"{dt * gains['kd'][j]:.3g}; a loop must tolerate {required_lag} late "
+                f"sample{'s' if required_lag != 1 else ''})")

@@ -60,12 +60,17 @@ class RunSettings:
     ekf_commanded: EkfCommandedConfig = field(default_factory=lambda: make_config("ekf_commanded"))
     #: Run the commanded-torque EKF (prefix ekf_commanded_torque_observer).
     commanded_torque_ekf: bool = True
+    #: Samples by which every command reaches the plant late (the plant holds the previous one
+    #: meanwhile, as a robot or panda_sim in realtime mode does when the loop runs behind).
+    command_lag: int = 0
 
     def __post_init__(self):
         if self.wrench_source not in WRENCH_SOURCES:
             raise ValueError(f"wrench_source: {self.wrench_source!r} is not one of {list(WRENCH_SOURCES)}")
         if self.wrench_source == "ekf_commanded_torque" and not self.commanded_torque_ekf:
             raise ValueError("wrench_source: 'ekf_commanded_torque' needs commanded_torque_ekf")
+        if not (isinstance(self.command_lag, int) and 0 <= self.command_lag <= 100):
+            raise ValueError(f"command_lag: expected 0..100 samples, got {self.command_lag!r}")
 
 
 @dataclass
@@ -127,7 +132,8 @@ class ClosedLoop:
         self.plant.reset(np.asarray(q0, dtype=float))
         self.controller = ImpedanceController(self.model, c, dt)
         ekf_model = observer_model(settings.ekf.armature, settings.ekf.calibration)
-        self.ekf = PaperEKF(ekf_model, settings.ekf, (c.kp, c.kd, c.ki), dt)
+        self.ekf = PaperEKF(ekf_model, settings.ekf, (c.kp, c.kd, c.ki), dt,
+                            pid_model=self.model)
         #: With a calibration, the paper EKF's estimate less the compensation error d(q, qd).
         self.ekf_correction = (CompensationResidual(self.model, ekf_model, c)
                                if ekf_model.calibration is not None else None)
@@ -156,6 +162,8 @@ class ClosedLoop:
         #: column, if present, gets the commanded-torque EKF's.
         self.timings: np.ndarray | None = None
         self._pending_ekf_gains = None
+        #: Commands computed but not applied yet (command_lag of them), oldest first.
+        self._late: list[np.ndarray] = []
 
     def step(self, log: RunLog | None = None) -> None:
         k, dt = self.k, self.dt
@@ -196,7 +204,13 @@ class ClosedLoop:
         h_true = self.wrench_fn(t)
         q_true = plant.q.copy()
         t4 = perf_counter_ns()
-        plant.step(tau, h_true)
+        applied = tau
+        if s.command_lag:
+            if k == 0:  # before the first command: the plant holds the torque it had
+                self._late = [plant.tau_applied.copy() for _ in range(s.command_lag)]
+            self._late.append(tau.copy())
+            applied = self._late.pop(0)
+        plant.step(applied, h_true)
         if timings is not None and k < len(timings):
             row = (t1 - t0, t2 - t1, t3 - t2, perf_counter_ns() - t4)
             timings[k, :4] = row

@@ -231,10 +231,13 @@ class ObserverNode(Node):
         self._diag_countdown = 1  # filter steps until the next diagnostics message
 
     def _set_controller(self, config) -> None:
-        """The controller's configuration is known: its compensation error model, if needed."""
+        """The controller's configuration is known: its model (whose B(q) shapes its PID) and
+        its compensation error model, if needed."""
+        controller_model = RobotModel(armature=config.armature)
+        if self.ekf is not None:
+            self.ekf.set_pid_model(controller_model)
         if self.model.calibration is not None:
-            self._correction = CompensationResidual(RobotModel(armature=config.armature),
-                                                    self.model, config)
+            self._correction = CompensationResidual(controller_model, self.model, config)
 
     def _request_gains(self) -> None:
         if self._gains_request is not None or not self._param_client.services_are_ready():

@@ -27,6 +27,7 @@ import time
 from collections import deque
 
 import numpy as np
+from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped, WrenchStamped
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
@@ -43,10 +44,12 @@ from sensorless_impedance.core.conventions import (
     Q_READY,
     Topics,
 )
-from sensorless_impedance.core.position_controller import (
-    check_pid_stability,
-    joint_inertia_range,
-    lag_tolerance,
+from sensorless_impedance.core.position_controller import check_pid_stability
+from sensorless_impedance.core.stability import (
+    LoopGains,
+    check_equilibrium,
+    check_loop,
+    observer_for_wrench_topic,
 )
 from sensorless_impedance.core.robot_model import RobotModel
 from sensorless_impedance.core.safety import (
@@ -73,16 +76,16 @@ def check_impedance_stability(settings: Settings, dt: float = DT) -> None:
     with d = D/M [1/s] and k = K/M [1/s^2] its update is stable iff dt d < 2 and
     dt^2 k + 2 dt d < 4 (Jury's conditions on its characteristic polynomial).
 
-    The joint PID loop (kp, kd, ki, as :func:`~.position_controller.clik_pid` discretises it)
-    must be stable on every joint inertia of the controller's model, the diagonal of B(q) (with
-    its armature) between its minimum and maximum over the workspace
-    (:func:`~.position_controller.check_pid_stability`, :func:`~.joint_inertia_range`).
+    Each joint's PID loop (kp, kd, ki, inertia-shaped as :func:`~.position_controller.clik_pid`
+    computes it) must be stable with its commands on time and one sample late
+    (:func:`~.position_controller.check_pid_stability`). The whole loop at the arm's current
+    configuration is checked by the node (:meth:`ImpedanceControllerNode._check_settings`).
 
     Raises:
         ValueError: naming the axis (or the joint) and the gains.
     """
     c = settings.core
-    check_pid_stability(c.kp, c.kd, c.ki, *joint_inertia_range(c.armature), dt)
+    check_pid_stability(c.kp, c.kd, c.ki, dt)
     d = c.damping / c.mass
     k = c.stiffness / c.mass
     for i in range(6):
@@ -98,8 +101,10 @@ class ImpedanceControllerNode(Node):
         super().__init__(node_name, **kwargs)
         #: The node's logger without rclpy's per-call frame inspection (runtime.FastLogger).
         self.log = FastLogger(self.get_logger())
+        #: Last valid measured q (7,) [rad] (None before one): where the loop is checked.
+        self.q_now: np.ndarray | None = None
         self.params = ParameterSet(self, node_specs(NODE), group="controller",
-                                   check=check_impedance_stability)
+                                   check=self._check_settings)
         settings = self.params.active
         self.mode = settings.node["mode"]
         self.wrench_topic = settings.node["wrench_topic"]
@@ -107,18 +112,11 @@ class ImpedanceControllerNode(Node):
         self.model = RobotModel(armature=cfg.armature)
         self.controller = ImpedanceController(self.model, cfg, DT)
         self._warm_up(cfg)
-        #: Per joint, how many samples of command lag its PID loop survives (0..3), and its
-        #: largest root magnitude with one (core.position_controller.lag_tolerance).
-        self.lag_tolerance, self.lag_root = lag_tolerance(cfg.kp, cfg.kd, cfg.ki,
-                                                          *joint_inertia_range(cfg.armature), DT)
-        fragile = np.flatnonzero(self.lag_tolerance == 0)
-        if self.mode == "realtime" and fragile.size:
-            self.log.warning(
-                "the PID loop of " + ", ".join(f"joint {j + 1} (root {self.lag_root[j]:.3g})"
-                                                for j in fragile)
-                + " is unstable while commands lag a cycle: a run of late cycles grows an "
-                "oscillation at half the sampling rate, which the plant's joint velocity "
-                "reflex stops; keep late cycles rare (benchmark --graph) or lower kd")
+        #: Whether compliance is reduced near a singularity (core.controller.WrenchConditioner).
+        self.compliance_reduced = False
+        self._pub_status = self.create_publisher(DiagnosticStatus, Topics.CONTROLLER_STATUS,
+                                                 qos.LOW_RATE)
+        self.create_timer(1.0, self._status_tick)
 
         stream = qos.stream_qos(self.mode)
         self._pub_cmd = self.create_publisher(Float64MultiArray, Topics.EFFORT_COMMAND, stream)
@@ -190,6 +188,21 @@ class ImpedanceControllerNode(Node):
                                 ("js_recv", "cmd_pub", "wrench_recv")) \
             if settings.node["stats_file"] else None
 
+    def _loop_gains(self, settings: Settings) -> LoopGains:
+        return LoopGains(controller=settings.core,
+                         observer=observer_for_wrench_topic(settings.node["wrench_topic"]))
+
+    def _check_settings(self, settings: Settings) -> None:
+        """A candidate gain set: each joint's PID and the impedance update
+        (:func:`check_impedance_stability`), then the whole linearised loop at the arm's current
+        configuration (core.stability.check_loop, once a joint state has come; the observer's
+        default covariances). Costs ~10-30 ms of this node's executor."""
+        check_impedance_stability(settings)
+        if self.q_now is not None:
+            reason = check_loop(self.q_now, self._loop_gains(settings), self.model)
+            if reason is not None:
+                raise ValueError(reason)
+
     def _warm_up(self, cfg) -> None:
         """Two steps of a throwaway controller and the pose encoding, before the loop: numba
         loads (or compiles) each kernel at its first call, 0.2-0.5 s in all, which must not fall
@@ -256,6 +269,7 @@ class ImpedanceControllerNode(Node):
         if self.timing is not None:
             self.timing.add("js_recv", stamp_ns)
         self._last_js = (stamp_ns, time.time_ns())
+        self.q_now = sample[0]
         if self.stop_reason:
             self.log.info("joint states are back: commanding again")
             self.stop_reason = ""
@@ -315,7 +329,10 @@ class ImpedanceControllerNode(Node):
             p_d, R_d = self._pending_equilibrium
             self._pending_equilibrium = None
             imp = self.controller.impedance
-            reason = self.limiter.request(imp.p_d, imp.R_d, p_d, R_d)
+            # Where the arm would settle must keep the loop's margin (~10-30 ms, once a move).
+            why = check_equilibrium(self.model, q, p_d, R_d, self._loop_gains(self.params.active))
+            reason = (f"no margin there: {why}" if why is not None
+                      else self.limiter.request(imp.p_d, imp.R_d, p_d, R_d))
             if reason is not None:
                 self._refuse_pose(reason)
         if self.limiter.approaching:
@@ -336,6 +353,9 @@ class ImpedanceControllerNode(Node):
         if rate.episodes != episodes and self._say_rate():
             self.log.warning(f"{reason} (episode {rate.episodes})")
         tau = self.controller.step(q, qd, h)
+        if self.controller.conditioner.reduced != self.compliance_reduced:
+            self.compliance_reduced = not self.compliance_reduced
+            self._publish_status(log=True)
         self._prev_stamp_ns = stamp_ns
         self.cycles += 1
 
@@ -360,6 +380,24 @@ class ImpedanceControllerNode(Node):
             executor.create_task(self._publish_records, ref, pose)
         else:
             self._publish_records(ref, pose)
+
+    def _status_tick(self) -> None:
+        if self.compliance_reduced:
+            self._publish_status(log=False)
+
+    def _publish_status(self, log: bool) -> None:
+        """The compliance status on /impedance_controller/status (and the log at a change)."""
+        cond = self.controller.conditioner
+        if self.compliance_reduced:
+            text, level = cond.status(), DiagnosticStatus.WARN
+        else:
+            text, level = "full compliance", DiagnosticStatus.OK
+        if log:
+            (self.log.warning if self.compliance_reduced else self.log.info)(text)
+        self._pub_status.publish(DiagnosticStatus(
+            level=level, name=self.get_name(), message=text,
+            values=[KeyValue(key="sigma_min", value=f"{cond.sigma_min:.6g}"),
+                    KeyValue(key="wrench_sigma_threshold", value=f"{cond.sigma_threshold:g}")]))
 
     def _publish_records(self, ref: bytes, pose: bytes) -> None:
         """The reference (the EKF's input) and the TCP pose of the cycle just commanded."""
