@@ -126,6 +126,8 @@ class PandaPlant:
         self.n_torque_limited = 0
         self._cf = np.zeros(6)
         self.step_count = 0
+        #: MuJoCo's warning counts (data.warning[i].number) already reported by simulation_fault.
+        self._warnings_seen = np.zeros(len(self.data.warning), dtype=int)
 
     @property
     def time(self) -> float:
@@ -150,6 +152,7 @@ class PandaPlant:
         self.tau_applied[:] = 0.0 if self.config.gravity_compensation else hold
         self.effort[:] = hold
         self.step_count = 0
+        self._warnings_seen[:] = 0  # mj_resetData cleared MuJoCo's counts
 
     def _next_noise(self) -> np.ndarray:
         if self._noise_i >= len(self._noise):
@@ -220,6 +223,29 @@ class PandaPlant:
         if d.xfrc_applied.any():  # a perturbation from MuJoCo's viewer (Ctrl + right drag)
             self._add_perturbation(p_tcp)
         self.step_count += 1
+
+    def simulation_fault(self) -> str | None:
+        """Why the state after the last :meth:`step` is not a state of the robot, or None: a
+        warning MuJoCo raised since the last call (mjWARN_BADQACC: "Nan, Inf or huge value in
+        QACC", after which MuJoCo has reset the state to its model's qpos0; BADQPOS, BADQVEL,
+        a full contact or constraint buffer) or a non-finite q or qd. The reason starts with
+        ``simulation_unstable``."""
+        counts = self.data.warning.number
+        if not np.array_equal(counts, self._warnings_seen):
+            i = int(np.flatnonzero(counts != self._warnings_seen)[0])
+            self._warnings_seen[:] = counts
+            info = int(self.data.warning[i].lastinfo)
+            name = mujoco.mjtWarning(i).name
+            text = mujoco.mju_warningText(mujoco.mjtWarning(i), info).rstrip(".")
+            if name in ("mjWARN_BADQPOS", "mjWARN_BADQVEL", "mjWARN_BADQACC") \
+                    and 0 <= info < N_JOINTS:
+                text += f"; DOF {info} is {JOINT_NAMES[info]}, and MuJoCo reset the state to q = 0"
+            return f"simulation_unstable: MuJoCo {name}: {text}"
+        d = self.data
+        if not kernels.all_finite3(d.qpos, d.qvel, self.tau_applied):
+            return f"simulation_unstable: state not finite: q {d.qpos.tolist()}, " \
+                   f"qd {d.qvel.tolist()}"
+        return None
 
     def _add_perturbation(self, p_tcp: np.ndarray) -> None:
         """Add the Cartesian forces MuJoCo applied at body centres of mass (``xfrc_applied``,

@@ -38,6 +38,9 @@ limits less ``joint_limit_margin``, or faster than its velocity limit, raises th
 joint_position_limits_violation or joint_velocity_violation reflex, with the same brake, status
 and recovery (in lockstep the plant still takes one command per sample, and applies the brake
 instead). After the recovery a joint left past a limit may move back inside, not further out.
+A MuJoCo warning (mjWARN_BADQACC: the simulation diverged and MuJoCo reset its state) or a
+non-finite state raises the same way, as simulation_unstable
+(:func:`~sensorless_impedance.core.safety.plant_fault`, the check the ROS-free runner stops on).
 """
 
 from __future__ import annotations
@@ -68,7 +71,7 @@ from sensorless_impedance.core.conventions import (
 from sensorless_impedance.core.operator import ScriptedOperator, load_scenario
 from sensorless_impedance.core.params import make_config
 from sensorless_impedance.core.plant import PandaPlant
-from sensorless_impedance.core.safety import JointLimitMonitor, command_fault
+from sensorless_impedance.core.safety import JointLimitMonitor, command_fault, plant_fault
 
 from . import qos
 from .parameters import ParameterSet, Settings
@@ -118,7 +121,7 @@ class PandaSim(Node):
         for _ in range(2):
             warm.step(warm.brake_torque(q0), np.zeros(6))
             warm.measure()
-            JointLimitMonitor().check(warm.q, warm.qd)
+            plant_fault(warm, JointLimitMonitor())
         del warm
         self.finished: Future | None = Future() if opts["exit_when_done"] else None
 
@@ -382,7 +385,7 @@ class PandaSim(Node):
             h += self._applied
         self.plant.step(tau, h)
         if self.reflex is None:  # the joint limit reflexes, on the true state after the step
-            fault = self.joint_limits.check(self.plant.q, self.plant.qd)
+            fault = plant_fault(self.plant, self.joint_limits)
             if fault is not None:
                 self._raise_reflex(fault, (self.k + 1) * DT)
         saturated = self.plant.n_rate_limited + self.plant.n_torque_limited
