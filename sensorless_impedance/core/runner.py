@@ -16,6 +16,13 @@ Observers: the paper's EKF, the commanded-torque EKF (:mod:`.ekf_commanded`, inp
 the momentum observers) and the momentum observers; each loads its ``calibration`` parameter
 (:mod:`.observers`). An optional ``reference`` (:class:`.reference.EquilibriumDriver`) moves the
 impedance equilibrium along a scenario's trajectory before the controller's step.
+
+Reflexes: as panda_sim checks the true state after every step and brakes, the runner checks it
+(:func:`.safety.plant_fault`: a MuJoCo warning such as mjWARN_BADQACC, a non-finite state, a
+joint beyond libfranka's position or velocity limits) and the controller's command (finite, 7
+values), and stops: :class:`.safety.Reflex` carries panda_sim's wording of the reason, the
+sample and its time, and the log of the samples before it. A diverged run cannot end as if it
+were valid: nobody can forget to check a returned status.
 """
 
 from __future__ import annotations
@@ -43,6 +50,7 @@ from .params import (
 )
 from .plant import PandaPlant
 from .robot_model import RobotModel
+from .safety import JointLimitMonitor, Reflex, command_fault, plant_fault
 
 WRENCH_SOURCES = ("ekf", "ekf_commanded_torque", "momentum", "truth", "none")
 
@@ -156,8 +164,13 @@ class ClosedLoop:
         #: column, if present, gets the commanded-torque EKF's.
         self.timings: np.ndarray | None = None
         self._pending_ekf_gains = None
+        #: The joint limit reflexes at libfranka's limits (panda_sim's default margin, 0).
+        self.joint_limits = JointLimitMonitor()
 
     def step(self, log: RunLog | None = None) -> None:
+        """One sample (see the module's docstring); raises :class:`.safety.Reflex` (and logs
+        nothing of the sample) if the command is not finite or the state after the step trips
+        :func:`.safety.plant_fault`."""
         k, dt = self.k, self.dt
         plant, s = self.plant, self.settings
         timings = self.timings
@@ -169,6 +182,9 @@ class ClosedLoop:
         t0 = perf_counter_ns()
         tau = self.controller.step(q, qd, self.h_est)
         t1 = perf_counter_ns()
+        fault = command_fault(tau)
+        if fault is not None:
+            raise Reflex(f"command of the controller {fault}", k, k * dt)
         # Observers of sample k.
         te_ekf = self.ekf.step(qd, q, self.u_prev)
         if self._pending_ekf_gains is not None:
@@ -202,6 +218,9 @@ class ClosedLoop:
             timings[k, :4] = row
             if timings.shape[1] > 4:
                 timings[k, 4] = t_cmd
+        fault = plant_fault(plant, self.joint_limits)
+        if fault is not None:  # the state of sample k + 1 tripped it
+            raise Reflex(fault, k + 1, (k + 1) * dt)
         if s.wrench_source == "ekf":
             self.h_est = h_ekf
         elif s.wrench_source == "momentum":
@@ -243,15 +262,29 @@ class ClosedLoop:
     def run(self, n_steps: int, progress: Callable[[int], None] | None = None,
             on_block: Callable[[RunLog], None] | None = None, block: int = 1000) -> RunLog:
         """Run n_steps samples. Every ``block`` samples, ``progress(block)`` is called and
-        ``on_block`` gets the block's rows (e.g. to stream them to a bag writer)."""
+        ``on_block`` gets the block's rows (e.g. to stream them to a bag writer).
+
+        Raises:
+            Reflex: the run stopped (see :meth:`step`); the samples before it have been handed
+                to ``progress`` and ``on_block`` and are in its ``log``.
+        """
         log = RunLog.allocate(n_steps, self.prefixes)
         start = 0
-        for i in range(n_steps):
-            self.step(log)
-            if (i + 1) % block == 0 or i + 1 == n_steps:
+        try:
+            for i in range(n_steps):
+                self.step(log)
+                if (i + 1) % block == 0 or i + 1 == n_steps:
+                    if progress is not None:
+                        progress(i + 1 - start)
+                    if on_block is not None:
+                        on_block(log.rows(start, i + 1))
+                    start = i + 1
+        except Reflex as reflex:
+            if log.n > start:
                 if progress is not None:
-                    progress(i + 1 - start)
+                    progress(log.n - start)
                 if on_block is not None:
-                    on_block(log.rows(start, i + 1))
-                start = i + 1
+                    on_block(log.rows(start, log.n))
+            reflex.log = log.trimmed()
+            raise
         return log.trimmed()
