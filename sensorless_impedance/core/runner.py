@@ -20,7 +20,7 @@ impedance equilibrium along a scenario's trajectory before the controller's step
 Reflexes: as panda_sim checks the true state after every step and brakes, the runner checks it
 (:func:`.safety.plant_fault`: a MuJoCo warning such as mjWARN_BADQACC, a non-finite state, a
 joint beyond libfranka's position or velocity limits) and the controller's command (finite, 7
-values), and stops: :class:`.safety.Reflex` carries panda_sim's wording of the reason, the
+values), and stops: :class:`.reflex.Reflex` carries panda_sim's wording of the reason, the
 sample and its time, and the log of the samples before it. A diverged run cannot end as if it
 were valid: nobody can forget to check a returned status.
 """
@@ -50,7 +50,8 @@ from .params import (
 )
 from .plant import PandaPlant
 from .robot_model import RobotModel
-from .safety import JointLimitMonitor, Reflex, command_fault, plant_fault
+from .reflex import Reflex
+from .safety import JointLimitMonitor, command_fault, plant_fault
 
 WRENCH_SOURCES = ("ekf", "ekf_commanded_torque", "momentum", "truth", "none")
 
@@ -168,7 +169,7 @@ class ClosedLoop:
         self.joint_limits = JointLimitMonitor()
 
     def step(self, log: RunLog | None = None) -> None:
-        """One sample (see the module's docstring); raises :class:`.safety.Reflex` (and logs
+        """One sample (see the module's docstring); raises :class:`.reflex.Reflex` (and logs
         nothing of the sample) if the command is not finite or the state after the step trips
         :func:`.safety.plant_fault`."""
         k, dt = self.k, self.dt

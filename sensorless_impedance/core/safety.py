@@ -15,7 +15,6 @@
   limit reflexes.
 - :func:`plant_fault`: the check of the plant's state after every step (panda_sim and the
   ROS-free runner): MuJoCo's warnings, a non-finite state, the joint limits.
-- :class:`Reflex`: the exception that stops a ROS-free run on such a fault.
 """
 
 from __future__ import annotations
@@ -511,8 +510,8 @@ def joint_limit_fault(q: np.ndarray, qd: np.ndarray, margin: float = 0.0) -> str
 
 def plant_fault(plant, limits: JointLimitMonitor) -> str | None:
     """Why the plant's state after a step ends normal operation, or None; the check panda_sim
-    (which then brakes) and the ROS-free runner (which then stops, :class:`Reflex`) both run
-    after every step, so both give the same reason:
+    (which then brakes) and the ROS-free runner (which then stops: :class:`.reflex.Reflex`)
+    both run after every step, so both give the same reason:
 
     - ``simulation_unstable: ...``: a MuJoCo warning such as mjWARN_BADQACC (the simulation
       diverged, MuJoCo reset its state) or a non-finite state
@@ -526,33 +525,3 @@ def plant_fault(plant, limits: JointLimitMonitor) -> str | None:
         return fault
     return limits.check(plant.q, plant.qd)
 
-
-class Reflex(RuntimeError):
-    """A ROS-free run stopped by a fault of the plant's state (:func:`plant_fault`) or of the
-    controller's command (:func:`command_fault`), where panda_sim would raise its reflex.
-
-    ``str(reflex)`` is ``"<reason> at t = <t> s (sample <k>)"``, the reason worded as panda_sim's.
-
-    Attributes:
-        reason: what tripped, e.g. ``"joint_velocity_violation: joint 7 at 3.2803 rad/s
-            (limit 2.61 rad/s)"``.
-        sample: index k of the state (or of the command) that tripped it.
-        t: its time k dt [s].
-        log: the run's samples before it (a :class:`.runner.RunLog`), set by the runner; None
-            when rebuilt from a record.
-    """
-
-    #: Name of the record (a bag's MCAP metadata record, the experiment's reflex.json key).
-    RECORD = "reflex"
-
-    def __init__(self, reason: str, sample: int, t: float, log=None):
-        super().__init__(f"{reason} at t = {t:.3f} s (sample {sample})")
-        self.reason, self.sample, self.t, self.log = reason, int(sample), float(t), log
-
-    def record(self) -> dict[str, str]:
-        """Its fields as strings (an MCAP metadata record holds string keys and values)."""
-        return {"reason": self.reason, "sample": str(self.sample), "t": repr(self.t)}
-
-    @classmethod
-    def from_record(cls, record) -> "Reflex":
-        return cls(record["reason"], int(record["sample"]), float(record["t"]))
