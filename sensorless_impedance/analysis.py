@@ -11,6 +11,8 @@ applies to the joints, and every wrench the one the environment applies at the T
 Times in the result are seconds from the first sample of the reference series (``t0_ns``): the
 ground-truth torques when present, else ``/joint_states``, else the first observer. ``null`` in the
 JSON marks an undefined value (e.g. the nRMSE of a joint whose true torque is constant).
+The bag of an experiment stopped by a reflex (its ``reflex`` metadata record) has no metrics:
+:func:`analyze_bag` raises :class:`.core.reflex.Reflex` with its reason.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import numpy as np
 import yaml
 
 from .core import metrics
+from .core.bag import REFLEX_RECORD
 from .core.conventions import JOINT_NAMES, Topics
 from .core.series import Bag, JointStateSeries, WrenchSeries
 
@@ -280,6 +283,10 @@ def analyze_bag(
         ``"aligned_samples"`` and ``"missing_joints"``. Without ground truth each has
         ``"joints": {name: {"rms", "mean", "peak"}}`` [Nm] and ``"wrench": {axis: {...}}``.
         Each hold is a dict of :func:`metrics.compliance_during_holds` (arrays as lists).
+
+    Raises:
+        Reflex: the bag is of a run that a reflex stopped (written by the experiment with a
+            ``reflex`` metadata record): its samples end where the run diverged.
     """
     if isinstance(bag, (str, os.PathLike)):
         from .core.bag import read_bag
@@ -287,6 +294,10 @@ def analyze_bag(
         bag = read_bag(bag)
     if not isinstance(bag, Bag):
         raise ValueError(f"bag: expected a series.Bag or a path, got {type(bag).__name__}")
+    if REFLEX_RECORD in bag.metadata:  # the experiment stopped early: no metrics to give
+        from .core.reflex import Reflex
+
+        raise Reflex.from_record(bag.metadata[REFLEX_RECORD])
     topics = bag.topics
     truth = topics.get(Topics.TRUTH_TORQUES)
     truth = truth if isinstance(truth, JointStateSeries) and len(truth.stamp_ns) else None

@@ -8,6 +8,11 @@
     sensorless-impedance observe BAG --observer NAME [--calibration FILE] --out BAG2
     sensorless-impedance calibrate BAG --out FILE.yaml [--level LEVEL]
     sensorless-impedance mismatch-report [--out DIR] [--readme README.md]
+
+Exit codes: 0 done; 2 a bad argument, parameter or file (the message names it); 3 a reflex
+stopped a simulated run (the plant diverged, a joint beyond its limits, a non-finite command):
+the reason, its time and sample are printed, and no metrics or figures are written; 3 also for
+``analyze`` of the bag of such a run.
 """
 
 from __future__ import annotations
@@ -16,15 +21,28 @@ import argparse
 import json
 import sys
 
+from .core.reflex import Reflex
+
+#: Exit code of a run stopped by a reflex (and of ``analyze`` of its bag).
+EXIT_REFLEX = 3
+
 
 def _cmd_experiment(args) -> int:
     from .analysis import format_table
     from .experiment import run_experiment
 
-    metrics = run_experiment(args.scenario, duration=args.duration, seed=args.seed,
-                             out_dir=args.out, params_file=args.params_file,
-                             wrench_source=args.wrench_source, progress=not args.no_progress,
-                             calibration=args.calibration, render_dir=args.render)
+    try:
+        metrics = run_experiment(args.scenario, duration=args.duration, seed=args.seed,
+                                 out_dir=args.out, params_file=args.params_file,
+                                 wrench_source=args.wrench_source, progress=not args.no_progress,
+                                 calibration=args.calibration, render_dir=args.render)
+    except Reflex as reflex:
+        print(f"sensorless-impedance experiment: reflex: {reflex}; run stopped",
+              file=sys.stderr)
+        samples = "the samples" if reflex.log is None else f"the {reflex.log.n} samples"
+        print(f"wrote {args.out}/bag ({samples} before the reflex, marked 'reflex') and "
+              f"{args.out}/reflex.json; no metrics or figures", file=sys.stderr)
+        return EXIT_REFLEX
     print(format_table(metrics))
     if "interaction" in metrics:
         from .interaction import format_interaction
@@ -44,7 +62,12 @@ def _cmd_experiment(args) -> int:
 def _cmd_analyze(args) -> int:
     from .analysis import analyze_bag, format_table
 
-    metrics = analyze_bag(args.bag, out_dir=args.out)
+    try:
+        metrics = analyze_bag(args.bag, out_dir=args.out)
+    except Reflex as reflex:
+        print(f"sensorless-impedance analyze: {args.bag} is the bag of a run stopped by a reflex "
+              f"({reflex}): no metrics", file=sys.stderr)
+        return EXIT_REFLEX
     print(format_table(metrics))
     if args.out:
         print(f"wrote {args.out}/metrics.json and the figures")
@@ -205,6 +228,10 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
+    except Reflex as reflex:  # a benchmark or a study whose run stopped
+        print(f"sensorless-impedance {args.command}: reflex: {reflex}; run stopped",
+              file=sys.stderr)
+        return EXIT_REFLEX
     except (ValueError, FileNotFoundError, FileExistsError) as e:
         print(f"sensorless-impedance {args.command}: error: {e}", file=sys.stderr)
         return 2

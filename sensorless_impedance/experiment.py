@@ -1,4 +1,10 @@
-"""The simulated experiment: scenario -> closed loop -> bag -> metrics and figures (no ROS)."""
+"""The simulated experiment: scenario -> closed loop -> bag -> metrics and figures (no ROS).
+
+A run that a reflex stops (:class:`.core.reflex.Reflex`: the plant diverged, a joint beyond its
+limits, a non-finite command) writes no metrics or figures: its bag holds the samples before the
+reflex and a ``reflex`` metadata record (which ``analyze`` refuses), and ``reflex.json`` says
+``"valid": false`` with the reason; :func:`run_experiment` then raises the Reflex.
+"""
 
 from __future__ import annotations
 
@@ -9,10 +15,12 @@ from pathlib import Path
 
 import numpy as np
 
+from .core.bag import REFLEX_RECORD
 from .core.config_file import load_params_file
 from .core.operator import ScriptedOperator, load_scenario
 from .core.params import make_config
 from .core.recording import BagStream, config_yaml_text
+from .core.reflex import Reflex
 from .core.resources import config_dir
 from .core.reference import driver_for
 from .core.robot_model import RobotModel
@@ -59,12 +67,17 @@ def build_settings(params_file: str | Path | None = None, *, seed: int | None = 
 
 
 def _clear_previous(out: Path) -> None:
-    """Remove what a previous experiment wrote to ``out`` (its bag, metrics and figures)."""
+    """Remove what a previous experiment wrote to ``out`` (its bag, metrics, reflex record and
+    figures), so that nothing of it is read as this run's result."""
+    from .analysis import FIGURES
+
     bag = out / "bag"
     if bag.is_dir() and (bag / "metadata.yaml").is_file():
         shutil.rmtree(bag)
     elif bag.exists():
         raise FileExistsError(f"{bag} exists and is not a bag written by this tool; remove it")
+    for name in ("metrics.json", "reflex.json", *FIGURES):
+        (out / name).unlink(missing_ok=True)
 
 
 def run_experiment(scenario: str = "paper", *, duration: float | None = None, seed: int = 0,
@@ -82,6 +95,10 @@ def run_experiment(scenario: str = "paper", *, duration: float | None = None, se
     Scenarios with a surface get ``metrics["interaction"]`` (:mod:`.interaction`).
 
     Returns the metrics dict, with ``run`` timing figures added.
+
+    Raises:
+        Reflex: a reflex stopped the run; DIR/bag holds the samples before it (marked with a
+            ``reflex`` record) and DIR/reflex.json the reason; no metrics.json or figures.
     """
     from .analysis import analyze_bag
 
@@ -109,11 +126,25 @@ def run_experiment(scenario: str = "paper", *, duration: float | None = None, se
         bar = tqdm(total=n_steps, unit="step", unit_scale=True, desc=f"{sc.name} ({duration:g} s)")
     t0 = time.perf_counter()
     stream = BagStream(out / "bag", loop.prefixes, config_yaml_text(settings))
-    log = loop.run(n_steps, progress=bar.update if bar is not None else None,
-                   on_block=stream.send)
+    try:
+        log = loop.run(n_steps, progress=bar.update if bar is not None else None,
+                       on_block=stream.send)
+    except Reflex as reflex:
+        stream.add_metadata(REFLEX_RECORD, reflex.record())
+        counts = stream.close()
+        (out / "reflex.json").write_text(json.dumps({
+            "valid": False,
+            "reflex": {"reason": reflex.reason, "sample": reflex.sample, "t": reflex.t,
+                       "message": str(reflex)},
+            "run": {"scenario": sc.name, "duration_s": duration, "seed": seed,
+                    "wrench_source": settings.wrench_source, "samples": reflex.log.n,
+                    "messages": sum(counts.values())},
+        }, indent=2))
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
     t_loop = time.perf_counter() - t0
-    if bar is not None:
-        bar.close()
     counts = stream.close()
     t_total = time.perf_counter() - t0
     metrics = analyze_bag(out / "bag", out_dir=out)

@@ -68,6 +68,9 @@ ROSBAG2_RECORD = "rosbag2"
 #: Our run-configuration record and its key.
 CONFIG_RECORD = "sensorless_impedance"
 CONFIG_KEY = "config_yaml"
+#: The record of the reflex that stopped an experiment (reason, sample, t): such a bag ends
+#: where the run diverged and has no metrics (:class:`.reflex.Reflex`).
+REFLEX_RECORD = "reflex"
 #: libmcap's default chunk size [bytes], which rosbag2 uses.
 DEFAULT_CHUNK_SIZE = 768 * 1024
 

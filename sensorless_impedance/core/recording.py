@@ -73,6 +73,10 @@ class RunBagWriter:
                 if w is not None:
                     write(topic_w, wr.encode(t, w[i, :3], w[i, 3:]), t)
 
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        """An MCAP metadata record (e.g. the reflex that stopped the run)."""
+        self.bag.add_metadata(name, data)
+
     def close(self) -> dict[str, int]:
         self.bag.close()
         return dict(self.bag.counts)
@@ -99,7 +103,8 @@ def _read_exact(stream, n: int) -> bytes:
 
 def stream_main() -> int:
     """Child process of :class:`BagStream`: read the set-up and the blocks from stdin
-    (length-prefixed pickles), write them, and print the counts as one pickle on stdout."""
+    (length-prefixed pickles; a ``("metadata", name, data)`` tuple is a metadata record), write
+    them, and print the counts as one pickle on stdout."""
     stdin, stdout = sys.stdin.buffer, sys.stdout.buffer
     writer = None
     try:
@@ -110,6 +115,8 @@ def stream_main() -> int:
                 break
             if writer is None:
                 writer = RunBagWriter(*item)
+            elif isinstance(item, tuple) and item[0] == "metadata":
+                writer.add_metadata(*item[1:])
             else:
                 writer.write_rows(item)
         result = ("ok", writer.close() if writer is not None else {})
@@ -148,6 +155,10 @@ class BagStream:
         """Queue a block of rows (a RunLog block) for writing. It travels as a plain namespace
         of arrays, so the writer process imports no simulation code."""
         self._send(SimpleNamespace(**{f.name: getattr(rows, f.name) for f in fields(rows)}))
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        """Queue an MCAP metadata record (string keys and values) for the bag."""
+        self._send(("metadata", name, dict(data)))
 
     def close(self) -> dict[str, int]:
         """Wait for the writer; returns the counts per topic or raises what went wrong."""
