@@ -185,6 +185,10 @@ panda_sim:
     surface: false
     # height of the table's top in the base frame [m] (read-only)
     surface_height: 0.2
+    # largest force a simulated person applies at the TCP (norm of a scenario's pushes, overlapping ones summed, and of a /panda_sim/apply_wrench force; beyond it the scenario is refused, the message ignored): ISO/TS 15066's transient contact limit for hands and arms (2x 140-160 N), about the most one arm pushes [N] (read-only)
+    max_applied_force: 300.0
+    # largest torque about the TCP a simulated person applies (norm, as max_applied_force, for twists): max_applied_force at a 0.1 m lever arm of a hand on a hand-held TCP [Nm] (read-only)
+    max_applied_torque: 30.0
     # delivery of the 1 kHz streams: 'lockstep' (reliable, deep, transient-local queues; the plant steps only once the command and the observers' estimates of the sample are in, so a run is deterministic) or 'realtime' (best-effort keep-last; the plant steps at 1 kHz wall clock). Set the same mode on every node (read-only)
     mode: "lockstep"
     # the scripted operator: a scenario name (config/scenarios), a YAML file, or 'none' (no operator; push with /panda_sim/apply_wrench) (read-only)

@@ -20,6 +20,7 @@ from sensorless_impedance.core.safety import (
     JointStateGate,
     WrenchGate,
     WrenchRateLimiter,
+    applied_wrench_fault,
     command_fault,
     is_spd,
     joint_limit_fault,
@@ -186,6 +187,20 @@ def test_limit_wrench_scales_down_to_the_force_limit():
 PAPER_PID = ([1000.0, 1500.0, 1500.0, 1500.0, 400.0, 200.0, 150.0],
              [32.0, 40.0, 30.0, 45.0, 20.0, 20.0, 10.0],
              [15.0, 15.0, 20.0, 40.0, 40.0, 30.0, 40.0])
+
+
+def test_applied_wrench_fault_refuses_beyond_the_bounds_and_accepts_at_them():
+    at_bounds = np.array([180.0, 240.0, 0.0, 0.0, 18.0, 24.0])  # 300 N, 30 Nm
+    assert applied_wrench_fault(at_bounds, 300.0, 30.0) is None
+    assert applied_wrench_fault(at_bounds * [1, 1, 1, 0, 0, 0], 300.0, 30.0) is None
+    assert applied_wrench_fault(at_bounds + [0, 0, 1, 0, 0, 0], 300.0, 30.0) == \
+        "force 300 N is above max_applied_force 300 N"
+    assert applied_wrench_fault(at_bounds + [0, 0, 0, 1, 0, 0], 300.0, 30.0) == \
+        "torque 30.02 Nm is above max_applied_torque 30 Nm"
+    peer = np.array([2.8e-313, 5.0e228, 0.0, 0.0, 0.0, 0.0])  # what a peer once sent
+    assert applied_wrench_fault(peer, 300.0, 30.0) == \
+        "force 5e+228 N is above max_applied_force 300 N"
+    assert applied_wrench_fault(peer * np.inf, 300.0, 30.0).startswith("not 6 finite values")
 
 
 def test_pid_stability_check_passes_the_paper_gains_and_names_an_unstable_joint():
@@ -905,6 +920,51 @@ def test_joint_limit_reflex_brakes_reports_and_needs_recovery(limit, ros_context
     q = np.array([s[0] for s in states])
     np.testing.assert_allclose(q[-1], q0, atol=0.01)  # followed the commands back in
     assert np.all(q[:, 6] <= Q_MAX[6] + 2e-3)
+
+
+def _wrench_msg(h, frame="panda_link0"):
+    msg = WrenchStamped()
+    msg.header.frame_id = frame
+    f, m = msg.wrench.force, msg.wrench.torque
+    f.x, f.y, f.z, m.x, m.y, m.z = (float(v) for v in h)
+    return msg
+
+
+def test_apply_wrench_beyond_the_bounds_is_refused_and_the_previous_wrench_stays(
+        ros_context, executor, nodes):
+    """A wrench at the bounds (300 N, 30 Nm) is applied; then the peer's [2.8e-313, 5e228, ..]
+    N, 300.1 N and 30.1 Nm are refused with a warning naming the value, the bound and the
+    parameter: the plant goes on, every step with the wrench accepted before."""
+    n = 100
+    sim = PandaSim(context=ros_context, parameter_overrides=_params(
+        scenario="none", duration=n * DT, lockstep_observers=[""], gravity_compensation=True,
+        autostart=False))
+    accepted = np.array([180.0, 240.0, 0.0, 0.0, 18.0, 24.0])
+    refused = [np.array([2.8e-313, 5.0e228, 0.0, 0.0, 0.0, 0.0]),
+               np.array([0.0, 0.0, 300.1, 0.0, 0.0, 0.0]),
+               np.array([0.0, 0.0, 0.0, 0.0, 0.0, 30.1])]
+    warnings, applied, step = [], [], sim.plant.step
+    sim.log.warning = warnings.append
+    sim.plant.step = lambda tau, h: (applied.append(h.copy()), step(tau, h))
+    sim.joint_limits.check = lambda q, qd: None  # 300 N on an unheld arm: not this test's fault
+    controller = FaultyController(ros_context, lambda k: [0.0] * 7)
+    probe = Node("wrench_probe", context=ros_context)
+    pub = probe.create_publisher(WrenchStamped, Topics.APPLY_WRENCH, 10)
+    nodes.add(sim, controller, probe)
+    assert spin_until(executor, lambda: pub.get_subscription_count() > 0, timeout_s=10.0)
+    pub.publish(_wrench_msg(accepted))
+    assert spin_until(executor, lambda: sim.applied_from is not None, timeout_s=10.0)
+    for h in refused:
+        pub.publish(_wrench_msg(h))
+    assert spin_until(executor, lambda: sim.refused_wrenches == 3, timeout_s=10.0)
+    assert sim.last_wrench_refusal == "torque 30.1 Nm is above max_applied_torque 30 Nm"
+    assert warnings and warnings[0].startswith("apply_wrench [2.8e-313, 5e+228, ")
+    assert "force 5e+228 N is above max_applied_force 300 N" in warnings[0]
+    assert "the previous wrench stays" in warnings[0]
+    sim.start()
+    assert spin_until(executor, lambda: sim.done, timeout_s=60.0), f"stuck at {sim.k}"
+    np.testing.assert_array_equal(applied, np.tile(accepted, (n, 1)))
+    assert sim.applied_from == 0.0 and sim.reflex is None
 
 
 @pytest.mark.parametrize("bounded", [True, False])

@@ -192,6 +192,16 @@ PLANT_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("surface", False, "simulate a stiff horizontal table under the TCP", read_only=True),
     ParamSpec("surface_height", 0.2, "height of the table's top in the base frame [m]", -0.5, 1.5,
               read_only=True),
+    ParamSpec("max_applied_force", 300.0,
+              "largest force a simulated person applies at the TCP (norm of a scenario's pushes, "
+              "overlapping ones summed, and of a /panda_sim/apply_wrench force; beyond it the "
+              "scenario is refused, the message ignored): ISO/TS 15066's transient contact limit "
+              "for hands and arms (2x 140-160 N), about the most one arm pushes [N]",
+              1.0, 1e4, read_only=True),
+    ParamSpec("max_applied_torque", 30.0,
+              "largest torque about the TCP a simulated person applies (norm, as "
+              "max_applied_force, for twists): max_applied_force at a 0.1 m lever arm of a hand "
+              "on a hand-held TCP [Nm]", 0.1, 1e3, read_only=True),
 )
 
 SPECS: dict[str, tuple[ParamSpec, ...]] = {
@@ -303,6 +313,8 @@ class PlantConfig:
     gravity_compensation: bool
     surface: bool
     surface_height: float
+    max_applied_force: float
+    max_applied_torque: float
 
 
 _CONFIG_CLASSES = {

@@ -15,6 +15,8 @@
   limit reflexes.
 - :func:`plant_fault`: the check of the plant's state after every step (panda_sim and the
   ROS-free runner): MuJoCo's warnings, a non-finite state, the joint limits.
+- :func:`applied_wrench_fault`: a wrench a simulated person applies (finite, force and torque
+  norms within max_applied_force and max_applied_torque).
 """
 
 from __future__ import annotations
@@ -525,3 +527,19 @@ def plant_fault(plant, limits: JointLimitMonitor) -> str | None:
         return fault
     return limits.check(plant.q, plant.qd)
 
+
+
+def applied_wrench_fault(h: np.ndarray, max_force: float, max_torque: float) -> str | None:
+    """Why a wrench h = [f; mu] (6,) [N, Nm] that a simulated person would apply at the TCP is
+    refused, or None: not finite, a force norm above ``max_force`` [N] (the plant parameter
+    max_applied_force) or a torque norm above ``max_torque`` [Nm] (max_applied_torque). A
+    wrench at a bound is accepted."""
+    h = np.asarray(h, dtype=float)
+    if h.shape != (6,) or not np.all(np.isfinite(h)):
+        return f"not 6 finite values: {h.tolist()}"
+    f, mu = math.hypot(*h[:3]), math.hypot(*h[3:])  # no overflow of the squares (5e228 N)
+    if f > max_force:
+        return f"force {f:.4g} N is above max_applied_force {max_force:g} N"
+    if mu > max_torque:
+        return f"torque {mu:.4g} Nm is above max_applied_torque {max_torque:g} Nm"
+    return None

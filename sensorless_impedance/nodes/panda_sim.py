@@ -1,7 +1,10 @@
 """``panda_sim``: the MuJoCo Panda as "hardware" with a franka-like joint torque interface.
 
 Subscribes /effort_command (std_msgs/Float64MultiArray, 7 torques [Nm]) and
-/panda_sim/apply_wrench (geometry_msgs/WrenchStamped, base frame, at the TCP); publishes /clock
+/panda_sim/apply_wrench (geometry_msgs/WrenchStamped, base frame, at the TCP; added to the
+scenario's wrench; one in another frame, not finite, or with a force above
+``max_applied_force`` or a torque above ``max_applied_torque`` is refused with a throttled
+warning, and the wrench applied before stays); publishes /clock
 (unless ``publish_clock`` is false, realtime only), /joint_states (q [rad], qd [rad/s], effort =
 the torque applied over the last period [Nm]), the ground truth
 /panda_sim/external_joint_torques (JointState, effort = tau_ext [Nm], the torque the environment
@@ -71,7 +74,12 @@ from sensorless_impedance.core.conventions import (
 from sensorless_impedance.core.operator import ScriptedOperator, load_scenario
 from sensorless_impedance.core.params import make_config
 from sensorless_impedance.core.plant import PandaPlant
-from sensorless_impedance.core.safety import JointLimitMonitor, command_fault, plant_fault
+from sensorless_impedance.core.safety import (
+    JointLimitMonitor,
+    applied_wrench_fault,
+    command_fault,
+    plant_fault,
+)
 
 from . import qos
 from .parameters import ParameterSet, Settings
@@ -151,6 +159,11 @@ class PandaSim(Node):
         self._cmd_decoder = cdr.Float64MultiArrayDecoder(len(JOINT_NAMES))
         self._say_refused = Throttle()
         self._say_unexpected = Throttle()
+        self._say_wrench_refused = Throttle()
+        #: Messages of /panda_sim/apply_wrench refused (another frame, not finite, beyond
+        #: max_applied_force or max_applied_torque) and the last reason.
+        self.refused_wrenches = 0
+        self.last_wrench_refusal = ""
         self._h = np.zeros(6)
         self._applied = np.zeros(6)  # wrench from /panda_sim/apply_wrench [N, Nm]
         self._applied_until = -math.inf  # [s] of simulated time
@@ -309,15 +322,21 @@ class PandaSim(Node):
             self._maybe_step()
 
     def _on_apply_wrench(self, msg: WrenchStamped) -> None:
-        if msg.header.frame_id not in ("", BASE_FRAME):
-            self.log.warning(
-                f"apply_wrench refused: frame {msg.header.frame_id!r} is not {BASE_FRAME!r} "
-                "(the wrench must be in the base frame, at the TCP)")
-            return
         f, m = msg.wrench.force, msg.wrench.torque
         h = np.array([f.x, f.y, f.z, m.x, m.y, m.z])
-        if not np.all(np.isfinite(h)):
-            self.log.warning(f"apply_wrench refused: not finite: {h.tolist()}")
+        if msg.header.frame_id not in ("", BASE_FRAME):
+            reason = (f"frame {msg.header.frame_id!r} is not {BASE_FRAME!r} (the wrench must be "
+                      "in the base frame, at the TCP)")
+        else:
+            cfg = self.params.active.core
+            reason = applied_wrench_fault(h, cfg.max_applied_force, cfg.max_applied_torque)
+        if reason is not None:  # the wrench applied so far stays in force
+            self.refused_wrenches += 1
+            self.last_wrench_refusal = reason
+            if self._say_wrench_refused():
+                self.log.warning(f"apply_wrench {h.tolist()} [N, Nm] refused "
+                                 f"({self.refused_wrenches} so far, the previous wrench stays): "
+                                 f"{reason}")
             return
         duration = self.params.active.node["apply_wrench_duration"]
         self._applied[:] = h
