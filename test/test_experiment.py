@@ -115,6 +115,7 @@ def cli_run(tmp_path_factory):
 def test_cli_experiment_writes_bag_metrics_and_figures(cli_run):
     code, out = cli_run
     assert code == 0
+    assert not (out / "reflex.json").exists()  # the control of test_reflex.py's diverged run
     assert (out / "bag" / "metadata.yaml").is_file()
     _mcap_file(out / "bag")
     metrics = json.loads((out / "metrics.json").read_text())
