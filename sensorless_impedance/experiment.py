@@ -115,7 +115,8 @@ def run_experiment(scenario: str = "paper", *, duration: float | None = None, se
     out.mkdir(parents=True, exist_ok=True)
     _clear_previous(out)
 
-    operator = ScriptedOperator(sc)
+    operator = ScriptedOperator(sc, settings.plant.max_applied_force,
+                                settings.plant.max_applied_torque)
     reference = driver_for(sc, RobotModel(armature=settings.controller.armature))
     loop = ClosedLoop(settings, lambda t: operator.wrench(t).copy(), np.array(sc.initial_configuration),
                       reference=reference)

@@ -265,6 +265,28 @@ def test_cli_malformed_scenario_exits_2_naming_the_problem(tmp_path, capsys):
     assert str(path) in err and all(part in err for part in expected), err
 
 
+STRONG_PUSH = ("name: strong\nduration: 0.2\nevents:\n  - kind: push\n"
+               "    vector: [0.0, 0.0, -350.0]\n    start: 0.0\n    duration: 0.2\n"
+               "    ramp: 0.1\n")
+
+
+def test_cli_push_beyond_max_applied_force_exits_2_unless_the_bound_is_raised(tmp_path, capsys):
+    """A 350 N push: refused with the default bound (300 N) naming the file, line and field;
+    accepted with max_applied_force 400 N in the params file (the parameter decides)."""
+    scenario = tmp_path / "strong.yaml"
+    scenario.write_text(STRONG_PUSH)
+    args = ["experiment", "--scenario", str(scenario), "--duration", "0.05", "--no-progress"]
+    assert cli.main(args + ["--out", str(tmp_path / "refused")]) == 2
+    err = capsys.readouterr().err
+    assert f"{scenario}:5: events[0].vector: force 350 N is above max_applied_force 300 N" in err
+    assert not (tmp_path / "refused" / "bag").exists()
+    params = tmp_path / "params.yaml"
+    params.write_text("panda_sim:\n  ros__parameters:\n    max_applied_force: 400.0\n")
+    assert build_settings(params).plant.max_applied_force == 400.0
+    assert cli.main(args + ["--out", str(tmp_path / "run"), "--params-file", str(params)]) == 0
+    assert (tmp_path / "run" / "metrics.json").is_file()
+
+
 BAD_KP = [1000.0, 1500.0, 1500.0, 1500.0, 400.0, 200.0]  # 6 gains for 7 joints
 
 

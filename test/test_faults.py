@@ -5,6 +5,7 @@ observer where the fault is theirs to make."""
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -965,6 +966,19 @@ def test_apply_wrench_beyond_the_bounds_is_refused_and_the_previous_wrench_stays
     assert spin_until(executor, lambda: sim.done, timeout_s=60.0), f"stuck at {sim.k}"
     np.testing.assert_array_equal(applied, np.tile(accepted, (n, 1)))
     assert sim.applied_from == 0.0 and sim.reflex is None
+
+
+def test_panda_sim_refuses_a_scenario_beyond_the_wrench_bound(ros_context, tmp_path):
+    path = tmp_path / "strong.yaml"
+    path.write_text("name: strong\nduration: 2.0\nevents:\n  - kind: twist\n"
+                    "    vector: [0.0, 0.0, 31.0]\n    start: 0.5\n    duration: 1.0\n"
+                    "    ramp: 0.2\n")
+    with pytest.raises(ValueError, match=re.escape(f"{path}:5: events[0].vector: torque 31 Nm "
+                                                   "is above max_applied_torque 30 Nm")):
+        PandaSim(context=ros_context, parameter_overrides=_params(scenario=str(path)))
+    raised = PandaSim(context=ros_context, parameter_overrides=_params(  # the bound decides
+        scenario=str(path), max_applied_torque=31.0, autostart=False))
+    raised.destroy_node()
 
 
 @pytest.mark.parametrize("bounded", [True, False])

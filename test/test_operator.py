@@ -407,3 +407,70 @@ def test_push_hold_scenario():
     assert hold.t_end - hold.t_start == pytest.approx(3.0)
     assert np.linalg.norm(hold.wrench[:3]) == pytest.approx(20.0)
     np.testing.assert_array_equal(hold.wrench[3:], np.zeros(3))
+
+
+# --------------------------------------------------------------------------------------------------
+# Bounds on the simulated person's wrench (plant parameters max_applied_force, max_applied_torque)
+# --------------------------------------------------------------------------------------------------
+BOUNDED_TEXT = """
+name: bounded
+duration: 6.0
+events:
+  - kind: push
+    vector: [180.0, 240.0, 0.0]
+    start: 0.5
+    duration: 2.0
+    ramp: 0.3
+  - kind: twist
+    vector: [0.0, 18.0, 24.0]
+    start: 3.0
+    duration: 2.0
+    ramp: 0.3
+"""
+
+
+def test_wrench_at_the_bounds_is_accepted(tmp_path):
+    """Negative control of the refusals below: 300 N and 30 Nm (the defaults) exactly."""
+    op = ScriptedOperator(load_scenario(write(tmp_path, BOUNDED_TEXT)))
+    assert np.linalg.norm(op.wrench(1.5)[:3]) == 300.0
+    assert np.linalg.norm(op.wrench(4.0)[3:]) == 30.0
+
+
+@pytest.mark.parametrize(("old", "new", "expected"), [
+    ("[180.0, 240.0, 0.0]", "[180.0, 240.0, 1.0]",
+     ":5: events[0].vector: force 300 N is above max_applied_force 300 N"),
+    ("[0.0, 18.0, 24.0]", "[0.0, 18.0, 24.5]",
+     ":10: events[1].vector: torque 30.4 Nm is above max_applied_torque 30 Nm"),
+    ("[180.0, 240.0, 0.0]", "[2.8e-313, 5.0e+228, 0.0]",
+     ":5: events[0].vector: force 5e+228 N is above max_applied_force 300 N"),
+])
+def test_wrench_beyond_a_bound_is_refused_naming_file_line_and_field(tmp_path, old, new,
+                                                                     expected):
+    path = write(tmp_path, textwrap.dedent(BOUNDED_TEXT).replace(old, new))
+    scenario = load_scenario(path)  # a valid file: the operator, who applies it, bounds it
+    with pytest.raises(ValueError) as info:
+        ScriptedOperator(scenario)
+    assert str(info.value).startswith(f"{path}{expected}"), info.value
+
+
+def test_overlapping_pushes_are_bounded_together(tmp_path):
+    """200 N and 150 N pushes, each within the bound: where their flat tops overlap the force
+    is 350 N, refused naming the later event; apart (or with the bound raised) they pass."""
+    text = textwrap.dedent("""
+        name: overlap
+        duration: 7.0
+        events:
+          - {kind: push, vector: [0.0, 0.0, -200.0], start: 0.5, duration: 3.0, ramp: 0.3}
+          - {kind: push, vector: [0.0, 0.0, -150.0], start: 2.0, duration: 3.0, ramp: 0.3}
+    """)
+    scenario = load_scenario(write(tmp_path, text))
+    with pytest.raises(ValueError) as info:
+        ScriptedOperator(scenario)
+    message = str(info.value)
+    assert ":5: events[1].vector: with events[0] (overlapping events add up) the force " \
+           "reaches" in message, message
+    assert "above max_applied_force 300 N" in message
+    assert ScriptedOperator(scenario, max_force=350.0).wrench(2.5)[2] == -350.0
+    # The second ramps in while the first ramps out (complementary raised cosines): <= 200 N.
+    apart = load_scenario(write(tmp_path, text.replace("start: 2.0", "start: 3.2"), "b.yaml"))
+    assert np.abs(ScriptedOperator(apart).wrench_series(np.arange(0.0, 7.0, DT))).max() <= 200.0

@@ -24,6 +24,11 @@ point, in the base frame, so ``tau_ext = J(q)^T h`` (see :mod:`.conventions`). E
 contributes ``s(t) * vector`` with a C1 raised-cosine profile ``s``: 0 before ``start``, rising to 1
 over ``ramp``, 1 on the flat top, falling back to 0 over the last ``ramp`` of ``duration``. Events
 may overlap; their wrenches add up.
+
+A simulated person's wrench is bounded: :class:`ScriptedOperator` refuses a scenario whose force
+(pushes, overlapping ones summed) or torque (twists) exceeds the plant parameters
+``max_applied_force`` [N] or ``max_applied_torque`` [Nm] at any sample, with an error naming the
+file, the line and the event's ``vector``.
 """
 
 from __future__ import annotations
@@ -39,7 +44,8 @@ import numpy as np
 import yaml
 
 from . import reference
-from .conventions import N_JOINTS, Q_READY
+from .conventions import DT, N_JOINTS, Q_READY
+from .params import PLANT_SPECS, spec_defaults
 from .resources import scenario_path
 
 #: Event kind -> the slice of the wrench [f; mu] its vector fills.
@@ -100,6 +106,7 @@ class Scenario:
         joint_trajectory: a :class:`.reference.MultiSine` moving the equilibrium, or ``None``.
         equilibrium_moves: :class:`.reference.EquilibriumMoves` of the TCP equilibrium, or
             ``None`` (see :mod:`.reference`; the two cannot be combined).
+        lines: where each key is in the file (for later errors, e.g. a wrench bound), or None.
     """
 
     name: str
@@ -111,6 +118,7 @@ class Scenario:
     source: str = "<string>"
     joint_trajectory: Any = None
     equilibrium_moves: Any = None
+    lines: dict[tuple, int] | None = field(default=None, compare=False, hash=False, repr=False)
 
 
 class HoldInterval(NamedTuple):
@@ -292,7 +300,8 @@ def _parse(data: Any, check: _Checker) -> Scenario:
                                                               duration)
     return Scenario(name=name, description=description, duration=duration, events=events,
                     initial_configuration=q0, surface=surface, source=check.source,
-                    joint_trajectory=joint_trajectory, equilibrium_moves=equilibrium_moves)
+                    joint_trajectory=joint_trajectory, equilibrium_moves=equilibrium_moves,
+                    lines=check.lines or None)
 
 
 def parse_scenario(data: dict, source: str = "<string>") -> Scenario:
@@ -337,18 +346,31 @@ def load_scenario(name_or_path: str | os.PathLike) -> Scenario:
 # --------------------------------------------------------------------------------------------------
 # The operator
 # --------------------------------------------------------------------------------------------------
+_PLANT_DEFAULTS = spec_defaults(PLANT_SPECS)
+
+
 class ScriptedOperator:
     """The wrench of a scenario as a function of time.
 
     Args:
         scenario: a validated :class:`Scenario`.
+        max_force: the largest force norm the operator may apply [N] (the plant parameter
+            max_applied_force; default its default).
+        max_torque: the largest torque norm [Nm] (max_applied_torque).
+        dt: the plant's sample period, at which the bounds are checked [s].
+
+    Raises:
+        ValueError: the scenario's wrench is beyond a bound at a sample of the plant (every
+            ``dt``); the message names the file, the line and the event's vector.
 
     Attributes:
         scenario: the scenario.
         duration: its total run time [s].
     """
 
-    def __init__(self, scenario: Scenario):
+    def __init__(self, scenario: Scenario,
+                 max_force: float = _PLANT_DEFAULTS["max_applied_force"],
+                 max_torque: float = _PLANT_DEFAULTS["max_applied_torque"], dt: float = DT):
         self.scenario = scenario
         self.duration = scenario.duration
         events = scenario.events
@@ -359,6 +381,39 @@ class ScriptedOperator:
         self._vectors = np.array([e.wrench() for e in events]).reshape(len(events), 6)
         self._scratch = np.zeros(6)
         self._out = np.zeros(6)
+        self._check_bounds(max_force, max_torque, dt)
+
+    def _check_bounds(self, max_force: float, max_torque: float, dt: float) -> None:
+        """Each event's vector, then the sum of overlapping events at every sample k dt where
+        two or more are active (with :meth:`wrench_into`, the wrench the plant gets)."""
+        sc = self.scenario
+        check = _Checker(sc.source, sc.lines)
+        bounds = {"push": ("force", "N", "max_applied_force", max_force),
+                  "twist": ("torque", "Nm", "max_applied_torque", max_torque)}
+        for i, e in enumerate(sc.events):
+            what, unit, name, bound = bounds[e.kind]
+            norm = math.hypot(*e.vector)
+            if norm > bound:
+                raise check.error(("events", i, "vector"),
+                                  f"{what} {norm:.4g} {unit} is above {name} {bound:g} {unit}, "
+                                  "the most a simulated person applies")
+        if len(sc.events) < 2:
+            return
+        t = np.arange(int(round(sc.duration / dt)) + 1) * dt
+        active = (t >= np.array(self._start)[:, None]) & (t < np.array(self._end)[:, None])
+        h = np.zeros(6)
+        for k in np.flatnonzero(active.sum(axis=0) >= 2):
+            self.wrench_into(float(t[k]), h)
+            for (what, unit, name, bound), part in zip(bounds.values(), (h[:3], h[3:])):
+                norm = math.hypot(*part)
+                if norm > bound:
+                    on = np.flatnonzero(active[:, k])
+                    others = " and ".join(f"events[{j}]" for j in on[:-1])
+                    raise check.error(
+                        ("events", int(on[-1]), "vector"),
+                        f"with {others} (overlapping events add up) the {what} reaches "
+                        f"{norm:.4g} {unit} at t = {t[k]:.3f} s, above {name} {bound:g} {unit}, "
+                        "the most a simulated person applies")
 
     def _profile(self, i: int, t: float) -> float:
         """s_i(t) in [0, 1]; 0 outside [start, end)."""

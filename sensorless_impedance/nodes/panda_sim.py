@@ -114,7 +114,10 @@ class PandaSim(Node):
         self._publish_clock = opts["publish_clock"]
         name = opts["scenario"]
         self.scenario = None if name == "none" else load_scenario(name)
-        self._operator = ScriptedOperator(self.scenario) if self.scenario is not None else None
+        cfg = self.params.active.core
+        self._operator = (ScriptedOperator(self.scenario, cfg.max_applied_force,
+                                           cfg.max_applied_torque)
+                          if self.scenario is not None else None)
         q0 = np.array(self.scenario.initial_configuration if self.scenario else Q_READY)
         duration = opts["duration"] or (self.scenario.duration if self.scenario else math.inf)
         #: Samples of the run (None: until stopped).
