@@ -201,7 +201,8 @@ def test_applied_wrench_fault_refuses_beyond_the_bounds_and_accepts_at_them():
     peer = np.array([2.8e-313, 5.0e228, 0.0, 0.0, 0.0, 0.0])  # what a peer once sent
     assert applied_wrench_fault(peer, 300.0, 30.0) == \
         "force 5e+228 N is above max_applied_force 300 N"
-    assert applied_wrench_fault(peer * np.inf, 300.0, 30.0).startswith("not 6 finite values")
+    assert applied_wrench_fault(np.r_[np.nan, peer[1:]], 300.0, 30.0).startswith(
+        "not 6 finite values")
 
 
 def test_pid_stability_check_passes_the_paper_gains_and_names_an_unstable_joint():
