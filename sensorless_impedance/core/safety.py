@@ -13,6 +13,10 @@
   wrench the impedance law yields to.
 - :func:`joint_limit_fault`, :class:`JointLimitMonitor`: the plant's joint position and velocity
   limit reflexes.
+- :func:`plant_fault`: the check of the plant's state after every step (panda_sim and the
+  ROS-free runner): MuJoCo's warnings, a non-finite state, the joint limits.
+- :func:`applied_wrench_fault`: a wrench a simulated person applies (finite, force and torque
+  norms within max_applied_force and max_applied_torque).
 """
 
 from __future__ import annotations
@@ -504,3 +508,38 @@ def joint_limit_fault(q: np.ndarray, qd: np.ndarray, margin: float = 0.0) -> str
     joint_velocity_violation): the check of a fresh :class:`JointLimitMonitor`, which panda_sim
     runs every sample."""
     return JointLimitMonitor(margin).check(q, qd)
+
+
+def plant_fault(plant, limits: JointLimitMonitor) -> str | None:
+    """Why the plant's state after a step ends normal operation, or None; the check panda_sim
+    (which then brakes) and the ROS-free runner (which then stops: :class:`.reflex.Reflex`)
+    both run after every step, so both give the same reason:
+
+    - ``simulation_unstable: ...``: a MuJoCo warning such as mjWARN_BADQACC (the simulation
+      diverged, MuJoCo reset its state) or a non-finite state
+      (:meth:`.plant.PandaPlant.simulation_fault`), checked first: the state MuJoCo reset to
+      would otherwise read as a joint limit violation;
+    - ``joint_position_limits_violation: ...`` or ``joint_velocity_violation: ...`` of
+      ``limits`` (:meth:`JointLimitMonitor.check`) on the true state (plant.q, plant.qd).
+    """
+    fault = plant.simulation_fault()
+    if fault is not None:
+        return fault
+    return limits.check(plant.q, plant.qd)
+
+
+
+def applied_wrench_fault(h: np.ndarray, max_force: float, max_torque: float) -> str | None:
+    """Why a wrench h = [f; mu] (6,) [N, Nm] that a simulated person would apply at the TCP is
+    refused, or None: not finite, a force norm above ``max_force`` [N] (the plant parameter
+    max_applied_force) or a torque norm above ``max_torque`` [Nm] (max_applied_torque). A
+    wrench at a bound is accepted."""
+    h = np.asarray(h, dtype=float)
+    if h.shape != (6,) or not np.all(np.isfinite(h)):
+        return f"not 6 finite values: {h.tolist()}"
+    f, mu = math.hypot(*h[:3]), math.hypot(*h[3:])  # no overflow of the squares (5e228 N)
+    if f > max_force:
+        return f"force {f:.4g} N is above max_applied_force {max_force:g} N"
+    if mu > max_torque:
+        return f"torque {mu:.4g} Nm is above max_applied_torque {max_torque:g} Nm"
+    return None
