@@ -79,6 +79,17 @@ class WrenchConditioner:
         self.reduced = True
         return C @ h
 
+    def clik_damping(self, floor: float) -> float:
+        """Damping lambda [-] of the CLIK's pseudo-inverse for the last J: ``floor`` while J is
+        regular, rising to sqrt(floor^2 + threshold^2) at the singularity as
+        lambda^2 = floor^2 + threshold^2 (1 - (s_min / threshold)^2) (damped least squares with
+        a variable factor): the CLIK then asks no large joint velocities along the directions
+        the arm can hardly move in."""
+        if not self.reduced:
+            return floor
+        s0 = self.sigma_threshold
+        return float(np.sqrt(floor * floor + s0 * s0 * max(0.0, 1.0 - (self.sigma_min / s0) ** 2)))
+
     def status(self) -> str:
         """Why compliance is reduced ('' when it is not)."""
         if not self.reduced:
@@ -94,7 +105,8 @@ class ImpedanceController:
 
     The wrench is conditioned first (:class:`WrenchConditioner`, J at the reference q_d of the
     last sample, the configuration the CLIK inverts): where the TCP Jacobian is near singular the
-    impedance yields less, and ``conditioner.status()`` says so."""
+    impedance yields less, the CLIK's pseudo-inverse is damped more
+    (:meth:`WrenchConditioner.clik_damping`), and ``conditioner.status()`` says so."""
 
     def __init__(self, model: RobotModel, config: ControllerConfig, dt: float):
         self.model = model
@@ -132,7 +144,8 @@ class ImpedanceController:
         imp = self.impedance
         J = self.model.jacobian(self.position.q_d)
         imp.step(self.conditioner(J, h_ext), self.dt)
-        return self.position.step(q, qd, imp.p_c, imp.R_c, imp.twist)
+        lam = self.conditioner.clik_damping(self.config.pinv_damping)
+        return self.position.step(q, qd, imp.p_c, imp.R_c, imp.twist, J=J, damping=lam)
 
     def reference(self) -> np.ndarray:
         return self.position.reference()

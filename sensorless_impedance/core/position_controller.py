@@ -87,18 +87,22 @@ class PositionController:
         return self.ref.copy()
 
     def step(self, q: np.ndarray, qd: np.ndarray, p_c: np.ndarray, R_c: np.ndarray,
-             twist_c: np.ndarray) -> np.ndarray:
-        """Joint torque command (7,) [Nm] for the measured (q, qd) and compliant pose/twist."""
+             twist_c: np.ndarray, J: np.ndarray | None = None,
+             damping: float | None = None) -> np.ndarray:
+        """Joint torque command (7,) [Nm] for the measured (q, qd) and compliant pose/twist.
+        ``J``: the TCP Jacobian at q_d if already computed; ``damping``: the pseudo-inverse's
+        lambda for this sample (default the config's ``pinv_damping``)."""
         c = self.config
         m = self.model
         p, R = m.forward_kinematics(q)
         #: TCP pose of the measured q (base frame) of the last step: for the node's current_pose.
         self.p_meas, self.R_meas = p, R
-        J = m.jacobian(self.ref[N_JOINTS:2 * N_JOINTS])
+        if J is None:
+            J = m.jacobian(self.ref[N_JOINTS:2 * N_JOINTS])
         B = m.mass_matrix(q)
+        lam = c.pinv_damping if damping is None else damping
         kernels.clik_pid(self.ref, self.meas, q, qd, p_c, R_c, twist_c, p, R, J, B, self._gains,
-                         c.k_pc, c.k_null, self.q_null, c.pinv_damping, self.dt, self.e_pc,
-                         self.tau_pid)
+                         c.k_pc, c.k_null, self.q_null, lam, self.dt, self.e_pc, self.tau_pid)
         tau = self.tau_pid + m.nonlinear_effects(q, qd)
         if not c.compensate_gravity:
             tau -= m.gravity(q)

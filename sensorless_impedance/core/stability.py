@@ -41,7 +41,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pinocchio as pin
 
-from .controller import jacobian_transpose_pinv, wrench_conditioning
+from .controller import WrenchConditioner, jacobian_transpose_pinv, wrench_conditioning
 from .conventions import DT, N_JOINTS, Q_MAX, Q_MIN
 from .ekf import PaperEKF
 from .ekf_commanded import CommandedTorqueEKF
@@ -311,7 +311,9 @@ class LoopModel:
         twist = rot @ xid
         e_pc = rot @ xi - J @ y_q
         v_null = -c.k_null * X(sqd_)
-        JJt = J @ J.T + c.pinv_damping ** 2 * np.eye(6)
+        cond = WrenchConditioner(c.wrench_sigma_threshold)
+        cond(J, np.zeros(6))
+        JJt = J @ J.T + cond.clik_damping(c.pinv_damping) ** 2 * np.eye(6)
         Jpinv = J.T @ np.linalg.inv(JJt)
         qd_d = Jpinv @ (twist + c.k_pc * e_pc - J @ v_null) + v_null
         q_d = X(sqd_) + dt * qd_d
@@ -367,7 +369,7 @@ class LoopModel:
         Bu[:N] = dt * np.hstack([np.diag(c.kd), np.diag(c.kp), np.diag(c.ki)])
         Bu[N:2 * N] = dt * Bu[:N]
         Bu[2 * N:3 * N] = dt * Bu[N:2 * N]
-        K = steady_kalman_gain(F, F[:, 3 * N:], ekf._torque_var, ekf._q_diag, ekf._r_diag)
+        K = steady_kalman_gain(F, ekf.noise_input(F), ekf.noise_var, ekf._q_diag, ekf._r_diag)
         return F, Bu, K
 
     def _commanded_ekf(self, q0, Binv, Gq):
@@ -378,7 +380,7 @@ class LoopModel:
         Bu = np.zeros((3 * N, N))
         Bu[:N] = dt * Binv
         Bu[N:2 * N] = dt * Bu[:N]
-        K = steady_kalman_gain(F, F[:, 2 * N:], ekf._torque_var, ekf._q_diag, ekf._r_diag)
+        K = steady_kalman_gain(F, ekf.noise_input(F), ekf.noise_var, ekf._q_diag, ekf._r_diag)
         return F, Bu, K
 
     # --- analysis --------------------------------------------------------------------------
