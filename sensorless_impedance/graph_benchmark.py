@@ -129,15 +129,10 @@ def plant_figures(plant) -> dict:
     }
 
 
-def loop_figures(plant, controller) -> dict:
-    """State-to-command and observer latencies, and the late cycles, from the plant's and the
-    controller's files.
-
-    Cycle k (the plant's tick that steps [t_k, t_k+1]) is on time iff the command the controller
-    computed from joint state k was received before that tick; otherwise the plant applied an
-    older command (it holds the last one), as a Panda counts a command whose message id is not
-    the current state's. Counted from the first answered joint state on.
-    """
+def _answers(plant, controller):
+    """Pair each command with its receipt: (k, got, r, pub), where k[i] is the joint state the
+    i-th command answers, got[i] whether it was received (within _LOST_NS) and r[i] when, and
+    pub[k] the publication time of joint state k (-1 where unknown)."""
     pub = _publication_times(plant["js_pub"])
     recv = np.sort(plant["cmd_recv"][:, 1])
     cmd = controller["cmd_pub"]
@@ -151,8 +146,18 @@ def loop_figures(plant, controller) -> dict:
     got[:-1] &= i[1:] != i[:-1]
     r = recv[np.minimum(i, recv.size - 1)]
     got &= (r - t_cmd < _LOST_NS) & (pub[k] >= 0)
-    latency = r[got] - pub[k[got]]
-    # On time: the answer to joint state k in before tick k.
+    return k, got, r, pub
+
+
+def cycle_on_time(plant, controller) -> tuple[np.ndarray, np.ndarray]:
+    """(tick times [ns], on time) of every cycle from the first answered joint state on.
+
+    Cycle k (the plant's tick that steps [t_k, t_k+1]) is on time iff the command the controller
+    computed from joint state k was received before that tick; otherwise the plant applied an
+    older command (it holds the last one), as a Panda counts a command whose message id is not
+    the current state's. ``~on_time`` are the late cycles.
+    """
+    k, got, r, _ = _answers(plant, controller)
     tick = _publication_times(plant["tick"])  # tick[k] = time of the tick stepping [k, k+1]
     received = np.full(tick.size, np.iinfo(np.int64).max)
     kk = k[got]
@@ -161,7 +166,17 @@ def loop_figures(plant, controller) -> dict:
     ticked = np.flatnonzero(tick >= 0)
     on_time = received[ticked] < tick[ticked]
     answered = np.flatnonzero(on_time)
-    s = _success_figures(on_time[answered[0]:] if answered.size else np.zeros(0, bool))
+    start = answered[0] if answered.size else ticked.size
+    return tick[ticked][start:], on_time[start:]
+
+
+def loop_figures(plant, controller) -> dict:
+    """State-to-command and observer latencies, and the late cycles (:func:`cycle_on_time`),
+    from the plant's and the controller's files."""
+    k, got, r, pub = _answers(plant, controller)
+    latency = r[got] - pub[k[got]]
+    _, on_time = cycle_on_time(plant, controller)
+    s = _success_figures(on_time)
     w = controller["wrench_recv"]
     wk = w[:, 0] // NS_PER_SAMPLE
     _, first = np.unique(wk, return_index=True)  # the first receipt of each stamp
