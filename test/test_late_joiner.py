@@ -1,11 +1,13 @@
 """A participant joining a running realtime graph does not trip a reflex of the plant.
 
 The graph runs as three processes (the installed console scripts, as ``ros2 run`` starts them,
-and as the graph benchmark runs them): panda_sim (``mode: realtime``, no operator: the arm holds its pose),
-impedance_controller and ekf_observer, each at the benchmark's SCHED_FIFO priority
-(``SENSORLESS_IMPEDANCE_REALTIME``), on the wall clock. Separate processes, not one executor in
-the test's process: discovery then runs between participants as it does for a user, and what a
-joining participant costs the loop is paid by the loop's own processes, not by the test's.
+and as the graph benchmark runs them): panda_sim (``mode: realtime``, no operator: the arm
+holds its pose), impedance_controller and ekf_observer, on the wall clock, each at the
+benchmark's SCHED_FIFO priority (``SENSORLESS_IMPEDANCE_REALTIME``: on a shared 2-core machine
+the loop would otherwise lose its cycles to whatever else runs, which is not what this test is
+about). Separate processes, not one executor in the test's process: discovery then runs between
+participants as it does for a user, and what a joining participant costs the loop is paid by
+the loop's own processes, not by the test's.
 
 Ten times in a row a new participant joins and leaves, as ``ros2 topic echo /joint_states`` or a
 monitoring tool would: its own rclpy Context, a node that subscribes /joint_states and creates a
@@ -88,8 +90,8 @@ def realtime_graph(monitor, tmp_path):
         "impedance_controller": [*params, *wall_clock, "-p", f"stats_file:={ctrl_stats}"],
         # No operator: the arm holds its pose under the impedance law, so a reflex can only
         # come from the loop itself; until stopped by the test.
-        "panda_sim": [*params, "-p", "mode:=realtime", "-p", "scenario:=none", "-p", f"stats_file:={plant_stats}",
-                      "-p", "publish_clock:=false", "-p", "autostart_subscribers:=2",
+        "panda_sim": [*params, "-p", "mode:=realtime", "-p", "scenario:=none",
+                      "-p", f"stats_file:={plant_stats}", "-p", "publish_clock:=false", "-p", "autostart_subscribers:=2",
                       "-p", "autostart_delay:=1.0"],
     }
     procs: dict[str, subprocess.Popen] = {}
