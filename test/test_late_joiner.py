@@ -91,8 +91,8 @@ def realtime_graph(monitor, tmp_path):
         # No operator: the arm holds its pose under the impedance law, so a reflex can only
         # come from the loop itself; until stopped by the test.
         "panda_sim": [*params, "-p", "mode:=realtime", "-p", "scenario:=none",
-                      "-p", f"stats_file:={plant_stats}", "-p", "publish_clock:=false", "-p", "autostart_subscribers:=2",
-                      "-p", "autostart_delay:=1.0"],
+                      "-p", f"stats_file:={plant_stats}", "-p", "publish_clock:=false",
+                      "-p", "autostart_subscribers:=2", "-p", "autostart_delay:=1.0"],
     }
     procs: dict[str, subprocess.Popen] = {}
     for name, args in argv.items():
