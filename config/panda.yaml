@@ -14,13 +14,13 @@ impedance_controller:
     # impedance damping ratio h per axis, D = 2 h sqrt(M K) [-]
     damping_ratio: [1.0, 1.0, 1.0, 1.0, 1.0, 1.0]
     # joint PID proportional gains Kp [1/s^2], accelerations: the torque is B(q) (Kp e + Kd e_dot + Ki int e)
-    kp: [1900.0, 970.0, 1500.0, 1600.0, 9200.0, 3700.0, 22000.0]
+    kp: [400.0, 400.0, 400.0, 400.0, 9200.0, 3700.0, 22000.0]
     # joint PID derivative gains Kd [1/s] (dt Kd < 1 keeps a joint stable with its command one sample late)
-    kd: [60.0, 26.0, 30.0, 47.0, 230.0, 370.0, 370.0]
+    kd: [40.0, 40.0, 40.0, 40.0, 230.0, 370.0, 370.0]
     # joint PID integral gains Ki [1/s^3]
-    ki: [28.0, 10.0, 20.0, 42.0, 920.0, 550.0, 6000.0]
-    # CLIK gain K_pc on the pose error x_imp - x(q_measured) [1/s]; >~60 destabilises the loop at 1 kHz
-    k_pc: 20.0
+    ki: [8.0, 8.0, 8.0, 8.0, 920.0, 550.0, 6000.0]
+    # CLIK gain K_pc on the pose error x_imp - x(q_measured) [1/s]; the loop's margin with it is checked against core/stability.py at run time
+    k_pc: 5.0
     # null-space gain pulling q_d to the start configuration [1/s]
     k_null: 1.0
     # smallest singular value of the TCP Jacobian [-] below which the wrench the impedance yields to is scaled down along the near-singular directions (by (s_i / threshold)^2, see core/controller.py); 0 turns the conditioning off
@@ -68,7 +68,7 @@ ekf_observer:
   ros__parameters:
     # take the time from the plant's /clock (rclpy's default: false)
     use_sim_time: true
-    # variance per step of the unmodelled joint torque [Nm^2], entering the state through d f / d tau (dt B(q)^-1 on qd). Default: 2% of the PID's torque response to the default measurement noise at the ready pose, b^2 (Kp^2 sigma_q^2 + Kd^2 sigma_qd^2) with b the diagonal of B(q_ready)
+    # variance per step of the unmodelled joint torque [Nm^2], entering the state through d f / d tau (dt B(q)^-1 on qd). Default: about 2% of a joint PID's torque response to the default measurement noise, Kp^2 sigma_q^2 + Kd^2 sigma_qd^2 in joint-torque gains (the paper's on joints 1-4, the defaults at the ready pose's inertia on 5-7)
     process_noise_torque: [0.00022, 0.00048, 0.00046, 0.0005, 3.4e-05, 1.6e-05, 4.6e-06]
     # Q block of qd: variance per 1 ms step [(rad/s)^2]
     process_noise_velocity: [1.0e-10, 1.0e-10, 1.0e-10, 1.0e-10, 1.0e-10, 1.0e-10, 1.0e-10]
@@ -77,7 +77,7 @@ ekf_observer:
     # Q block of int q: variance per step [(rad s)^2]
     process_noise_integral: [1.0e-16, 1.0e-16, 1.0e-16, 1.0e-16, 1.0e-16, 1.0e-16, 1.0e-16]
     # Q block of tau_ext (random walk): variance per step [Nm^2]
-    process_noise_tau_ext: [0.0008, 0.0015, 0.0008, 0.0008, 0.0003, 0.0003, 0.0003]
+    process_noise_tau_ext: [0.0008, 0.005, 0.0008, 0.0008, 0.0003, 0.0003, 0.0003]
     # R block of measured qd: variance [(rad/s)^2]
     measurement_noise_velocity: [1.0e-06, 1.0e-06, 1.0e-06, 1.0e-06, 1.0e-06, 1.0e-06, 1.0e-06]
     # R block of measured q: variance [rad^2]

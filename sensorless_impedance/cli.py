@@ -28,6 +28,19 @@ from .core.reflex import Reflex
 EXIT_REFLEX = 3
 
 
+def _configuration(text: str | None):
+    """``--q`` as 7 floats [rad] (spaces or commas between them), or None."""
+    if text is None:
+        return None
+    try:
+        q = [float(v) for v in text.replace(",", " ").split()]
+    except ValueError:
+        raise ValueError(f"--q: expected 7 joint positions [rad], got {text!r}") from None
+    if len(q) != 7:
+        raise ValueError(f"--q: expected 7 joint positions [rad], got {len(q)}: {text!r}")
+    return q
+
+
 def _cmd_experiment(args) -> int:
     from .analysis import format_table
     from .experiment import run_experiment
@@ -36,7 +49,8 @@ def _cmd_experiment(args) -> int:
         metrics = run_experiment(args.scenario, duration=args.duration, seed=args.seed,
                                  out_dir=args.out, params_file=args.params_file,
                                  wrench_source=args.wrench_source, progress=not args.no_progress,
-                                 calibration=args.calibration, render_dir=args.render)
+                                 calibration=args.calibration, render_dir=args.render,
+                                 initial_configuration=_configuration(args.q))
     except Reflex as reflex:
         print(f"sensorless-impedance experiment: reflex: {reflex}; run stopped",
               file=sys.stderr)
@@ -45,6 +59,11 @@ def _cmd_experiment(args) -> int:
               f"{args.out}/reflex.json; no metrics or figures", file=sys.stderr)
         return EXIT_REFLEX
     print(format_table(metrics))
+    if not metrics["run"]["regular_workspace"]:
+        print("\nnote: the initial configuration is outside the regular workspace (joint limits "
+              "less 0.1 rad, no self-collision, Jacobian's smallest singular value >= 0.03); "
+              "the loop's margin holds there only where `sensorless-impedance stability --q` "
+              "says so")
     if "interaction" in metrics:
         from .interaction import format_interaction
 
@@ -135,13 +154,7 @@ def _cmd_stability(args) -> int:
     from .stability_report import format_stability, stability_report
 
     observers = OBSERVERS if args.observer == "all" else (args.observer,)
-    q = None
-    if args.q is not None:
-        try:
-            q = [float(v) for v in args.q.replace(",", " ").split()]
-        except ValueError:
-            raise ValueError(f"--q: expected 7 joint positions [rad], got {args.q!r}") from None
-    report = stability_report(q=q, sample=args.sample, seed=args.seed,
+    report = stability_report(q=_configuration(args.q), sample=args.sample, seed=args.seed,
                               params_file=args.params_file, observers=observers,
                               figure=args.figure, progress=not args.no_progress and not args.json)
     print(json.dumps(report, indent=2) if args.json else format_stability(report))
@@ -163,6 +176,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--scenario", default="paper", help="scenario name (config/scenarios) or YAML file")
     e.add_argument("--duration", type=float, default=None, help="[s] (default: the scenario's)")
     e.add_argument("--seed", type=int, default=0, help="measurement-noise seed")
+    e.add_argument("--q", default=None, metavar="Q",
+                   help="start from these 7 joint positions [rad] instead of the scenario's, "
+                        "e.g. with --scenario workspace")
     e.add_argument("--out", default="results", help="output folder (default: results)")
     e.add_argument("--params-file", default=None, help="ROS params file (default: config/panda.yaml)")
     e.add_argument("--wrench-source", default="ekf",

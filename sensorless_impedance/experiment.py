@@ -8,6 +8,7 @@ reflex and a ``reflex`` metadata record (which ``analyze`` refuses), and ``refle
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import time
@@ -66,6 +67,31 @@ def build_settings(params_file: str | Path | None = None, *, seed: int | None = 
     )
 
 
+def check_configuration(q) -> tuple[float, ...]:
+    """q as 7 floats [rad] within the joint limits; ValueError naming what is wrong."""
+    from .core.conventions import JOINT_NAMES, Q_MAX, Q_MIN
+
+    try:
+        values = [float(v) for v in q]
+    except (TypeError, ValueError):
+        raise ValueError(f"initial configuration: expected 7 numbers [rad], got {q!r}") from None
+    if len(values) != 7 or not all(np.isfinite(values)):
+        raise ValueError(f"initial configuration: expected 7 finite joint positions [rad], "
+                         f"got {values}")
+    for i, v in enumerate(values):
+        if not Q_MIN[i] <= v <= Q_MAX[i]:
+            raise ValueError(f"initial configuration: {JOINT_NAMES[i]} at {v} rad is outside "
+                             f"its limits [{Q_MIN[i]}, {Q_MAX[i]}]")
+    return tuple(values)
+
+
+def regular_configuration(q) -> bool:
+    """Whether q is in the regular workspace (:class:`.core.stability.WorkspaceSampler`)."""
+    from .core.stability import WorkspaceSampler
+
+    return WorkspaceSampler().regular(np.asarray(q, dtype=float))
+
+
 def _clear_previous(out: Path) -> None:
     """Remove what a previous experiment wrote to ``out`` (its bag, metrics, reflex record and
     figures), so that nothing of it is read as this run's result."""
@@ -84,14 +110,17 @@ def run_experiment(scenario: str = "paper", *, duration: float | None = None, se
                    out_dir: str | Path = "results", params_file: str | Path | None = None,
                    wrench_source: str = "ekf", progress: bool = True,
                    calibration: str | Path | None = None, plant_overrides: dict | None = None,
-                   render_dir: str | Path | None = None, settings: RunSettings | None = None
-                   ) -> dict:
+                   render_dir: str | Path | None = None, settings: RunSettings | None = None,
+                   initial_configuration=None) -> dict:
     """Run the closed loop on a scenario, write DIR/bag, DIR/metrics.json and the figures.
 
     ``calibration``: a calibration file for every observer; ``plant_overrides``: plant
     parameters (mismatch knobs); ``settings``: use these instead of building them from the
     params file (then params_file, wrench_source, calibration and plant_overrides are unused);
-    ``render_dir``: also render PNG frames and a GIF of the run there (:mod:`.render`).
+    ``render_dir``: also render PNG frames and a GIF of the run there (:mod:`.render`);
+    ``initial_configuration``: (7,) [rad] to start from instead of the scenario's (any
+    configuration within the joint limits; ``metrics["run"]["regular_workspace"]`` says whether
+    it is in the regular workspace of :mod:`.core.stability`, where the loop has its margin).
     Scenarios with a surface get ``metrics["interaction"]`` (:mod:`.interaction`).
 
     Returns the metrics dict, with ``run`` timing figures added.
@@ -103,6 +132,9 @@ def run_experiment(scenario: str = "paper", *, duration: float | None = None, se
     from .analysis import analyze_bag
 
     sc = load_scenario(scenario)
+    if initial_configuration is not None:
+        sc = dataclasses.replace(sc, initial_configuration=check_configuration(
+            initial_configuration))
     if settings is None:
         settings = build_settings(params_file, seed=seed, wrench_source=wrench_source,
                                   scenario=sc, calibration=calibration,
@@ -159,6 +191,8 @@ def run_experiment(scenario: str = "paper", *, duration: float | None = None, se
         metrics["render"] = render_run(settings.plant, log.stamp_ns, log.q_true, render_dir)
     metrics["run"] = {
         "scenario": sc.name,
+        "initial_configuration": [float(v) for v in sc.initial_configuration],
+        "regular_workspace": regular_configuration(sc.initial_configuration),
         "duration_s": duration,
         "seed": seed,
         "wrench_source": settings.wrench_source,

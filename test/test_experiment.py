@@ -287,6 +287,29 @@ def test_cli_push_beyond_max_applied_force_exits_2_unless_the_bound_is_raised(tm
     assert (tmp_path / "run" / "metrics.json").is_file()
 
 
+def test_cli_experiment_starts_from_the_given_configuration(tmp_path, capsys):
+    """--q: the run starts there (the bag's first joint state, the metrics), says whether it is
+    in the regular workspace, and a configuration outside the joint limits exits 2 naming the
+    joint."""
+    import json
+
+    q = [0.5, -0.3, 0.2, -2.0, 0.1, 1.8, 0.7]
+    out = tmp_path / "run"
+    args = ["experiment", "--scenario", "workspace", "--duration", "0.05", "--no-progress"]
+    assert cli.main(args + ["--out", str(out), "--q", " ".join(map(str, q))]) == 0
+    run = json.loads((out / "metrics.json").read_text())["run"]
+    assert run["initial_configuration"] == q and run["regular_workspace"] is True
+    assert "outside the regular workspace" not in capsys.readouterr().out
+    stretched = [0.0, 0.0, 0.0, -0.08, 0.0, 0.1, 0.0]  # elbow straight: singular, near a limit
+    assert cli.main(args + ["--out", str(tmp_path / "s"), "--q", ",".join(map(str, stretched))]) == 0
+    assert "outside the regular workspace" in capsys.readouterr().out
+    bad = [0.0, 0.0, 0.0, 0.5, 0.0, 1.0, 0.0]  # joint 4 above its -0.0698 rad limit
+    assert cli.main(args + ["--out", str(tmp_path / "b"), "--q", " ".join(map(str, bad))]) == 2
+    assert "panda_joint4 at 0.5 rad is outside its limits" in capsys.readouterr().err
+    assert cli.main(args + ["--out", str(tmp_path / "c"), "--q", "1 2 3"]) == 2
+    assert "--q: expected 7 joint positions" in capsys.readouterr().err
+
+
 BAD_KP = [1000.0, 1500.0, 1500.0, 1500.0, 400.0, 200.0]  # 6 gains for 7 joints
 
 

@@ -803,6 +803,82 @@ def test_unstable_pid_gains_are_refused_at_run_time_naming_the_joint(ros_context
     assert future.result().results[0].successful
 
 
+def _publish_joint_state(node, pub, q, k=1):
+    msg = JointState()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = 0, int(k * 1e6)
+    msg.name = list(JOINT_NAMES)
+    msg.position = [float(v) for v in q]
+    msg.velocity = [0.0] * 7
+    msg.effort = [0.0] * 7
+    pub.publish(msg)
+
+
+def test_a_gain_change_without_margin_is_refused_by_the_node(ros_context, executor, nodes):
+    """With the arm's configuration known (one joint state), kd 900 1/s on every joint passes each
+    joint's own check but leaves the whole loop without its delay margin there: refused with the
+    margin; the old value stays, and a change with margin is accepted."""
+    from rclpy.parameter_client import AsyncParameterClient
+
+    controller = ImpedanceControllerNode(context=ros_context,
+                                         parameter_overrides=_params(wrench_topic=""))
+    probe = Node("margin_probe", context=ros_context)
+    nodes.add(controller, probe)
+    pub = probe.create_publisher(JointState, Topics.JOINT_STATES, STREAM)
+    client = AsyncParameterClient(probe, "impedance_controller")
+    assert spin_until(executor, client.services_are_ready, timeout_s=10.0)
+    assert spin_until(executor, lambda: pub.get_subscription_count() > 0, timeout_s=10.0)
+    _publish_joint_state(probe, pub, Q_READY)
+    assert spin_until(executor, lambda: controller.q_now is not None, timeout_s=10.0)
+    kd = [float(v) for v in DEFAULT_PID[1]]
+    future = client.set_parameters([Parameter("kd", value=[900.0] * 7)])
+    assert spin_until(executor, future.done, timeout_s=30.0)
+    result = future.result().results[0]
+    assert not result.successful
+    assert re.search(r"delay margin [01] sample\(s\) \(required 2\)", result.reason), result.reason
+    assert list(controller.get_parameter("kd").value) == kd
+    future = client.set_parameters([Parameter("kd", value=kd[:6] + [300.0])])
+    assert spin_until(executor, future.done, timeout_s=30.0)
+    assert future.result().results[0].successful
+
+
+def test_the_controller_node_reports_reduced_compliance(ros_context, executor, nodes):
+    """A joint state near a singularity: the controller says compliance is reduced, in its log
+    and on /impedance_controller/status (WARN with the smallest singular value); at the ready pose
+    it is full (OK) again."""
+    from diagnostic_msgs.msg import DiagnosticStatus
+
+    from sensorless_impedance.core.stability import WorkspaceSampler
+
+    sampler = WorkspaceSampler()
+    rng = np.random.default_rng(3)
+    while True:
+        q = sampler.low + (sampler.high - sampler.low) * rng.random(7)
+        if 0.002 < sampler.sigma(q) < 0.02 and not sampler.self_collision(q):
+            break
+    controller = ImpedanceControllerNode(context=ros_context,
+                                         parameter_overrides=_params(wrench_topic=""))
+    probe = Node("status_probe", context=ros_context)
+    nodes.add(controller, probe)
+    statuses = []
+    probe.create_subscription(DiagnosticStatus, Topics.CONTROLLER_STATUS, statuses.append,
+                              qos.LOW_RATE)
+    pub = probe.create_publisher(JointState, Topics.JOINT_STATES, STREAM)
+    assert spin_until(executor, lambda: pub.get_subscription_count() > 0, timeout_s=10.0)
+    _publish_joint_state(probe, pub, q, k=1)
+    assert spin_until(executor, lambda: statuses, timeout_s=10.0)
+    s = statuses[-1]
+    assert s.level == DiagnosticStatus.WARN and controller.compliance_reduced
+    assert "compliance reduced near a singularity" in s.message
+    sigma = float(next(kv.value for kv in s.values if kv.key == "sigma_min"))
+    assert sigma == pytest.approx(sampler.sigma(q), rel=1e-4)  # printed to 6 digits
+    controller.controller.reset(Q_READY)  # the arm elsewhere: its reference restarts there
+    controller._prev_stamp_ns = None
+    _publish_joint_state(probe, pub, Q_READY, k=2)
+    assert spin_until(executor, lambda: statuses[-1].level == DiagnosticStatus.OK,
+                      timeout_s=10.0)
+    assert not controller.compliance_reduced and statuses[-1].message == "full compliance"
+
+
 class LimitPusher(Node):
     """A joint PD controller (the plant compensates gravity) answering joint state k with
     ``torque(k, q, qd)``; it keeps joint state ``pause_at`` unanswered (the lockstep plant waits)

@@ -86,12 +86,18 @@ class JointTorqueEKF:
     def _process_noise_blocks(self, config) -> list[np.ndarray]:
         raise NotImplementedError
 
+    def noise_input(self, F: np.ndarray) -> np.ndarray:
+        """G (NX, 7): how the per-joint process noise of variance ``noise_var`` enters the state
+        through a step of Jacobian F. Default: as a joint torque, G = df/dtau_ext = F[:, te:]."""
+        return np.ascontiguousarray(F[:, self._te:])
+
     def set_config(self, config) -> None:
         """New covariances Q, R (the state and P are kept)."""
         self.config = config
         self._q_diag = np.concatenate(self._process_noise_blocks(config))
         self.Q = np.diag(self._q_diag)
-        self._torque_var = np.array(config.process_noise_torque, dtype=float)
+        #: Variance per step of the per-joint process noise that enters through noise_input.
+        self.noise_var = np.array(self._noise_variance(config), dtype=float)
         self._r_diag = np.concatenate([config.measurement_noise_velocity,
                                        config.measurement_noise_position])
         self.R = np.diag(self._r_diag)
@@ -110,11 +116,15 @@ class JointTorqueEKF:
         self.P[te:, te:] = np.eye(N) * self.config.initial_covariance_tau_ext
 
     # --- filter ---------------------------------------------------------------------------
+    def _noise_variance(self, config) -> np.ndarray:
+        return config.process_noise_torque
+
     def predict(self, u: np.ndarray) -> None:
         """Time update with the input u of the last period:
-        P = F P F^T + G diag(process_noise_torque) G^T + Q, G = df/dtau."""
+        P = F P F^T + G diag(noise_var) G^T + Q, G = :meth:`noise_input`."""
         self.x, F = self.transition(self.x, u)
-        self.P = kernels.covariance_predict(F, self.P, self._q_diag, self._torque_var, self._te)
+        self.P = kernels.covariance_predict(F, self.P, self._q_diag, self.noise_var,
+                                            self.noise_input(F))
         # New arrays each step (update() does not modify them in place): no copies needed.
         self.x_prior = self.x
         self.P_prior = self.P
@@ -164,6 +174,7 @@ class PaperEKF(JointTorqueEKF):
     def _process_noise_blocks(self, config: EkfConfig) -> list[np.ndarray]:
         return [config.process_noise_velocity, config.process_noise_position,
                 config.process_noise_integral, config.process_noise_tau_ext]
+
 
     def set_pid_gains(self, kp, kd, ki) -> None:
         """The controller's PID gains (7,) each (accelerations: kp [1/s^2], kd [1/s], ki [1/s^3]),

@@ -93,17 +93,17 @@ CONTROLLER_SPECS: tuple[ParamSpec, ...] = (
               "impedance stiffness K per axis [N/m x3, Nm/rad x3]", 1.0, 1e5, 6),
     ParamSpec("damping_ratio", _vec([1.0] * 6),
               "impedance damping ratio h per axis, D = 2 h sqrt(M K) [-]", 0.05, 10.0, 6),
-    ParamSpec("kp", _vec([1900.0, 970.0, 1500.0, 1600.0, 9200.0, 3700.0, 22000.0]),
+    ParamSpec("kp", _vec([400.0, 400.0, 400.0, 400.0, 9200.0, 3700.0, 22000.0]),
               "joint PID proportional gains Kp [1/s^2], accelerations: the torque is B(q) "
               "(Kp e + Kd e_dot + Ki int e)", 0.0, 1e5, 7),
-    ParamSpec("kd", _vec([60.0, 26.0, 30.0, 47.0, 230.0, 370.0, 370.0]),
+    ParamSpec("kd", _vec([40.0, 40.0, 40.0, 40.0, 230.0, 370.0, 370.0]),
               "joint PID derivative gains Kd [1/s] (dt Kd < 1 keeps a joint stable with its "
               "command one sample late)", 0.0, 2000.0, 7),
-    ParamSpec("ki", _vec([28.0, 10.0, 20.0, 42.0, 920.0, 550.0, 6000.0]),
+    ParamSpec("ki", _vec([8.0, 8.0, 8.0, 8.0, 920.0, 550.0, 6000.0]),
               "joint PID integral gains Ki [1/s^3]", 0.0, 1e5, 7),
-    ParamSpec("k_pc", 20.0,
-              "CLIK gain K_pc on the pose error x_imp - x(q_measured) [1/s]; >~60 destabilises "
-              "the loop at 1 kHz", 0.0, 60.0),
+    ParamSpec("k_pc", 5.0,
+              "CLIK gain K_pc on the pose error x_imp - x(q_measured) [1/s]; the loop's margin "
+              "with it is checked against core/stability.py at run time", 0.0, 60.0),
     ParamSpec("k_null", 1.0,
               "null-space gain pulling q_d to the start configuration [1/s]", 0.0, 50.0),
     ParamSpec("wrench_sigma_threshold", 0.03,
@@ -159,10 +159,11 @@ def _ekf_specs(process_noise_torque: ParamSpec, tau_ext_default, with_integral: 
 EKF_SPECS: tuple[ParamSpec, ...] = _ekf_specs(
     ParamSpec("process_noise_torque", _vec([2.2e-4, 4.8e-4, 4.6e-4, 5e-4, 3.4e-5, 1.6e-5, 4.6e-6]),
               "variance per step of the unmodelled joint torque [Nm^2], entering the state "
-              "through d f / d tau (dt B(q)^-1 on qd). Default: 2% of the PID's torque response "
-              "to the default measurement noise at the ready pose, b^2 (Kp^2 sigma_q^2 + Kd^2 "
-              "sigma_qd^2) with b the diagonal of B(q_ready)", 0.0, 1e4, 7),
-    [8e-4, 1.5e-3, 8e-4, 8e-4, 3e-4, 3e-4, 3e-4], with_integral=True)
+              "through d f / d tau (dt B(q)^-1 on qd). Default: about 2% of a joint PID's torque "
+              "response to the default measurement noise, Kp^2 sigma_q^2 + Kd^2 sigma_qd^2 in "
+              "joint-torque gains (the paper's on joints 1-4, the defaults at the ready pose's "
+              "inertia on 5-7)", 0.0, 1e4, 7),
+    [8e-4, 5e-3, 8e-4, 8e-4, 3e-4, 3e-4, 3e-4], with_integral=True)
 
 EKF_COMMANDED_SPECS: tuple[ParamSpec, ...] = _ekf_specs(
     ParamSpec("process_noise_torque", _vec(0.0),
