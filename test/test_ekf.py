@@ -130,8 +130,9 @@ def test_set_pid_gains_keeps_the_state_and_changes_the_prediction(ekf, gains):
     np.testing.assert_array_equal(ekf.x, x_before)
     np.testing.assert_array_equal(ekf.P, P_before)
     f_new, _ = ekf.transition(x, u, with_jacobian=False)
-    # Only the Kp term changed: the velocity step differs by dt B^-1 Kp (q_d - q).
-    dqd = DT * np.linalg.solve(RobotModel().mass_matrix(x[N:2 * N]), kp * (u[N:2 * N] - x[N:2 * N]))
+    # Only the Kp term changed: the velocity step differs by dt Kp (q_d - q) (the PID's torque
+    # is B(q) times its acceleration).
+    dqd = DT * kp * (u[N:2 * N] - x[N:2 * N])
     np.testing.assert_allclose(f_new[:N] - f_old[:N], dqd, rtol=1e-9, atol=1e-14)
 
 

@@ -227,7 +227,7 @@ def test_pid_stability_check_passes_the_defaults_and_names_an_unstable_joint():
     # bound is ki < kp kd).
     bad_ki = ki.copy()
     bad_ki[0] = 2.0 * kp[0] * kd[0]
-    with pytest.raises(ValueError, match=r"joint 1 .*ki 228000"):
+    with pytest.raises(ValueError, match=r"joint 1 .*ki 32000"):
         check_pid_stability(kp, kd, bad_ki, DT)
     bad_kp = kp.copy()
     bad_kp[2] = -1.0
@@ -783,7 +783,7 @@ def test_unstable_pid_gains_are_refused_at_run_time_naming_the_joint(ros_context
          "1 sample late"),
         # ki above kp kd on joint 1: one change of two gains.
         ({"kp": [10.0] + kp[1:], "ki": [1000.0] + ki[1:]},
-         "joint 1 (panda_joint1): kp 10, kd 60, ki 1000", "on time"),
+         "joint 1 (panda_joint1): kp 10, kd 40, ki 1000", "on time"),
     ]
     for values, named, when in unstable:
         future = client.set_parameters_atomically(

@@ -219,6 +219,6 @@ def check_pid_stability(kp, kd, ki, dt: float, required_lag: int = PID_REQUIRED_
             raise ValueError(
                 f"joint PID of joint {j + 1} (panda_joint{j + 1}): kp {gains['kp'][j]:g}, kd "
                 f"{gains['kd'][j]:g}, ki {gains['ki'][j]:g} make the {1 / dt:g} Hz position loop "
-                f"unstable {when} (largest root magnitude {rho[j]:.4g} >= 1, dt kd = "
+                f"unstable {when} (largest root magnitude {rho[j]:.6g} >= 1, dt kd = "
                 f"{dt * gains['kd'][j]:.3g}; a loop must tolerate {required_lag} late "
                 f"sample{'s' if required_lag != 1 else ''})")
