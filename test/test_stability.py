@@ -297,3 +297,27 @@ def test_near_singular_configurations_stay_bounded_and_report_reduced_compliance
         cond = loop.controller.conditioner
         assert cond.reduced and cond.sigma_min < WORKSPACE_SIGMA_MIN, i
         assert "compliance reduced near a singularity" in cond.status()
+
+
+def test_cli_stability_reports_the_margin_and_exits_1_without_it(tmp_path, capsys):
+    import json
+
+    from sensorless_impedance import cli
+
+    figure = tmp_path / "stability.png"
+    assert cli.main(["stability", "--sample", "3", "--seed", "2", "--observer", "all",
+                     "--json", "--figure", str(figure)]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert set(report["observers"]) == set(OBSERVERS) and figure.stat().st_size > 10_000
+    for r in report["observers"].values():
+        assert r["all_have_margin"] and len(r["configurations"]) == 3
+        assert r["worst"]["delay_margin"] >= REQUIRED_DELAY_MARGIN
+        assert r["limiting_gains"][0][0].startswith("controller.")
+    params = tmp_path / "fast_d.yaml"
+    params.write_text("impedance_controller:\n  ros__parameters:\n    kd: [900.0, 900.0, 900.0, "
+                      "900.0, 900.0, 900.0, 900.0]\n")
+    assert cli.main(["stability", "--params-file", str(params), "--no-progress"]) == 1
+    out = capsys.readouterr().out
+    assert "NOT MET" in out and "worst at q = [0.000, -0.785" in out
+    assert cli.main(["stability", "--q", "0 0 0"]) == 2
+    assert "--q: expected 7 joint positions" in capsys.readouterr().err
