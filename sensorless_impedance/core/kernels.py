@@ -470,25 +470,34 @@ def filter_state_code(x, P, rel_tol):
 
 
 @njit(cache=True)
-def damped_wrench(J, tau, damping2, out):
-    """h = (J J^T + damping2 I)^-1 J tau into out (m,), for J (m, n), tau (n,): the wrench whose
-    J^T h is closest to the joint torques (damped least squares), without forming J^-T.
-    Returns False (out undefined) if the damped J J^T is not positive-definite."""
+def shifted_gram(J, shift):
+    """J J^T + shift I (m, m) for J (m, n)."""
     m, n = J.shape
     A = np.empty((m, m))
-    b = np.empty((m, 1))
     for i in range(m):
-        s = 0.0
-        for k in range(n):
-            s += J[i, k] * tau[k]
-        b[i, 0] = s
         for j in range(i + 1):
             s = 0.0
             for k in range(n):
                 s += J[i, k] * J[j, k]
             A[i, j] = s
             A[j, i] = s
-        A[i, i] += damping2
+        A[i, i] += shift
+    return A
+
+
+@njit(cache=True)
+def damped_wrench(J, tau, damping2, out):
+    """h = (J J^T + damping2 I)^-1 J tau into out (m,), for J (m, n), tau (n,): the wrench whose
+    J^T h is closest to the joint torques (damped least squares), without forming J^-T.
+    Returns False (out undefined) if the damped J J^T is not positive-definite."""
+    m, n = J.shape
+    A = shifted_gram(J, damping2)
+    b = np.empty((m, 1))
+    for i in range(m):
+        s = 0.0
+        for k in range(n):
+            s += J[i, k] * tau[k]
+        b[i, 0] = s
     X, ok = cholesky_solve(A, b)
     if ok:
         for i in range(m):
@@ -501,18 +510,8 @@ def singular_values_above(J, s0, buf):
     """Whether every singular value of J (m, n), m <= n, is above s0: J J^T - s0^2 I is
     positive-definite (a Cholesky factorisation into ``buf`` (m, m) succeeds; ~0.5 us against
     ~15 us for an SVD)."""
-    m, n = J.shape
-    A = np.empty((m, m))
-    for i in range(m):
-        for j in range(i + 1):
-            s = 0.0
-            for k in range(n):
-                s += J[i, k] * J[j, k]
-            A[i, j] = s
-            A[j, i] = s
-        A[i, i] -= s0 * s0
     buf[:, :] = 0.0
-    return cholesky_into(A, buf)
+    return cholesky_into(shifted_gram(J, -s0 * s0), buf)
 
 
 @njit(cache=True)

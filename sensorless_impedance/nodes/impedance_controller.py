@@ -47,6 +47,7 @@ from sensorless_impedance.core.conventions import (
 from sensorless_impedance.core.position_controller import check_pid_stability
 from sensorless_impedance.core.stability import (
     LoopGains,
+    WorkspaceSampler,
     check_equilibrium,
     check_loop,
     observer_for_wrench_topic,
@@ -112,6 +113,8 @@ class ImpedanceControllerNode(Node):
         self.model = RobotModel(armature=cfg.armature)
         self.controller = ImpedanceController(self.model, cfg, DT)
         self._warm_up(cfg)
+        #: The regular workspace's checks for equilibrium moves (collision model loaded once).
+        self._workspace = WorkspaceSampler(self.model)
         #: Whether compliance is reduced near a singularity (core.controller.WrenchConditioner).
         self.compliance_reduced = False
         self._pub_status = self.create_publisher(DiagnosticStatus, Topics.CONTROLLER_STATUS,
@@ -330,7 +333,8 @@ class ImpedanceControllerNode(Node):
             self._pending_equilibrium = None
             imp = self.controller.impedance
             # Where the arm would settle must keep the loop's margin (~10-30 ms, once a move).
-            why = check_equilibrium(self.model, q, p_d, R_d, self._loop_gains(self.params.active))
+            why = check_equilibrium(self.model, q, p_d, R_d, self._loop_gains(self.params.active),
+                                    self._workspace)
             reason = (f"no margin there: {why}" if why is not None
                       else self.limiter.request(imp.p_d, imp.R_d, p_d, R_d))
             if reason is not None:
