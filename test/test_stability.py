@@ -321,3 +321,18 @@ def test_cli_stability_reports_the_margin_and_exits_1_without_it(tmp_path, capsy
     assert "NOT MET" in out and "worst at q = [0.000, -0.785" in out
     assert cli.main(["stability", "--q", "0 0 0"]) == 2
     assert "--q: expected 7 joint positions" in capsys.readouterr().err
+
+
+def test_the_damped_wrench_kernel_is_the_damped_least_squares_wrench():
+    from sensorless_impedance.core.controller import (jacobian_transpose_pinv,
+                                                      wrench_from_joint_torques)
+
+    model = RobotModel()
+    rng = np.random.default_rng(6)
+    for _ in range(20):
+        J = model.jacobian(Q_READY + rng.normal(0.0, 0.5, 7))
+        tau = rng.normal(0.0, 2.0, 7)
+        for damping in (1e-6, 0.05):
+            np.testing.assert_allclose(wrench_from_joint_torques(J, tau, damping),
+                                       jacobian_transpose_pinv(J, damping) @ tau,
+                                       rtol=1e-9, atol=1e-9)
