@@ -136,7 +136,7 @@ class Stability:
     rho: dict  # lag [samples] -> spectral radius
     rho_fast: dict  # lag -> largest |z| outside the slow band
     delay_margin: int  # largest L with a stable loop for every lag 0..L (-1: unstable at 0)
-    limiting: Mode
+    limiting: Mode | None
 
     @property
     def stable(self) -> bool:
@@ -401,9 +401,10 @@ class LoopModel:
         return Mode(zi, float(mag), float(abs(np.angle(zi)) / (2 * np.pi * self.dt)), float(tc),
                     [(loop.names[j], float(p[j])) for j in order[:6]])
 
-    def analyse(self, q0, max_lag: int = MAX_LAG) -> Stability:
+    def analyse(self, q0, max_lag: int = MAX_LAG, with_mode: bool = True) -> Stability:
         """Spectral radius and fast radius for lags 0..max_lag (up to the first unstable one),
-        the delay margin and the limiting mode (see the module docstring)."""
+        the delay margin and, with ``with_mode``, the limiting mode (see the module docstring;
+        without it ``limiting`` is None, and the analysis costs one eigen-decomposition less)."""
         q0 = np.asarray(q0, dtype=float)
         rho, rho_fast = {}, {}
         margin = max_lag
@@ -413,7 +414,7 @@ class LoopModel:
             if rho[lag] > 1.0 + UNSTABLE_TOL:
                 margin = lag - 1
                 break
-        limiting = self.dominant_mode(loop)
+        limiting = self.dominant_mode(loop) if with_mode else None
         sigma = float(np.linalg.svd(self.model.jacobian(q0), compute_uv=False)[-1])
         return Stability(q0, sigma, rho, rho_fast, margin, limiting)
 
@@ -434,16 +435,14 @@ GAIN_GROUPS = (("controller", "kp"), ("controller", "kd"), ("controller", "ki"),
 
 def _scaled(gains: LoopGains, section: str, name: str, factor: float) -> LoopGains | None:
     """The gain set with one parameter scaled, or None when the scaled value is out of range."""
-    attr = {"controller": "controller", "ekf": "ekf", "ekf_commanded": "ekf_commanded",
-            "momentum": "momentum"}[section]
-    cfg = getattr(gains, attr)
+    cfg = getattr(gains, section)
     value = np.asarray(getattr(cfg, name), dtype=float) * factor
     try:
         new = make_config(section, {name: value.tolist() if value.ndim else float(value)},
                           base=cfg)
     except ValueError:
         return None
-    return dataclasses.replace(gains, **{attr: new})
+    return dataclasses.replace(gains, **{section: new})
 
 
 def limiting_gain(result: Stability, gains: LoopGains, model: RobotModel | None = None,
@@ -468,18 +467,6 @@ def limiting_gain(result: Stability, gains: LoopGains, model: RobotModel | None 
         rho = radii(np.linalg.eigvals(loop.A))[1]
         out.append((f"{section}.{name}", (np.log(rho) - np.log(base)) / np.log(factor)))
     return sorted(out, key=lambda kv: -kv[1])
-
-
-def analyse_workspace(gains: LoopGains, configurations, model: RobotModel | None = None,
-                      progress=None) -> list[Stability]:
-    """:meth:`LoopModel.analyse` at each of ``configurations`` (n, 7) [rad]."""
-    lm = LoopModel(gains, model)
-    out = []
-    for q in configurations:
-        out.append(lm.analyse(q))
-        if progress is not None:
-            progress(1)
-    return out
 
 
 # --- the workspace ---------------------------------------------------------------------------
@@ -554,9 +541,10 @@ def check_loop(q, gains: LoopGains, model: RobotModel | None = None,
     """None when the loop linearised at q (7,) [rad] keeps a delay margin of ``required``
     samples with ``gains``; otherwise why not, with the margin (lags 0..required analysed)."""
     lm = LoopModel(gains, model)
-    r = lm.analyse(np.asarray(q, dtype=float), max_lag=required)
-    if r.delay_margin >= required:
+    q = np.asarray(q, dtype=float)
+    if lm.analyse(q, max_lag=required, with_mode=False).delay_margin >= required:
         return None
+    r = lm.analyse(q, max_lag=required)
     return (f"at q = [{', '.join(f'{v:.3f}' for v in r.q)}] rad (Jacobian's smallest singular "
             f"value {r.sigma_min:.4f}) the loop closed by {gains.observer} would keep a "
             f"{r.margin_text()}")

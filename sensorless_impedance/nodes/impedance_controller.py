@@ -199,7 +199,8 @@ class ImpedanceControllerNode(Node):
         """A candidate gain set: each joint's PID and the impedance update
         (:func:`check_impedance_stability`), then the whole linearised loop at the arm's current
         configuration (core.stability.check_loop, once a joint state has come; the observer's
-        default covariances). Costs ~10-30 ms of this node's executor."""
+        default covariances). Costs ~20-50 ms of this node's executor (three eigenvalue
+        computations of the ~120-state loop)."""
         check_impedance_stability(settings)
         if self.q_now is not None:
             reason = check_loop(self.q_now, self._loop_gains(settings), self.model)
@@ -332,7 +333,7 @@ class ImpedanceControllerNode(Node):
             p_d, R_d = self._pending_equilibrium
             self._pending_equilibrium = None
             imp = self.controller.impedance
-            # Where the arm would settle must keep the loop's margin (~10-30 ms, once a move).
+            # Where the arm would settle must keep the loop's margin (~20-60 ms, once a move).
             why = check_equilibrium(self.model, q, p_d, R_d, self._loop_gains(self.params.active),
                                     self._workspace)
             reason = (f"no margin there: {why}" if why is not None
