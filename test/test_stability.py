@@ -25,7 +25,6 @@ from sensorless_impedance.core.stability import (
     WorkspaceSampler,
     check_equilibrium,
     check_loop,
-    steady_kalman_gain,
 )
 
 
@@ -165,10 +164,9 @@ def test_steady_kalman_gain_is_the_gain_the_filter_reaches_at_rest():
         u[14:] = ekf.x[14:21]
         ekf.step(np.zeros(7), q, u)
     _, F = ekf.transition(ekf.x, u)
-    K = steady_kalman_gain(F, ekf.noise_input(F), ekf.noise_var, ekf._q_diag, ekf._r_diag)
+    K = ekf.steady_gain(F)
     np.testing.assert_allclose(K, ekf.K, rtol=0, atol=1e-9 * np.abs(ekf.K).max())
-    K8 = steady_kalman_gain(F, ekf.noise_input(F), ekf.noise_var, ekf._q_diag, ekf._r_diag,
-                            doublings=6)
+    K8 = ekf.steady_gain(F, doublings=6)
     assert np.abs(K8 - ekf.K).max() > 1e-3 * np.abs(ekf.K).max()  # 64 steps: not there yet
 
 

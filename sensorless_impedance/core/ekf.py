@@ -4,9 +4,11 @@ State (28,) ``x = [qd, q, int q, tau_ext]``, input (21,) ``u = [qd_d, q_d, int q
 position controller's reference), measurement (14,) ``z = [qd, q]``.
 
 The closed loop of the position controller with dynamics compensation is
-``B(q) qdd = tau_PID + tau_ext`` with ``tau_PID = B_c(q) [Kd (qd_d - qd) + Kp (q_d - q) + Ki (int q_d -
-int q)]`` (the controller's inertia-shaped PID, :mod:`.position_controller`; B_c is the
-controller's model, the filter's own B unless it is calibrated) and ``tau_ext`` the torque the environment applies to the joints (random walk). Its
+``B(q) qdd = tau_PID + tau_ext`` with
+``tau_PID = B_c(q) [Kd (qd_d - qd) + Kp (q_d - q) + Ki (int q_d - int q)]`` (the controller's
+inertia-shaped PID, :mod:`.position_controller`; B_c is the controller's model, the filter's own
+B unless it is calibrated) and ``tau_ext`` the torque the environment applies to the joints
+(random walk). Its
 discretisation at the control period is semi-implicit Euler, as the plant integrates:
 
     qd+     = qd + dt B(q)^-1 (tau_PID(x, u) + tau_ext)     (= qd + dt (e + B^-1 tau_ext) when
@@ -45,6 +47,33 @@ def same_dynamics(a: RobotModel, b: RobotModel) -> bool:
     """Whether two models have the same B(q): both uncalibrated with equal armature."""
     return (a is b) or (a.calibration is None and b.calibration is None
                         and np.array_equal(a.model.armature, b.model.armature))
+
+
+def steady_kalman_gain(F: np.ndarray, G: np.ndarray, torque_var: np.ndarray, q_diag: np.ndarray,
+                       r_diag: np.ndarray, doublings: int = 14) -> np.ndarray:
+    """The Kalman gain (nx, nz) an EKF with constant F (nx, nx), process noise
+    ``Qn = G diag(torque_var) G^T + diag(q_diag)``, ``H = [I 0]`` and ``R = diag(r_diag)`` reaches
+    at rest: the prior covariance of ``P = F P F^T + Qn - F P H^T (H P H^T + R)^-1 H P F^T`` after
+    ``2^doublings`` steps from 0, by the structure-preserving doubling algorithm (each doubling
+    is the recursion over twice as many steps; the unobservable offset of ``int q`` keeps P from
+    converging in one direction, which the gain does not depend on), then
+    ``K = P H^T (H P H^T + R)^-1``."""
+    nx, nz = F.shape[0], r_diag.shape[0]
+    A = F.T.copy()
+    Gm = np.zeros((nx, nx))
+    Gm[:nz, :nz] = np.diag(1.0 / r_diag)  # H^T R^-1 H
+    Hm = (G * torque_var) @ G.T + np.diag(q_diag)
+    eye = np.eye(nx)
+    for _ in range(doublings):
+        W = eye + Gm @ Hm
+        WA = np.linalg.solve(W, A)
+        WG = np.linalg.solve(W, Gm)
+        A, Gm, Hm = A @ WA, Gm + A @ WG @ A.T, Hm + A.T @ Hm @ WA
+        Hm = 0.5 * (Hm + Hm.T)
+        Gm = 0.5 * (Gm + Gm.T)
+    P = Hm
+    S = P[:nz, :nz] + np.diag(r_diag)
+    return np.linalg.solve(S, P[:nz, :]).T
 
 
 class JointTorqueEKF:
@@ -86,18 +115,13 @@ class JointTorqueEKF:
     def _process_noise_blocks(self, config) -> list[np.ndarray]:
         raise NotImplementedError
 
-    def noise_input(self, F: np.ndarray) -> np.ndarray:
-        """G (NX, 7): how the per-joint process noise of variance ``noise_var`` enters the state
-        through a step of Jacobian F. Default: as a joint torque, G = df/dtau_ext = F[:, te:]."""
-        return np.ascontiguousarray(F[:, self._te:])
-
     def set_config(self, config) -> None:
         """New covariances Q, R (the state and P are kept)."""
         self.config = config
         self._q_diag = np.concatenate(self._process_noise_blocks(config))
         self.Q = np.diag(self._q_diag)
-        #: Variance per step of the per-joint process noise that enters through noise_input.
-        self.noise_var = np.array(self._noise_variance(config), dtype=float)
+        #: Variance per step of the unmodelled joint torque (7,) [Nm^2], entering through df/dtau.
+        self.torque_var = np.array(config.process_noise_torque, dtype=float)
         self._r_diag = np.concatenate([config.measurement_noise_velocity,
                                        config.measurement_noise_position])
         self.R = np.diag(self._r_diag)
@@ -116,18 +140,20 @@ class JointTorqueEKF:
         self.P[te:, te:] = np.eye(N) * self.config.initial_covariance_tau_ext
 
     # --- filter ---------------------------------------------------------------------------
-    def _noise_variance(self, config) -> np.ndarray:
-        return config.process_noise_torque
-
     def predict(self, u: np.ndarray) -> None:
         """Time update with the input u of the last period:
-        P = F P F^T + G diag(noise_var) G^T + Q, G = :meth:`noise_input`."""
+        P = F P F^T + G diag(process_noise_torque) G^T + Q, G = df/dtau."""
         self.x, F = self.transition(self.x, u)
-        self.P = kernels.covariance_predict(F, self.P, self._q_diag, self.noise_var,
-                                            self.noise_input(F))
+        self.P = kernels.covariance_predict(F, self.P, self._q_diag, self.torque_var, self._te)
         # New arrays each step (update() does not modify them in place): no copies needed.
         self.x_prior = self.x
         self.P_prior = self.P
+
+    def steady_gain(self, F: np.ndarray, doublings: int = 14) -> np.ndarray:
+        """The Kalman gain (NX, 14) this filter reaches at rest with a constant Jacobian F
+        (:func:`steady_kalman_gain` with its own covariances)."""
+        return steady_kalman_gain(F, np.ascontiguousarray(F[:, self._te:]), self.torque_var,
+                                  self._q_diag, self._r_diag, doublings)
 
     def update(self, z: np.ndarray) -> None:
         """Measurement update with z = [qd, q] (14,), Joseph form (see
@@ -174,7 +200,6 @@ class PaperEKF(JointTorqueEKF):
     def _process_noise_blocks(self, config: EkfConfig) -> list[np.ndarray]:
         return [config.process_noise_velocity, config.process_noise_position,
                 config.process_noise_integral, config.process_noise_tau_ext]
-
 
     def set_pid_gains(self, kp, kd, ki) -> None:
         """The controller's PID gains (7,) each (accelerations: kp [1/s^2], kd [1/s], ki [1/s^3]),

@@ -69,12 +69,13 @@ def ekf_transition(x, a, Binv, BinvBc, da_dq, gains, dt, F):
 
 
 @njit(cache=True)
-def covariance_predict(F, P, q_diag, noise_var, G):
-    """F P F^T + G diag(noise_var) G^T + diag(q_diag), G (nx, 7) the way a per-joint process
-    noise enters the state (e.g. df/dtau for a joint torque)."""
+def covariance_predict(F, P, q_diag, torque_var, g_start):
+    """F P F^T + G diag(torque_var) G^T + diag(q_diag), with G = F[:, g_start:g_start + 7] =
+    df/dtau (the columns of the tau_ext state, through which a joint torque enters)."""
     nx = P.shape[0]
     Pn = (F @ P) @ F.T
-    Gs = G * noise_var
+    G = np.ascontiguousarray(F[:, g_start:g_start + N])
+    Gs = G * torque_var
     Pn += Gs @ G.T
     for i in range(nx):
         Pn[i, i] += q_diag[i]

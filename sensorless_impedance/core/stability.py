@@ -190,33 +190,6 @@ def _joints(prefix=""):
     return [f"{prefix}{i + 1}" for i in range(N)]
 
 
-def steady_kalman_gain(F: np.ndarray, G: np.ndarray, torque_var: np.ndarray, q_diag: np.ndarray,
-                       r_diag: np.ndarray, doublings: int = 14) -> np.ndarray:
-    """The Kalman gain (nx, nz) an EKF with constant F (nx, nx), process noise
-    ``Qn = G diag(torque_var) G^T + diag(q_diag)``, ``H = [I 0]`` and ``R = diag(r_diag)`` reaches
-    at rest: the prior covariance of ``P = F P F^T + Qn - F P H^T (H P H^T + R)^-1 H P F^T`` after
-    ``2^doublings`` steps from 0, by the structure-preserving doubling algorithm (each doubling
-    is the recursion over twice as many steps; the unobservable offset of ``int q`` keeps P from
-    converging in one direction, which the gain does not depend on), then
-    ``K = P H^T (H P H^T + R)^-1``."""
-    nx, nz = F.shape[0], r_diag.shape[0]
-    A = F.T.copy()
-    Gm = np.zeros((nx, nx))
-    Gm[:nz, :nz] = np.diag(1.0 / r_diag)  # H^T R^-1 H
-    Hm = (G * torque_var) @ G.T + np.diag(q_diag)
-    eye = np.eye(nx)
-    for _ in range(doublings):
-        W = eye + Gm @ Hm
-        WA = np.linalg.solve(W, A)
-        WG = np.linalg.solve(W, Gm)
-        A, Gm, Hm = A @ WA, Gm + A @ WG @ A.T, Hm + A.T @ Hm @ WA
-        Hm = 0.5 * (Hm + Hm.T)
-        Gm = 0.5 * (Gm + Gm.T)
-    P = Hm
-    S = P[:nz, :nz] + np.diag(r_diag)
-    return np.linalg.solve(S, P[:nz, :]).T
-
-
 class LoopModel:
     """Linearised loop of :mod:`.runner` at a configuration, for a gain set.
 
@@ -369,7 +342,7 @@ class LoopModel:
         Bu[:N] = dt * np.hstack([np.diag(c.kd), np.diag(c.kp), np.diag(c.ki)])
         Bu[N:2 * N] = dt * Bu[:N]
         Bu[2 * N:3 * N] = dt * Bu[N:2 * N]
-        K = steady_kalman_gain(F, ekf.noise_input(F), ekf.noise_var, ekf._q_diag, ekf._r_diag)
+        K = ekf.steady_gain(F)
         return F, Bu, K
 
     def _commanded_ekf(self, q0, Binv, Gq):
@@ -380,7 +353,7 @@ class LoopModel:
         Bu = np.zeros((3 * N, N))
         Bu[:N] = dt * Binv
         Bu[N:2 * N] = dt * Bu[:N]
-        K = steady_kalman_gain(F, ekf.noise_input(F), ekf.noise_var, ekf._q_diag, ekf._r_diag)
+        K = ekf.steady_gain(F)
         return F, Bu, K
 
     # --- analysis --------------------------------------------------------------------------
