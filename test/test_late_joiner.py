@@ -67,6 +67,12 @@ STATUS = "/panda_sim/status"
 #: velocity reflex, no divergence), the late cycles counted; the stall a join itself causes, and
 #: what a deployment sets against it, are in docs/late_joiners.md.
 MAX_MISSED_CYCLES = 2000
+#: The graph's processes run with the UDP-only Fast DDS profile that docs/late_joiners.md gives
+#: a deployment: with shared memory, the first sample to a joiner can stall panda_sim's
+#: publish() for 333 ms (Fast DDS's port health check), which that page measures. The joiners
+#: (this test's process) keep the defaults, as a user's tool does.
+DEPLOYMENT_ENV = {"FASTRTPS_DEFAULT_PROFILES_FILE": str(config_dir() / "fastdds_no_shm.xml"),
+                  "ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET"}
 
 
 @pytest.fixture
@@ -106,6 +112,7 @@ def realtime_graph(monitor, tmp_path):
     for name, args in argv.items():
         env = os.environ.copy()  # ROS_DOMAIN_ID of the test (ros_domain), PYTHONPATH
         env[REALTIME_ENV] = _process_options("gc,fifo", name)
+        env.update(DEPLOYMENT_ENV)
         procs[name] = subprocess.Popen([str(BIN / name), *args], env=env,
                                        stdout=(tmp_path / f"{name}.log").open("w"),
                                        stderr=subprocess.STDOUT)
