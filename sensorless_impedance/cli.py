@@ -42,8 +42,8 @@ def _configuration(text: str | None):
 
 
 def _cmd_experiment(args) -> int:
-    from .analysis import format_table
-    from .experiment import run_experiment
+    from .analysis.report import format_table
+    from .studies.experiment import run_experiment
 
     try:
         metrics = run_experiment(args.scenario, duration=args.duration, seed=args.seed,
@@ -65,7 +65,7 @@ def _cmd_experiment(args) -> int:
               "the loop's margin holds there only where `sensorless-impedance stability --q` "
               "says so")
     if "interaction" in metrics:
-        from .interaction import format_interaction
+        from .analysis.interaction import format_interaction
 
         print()
         print(format_interaction(metrics["interaction"]))
@@ -80,7 +80,7 @@ def _cmd_experiment(args) -> int:
 
 
 def _cmd_analyze(args) -> int:
-    from .analysis import analyze_bag, format_table
+    from .analysis.report import analyze_bag, format_table
 
     try:
         metrics = analyze_bag(args.bag, out_dir=args.out)
@@ -96,7 +96,7 @@ def _cmd_analyze(args) -> int:
 
 def _cmd_benchmark(args) -> int:
     if args.graph:
-        from .graph_benchmark import format_graph_benchmark, run_graph_benchmark
+        from .benchmarks.graph import format_graph_benchmark, run_graph_benchmark
 
         result = run_graph_benchmark(seconds=60.0 if args.seconds is None else args.seconds,
                                      realtime_options=args.realtime_options,
@@ -106,7 +106,7 @@ def _cmd_benchmark(args) -> int:
                                      lockstep=not args.no_lockstep)
         print(json.dumps(result, indent=2) if args.json else format_graph_benchmark(result))
         return 0
-    from .benchmark import format_benchmark, run_benchmark
+    from .benchmarks.loop import format_benchmark, run_benchmark
 
     result = run_benchmark(seconds=10.0 if args.seconds is None else args.seconds)
     print(json.dumps(result, indent=2) if args.json else format_benchmark(result))
@@ -114,7 +114,7 @@ def _cmd_benchmark(args) -> int:
 
 
 def _cmd_observe(args) -> int:
-    from .offline import observe_bag
+    from .studies.replay import observe_bag
 
     result = observe_bag(args.bag, args.observer, args.out, calibration=args.calibration,
                          params_file=args.params_file, k_o=args.k_o)
@@ -129,7 +129,7 @@ def _cmd_observe(args) -> int:
 
 
 def _cmd_calibrate(args) -> int:
-    from .offline import calibrate_bag
+    from .studies.replay import calibrate_bag
 
     result = calibrate_bag(args.bag, args.out, level=args.level, cutoff_hz=args.cutoff)
     print(result.table())
@@ -138,7 +138,7 @@ def _cmd_calibrate(args) -> int:
 
 
 def _cmd_mismatch_report(args) -> int:
-    from .mismatch import format_report, mismatch_report
+    from .studies.mismatch import format_report, mismatch_report
 
     report = mismatch_report(args.out, duration=args.duration, seed=args.seed,
                              readme=args.readme, progress=not args.no_progress,
@@ -151,7 +151,7 @@ def _cmd_mismatch_report(args) -> int:
 
 def _cmd_stability(args) -> int:
     from .core.stability import OBSERVERS
-    from .stability_report import format_stability, stability_report
+    from .analysis.stability_report import format_stability, stability_report
 
     observers = OBSERVERS if args.observer == "all" else (args.observer,)
     report = stability_report(q=_configuration(args.q), sample=args.sample, seed=args.seed,

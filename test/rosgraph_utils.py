@@ -102,7 +102,7 @@ def runner_log(scenario: str, n_steps: int, seed: int = 0, controller_changes=No
     from sensorless_impedance.core.operator import ScriptedOperator, load_scenario
     from sensorless_impedance.core.params import make_config
     from sensorless_impedance.core.runner import ClosedLoop, RunLog
-    from sensorless_impedance.experiment import build_settings
+    from sensorless_impedance.studies.experiment import build_settings
 
     sc = load_scenario(scenario)
     settings = build_settings(seed=seed, scenario=sc)

@@ -23,8 +23,8 @@ from mcap.writer import Writer
 from mcap_ros2._dynamic import serialize_dynamic
 from mcap_ros2.decoder import DecoderFactory
 
-from sensorless_impedance.core import cdr
-from sensorless_impedance.core.bag import (
+from sensorless_impedance.formats import cdr
+from sensorless_impedance.formats.bag import (
     CONFIG_KEY,
     CONFIG_RECORD,
     METADATA_VERSION,
@@ -33,7 +33,7 @@ from sensorless_impedance.core.bag import (
     OfferedQos,
     read_bag,
 )
-from sensorless_impedance.core.cdr import MsgType
+from sensorless_impedance.formats.cdr import MsgType
 from sensorless_impedance.core.conventions import BASE_FRAME, JOINT_NAMES, Topics
 from sensorless_impedance.core.series import (
     ArraySeries,

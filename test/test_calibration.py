@@ -150,7 +150,7 @@ def test_paper_ekf_correction_is_the_compensation_error():
 
 def test_runner_observers_load_the_calibration_file(tmp_path):
     from sensorless_impedance.core.runner import ClosedLoop
-    from sensorless_impedance.experiment import build_settings
+    from sensorless_impedance.studies.experiment import build_settings
 
     path = save_calibration(nominal_calibration(1.5), tmp_path / "cal.yaml")
     loop = ClosedLoop(build_settings(calibration=str(path)), lambda t: np.zeros(6), Q_READY)

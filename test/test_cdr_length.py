@@ -1,12 +1,12 @@
-"""core.cdr.message_length: the exact CDR length of a message, found without decoding it."""
+"""formats.cdr.message_length: the exact CDR length of a message, found without decoding it."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from sensorless_impedance.core import cdr
-from sensorless_impedance.core.cdr import MsgType
+from sensorless_impedance.formats import cdr
+from sensorless_impedance.formats.cdr import MsgType
 from sensorless_impedance.core.conventions import JOINT_NAMES
 
 NAMES = JOINT_NAMES

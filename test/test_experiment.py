@@ -20,7 +20,7 @@ import yaml
 from mcap.reader import make_reader
 
 from sensorless_impedance import cli
-from sensorless_impedance.analysis import FIGURES
+from sensorless_impedance.analysis.report import FIGURES
 from sensorless_impedance.core.config_file import (
     NODE_GROUPS,
     NODE_ONLY_PARAMS,
@@ -33,7 +33,7 @@ from sensorless_impedance.core.conventions import BASE_FRAME, DT, JOINT_NAMES
 from sensorless_impedance.core.operator import load_scenario
 from sensorless_impedance.core.params import SPECS, make_config, to_dict
 from sensorless_impedance.core.resources import config_dir
-from sensorless_impedance.experiment import build_settings, run_experiment
+from sensorless_impedance.studies.experiment import build_settings, run_experiment
 
 JS, WS, ARR = "sensor_msgs/msg/JointState", "geometry_msgs/msg/WrenchStamped", \
     "std_msgs/msg/Float64MultiArray"

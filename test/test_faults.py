@@ -1115,8 +1115,8 @@ def test_wrench_step_is_followed_at_a_bounded_rate(bounded, ros_context, executo
 
 _KILLED_WRITER = """
 import sys, time
-from sensorless_impedance.core.bag import BagWriter
-from sensorless_impedance.core.cdr import MsgType, encode_clock
+from sensorless_impedance.formats.bag import BagWriter
+from sensorless_impedance.formats.cdr import MsgType, encode_clock
 bag = BagWriter(sys.argv[1], chunk_size=4096)
 bag.add_topic("/clock", MsgType.CLOCK)
 for k in range(5000):
@@ -1134,7 +1134,7 @@ def test_bag_of_a_killed_writer_is_readable_up_to_the_last_chunk(tmp_path):
     from mcap.records import Message
     from mcap.stream_reader import StreamReader
 
-    from sensorless_impedance.core.cdr import decode_clock
+    from sensorless_impedance.formats.cdr import decode_clock
 
     bag = tmp_path / "bag"
     p = subprocess.Popen([sys.executable, "-c", _KILLED_WRITER, str(bag)],
@@ -1171,7 +1171,7 @@ def test_recorder_killed_leaves_a_bag_readable_up_to_the_last_chunk(ros_domain, 
     from mcap.records import Channel, Message
     from mcap.stream_reader import StreamReader
 
-    from sensorless_impedance.core.cdr import decode_joint_state
+    from sensorless_impedance.formats.cdr import decode_joint_state
     from sensorless_impedance.core.resources import config_dir
 
     exe = Path(sys.executable).parent / "bringup"

@@ -14,7 +14,7 @@ monitoring tool would: its own rclpy Context, a node that subscribes /joint_stat
 publisher on /panda_sim/apply_wrench (publishing nothing), spun until it has received joint
 states, then destroyed with its Context. The plant must raise no reflex (its /panda_sim/status
 stays 'ok', and its timing file holds no reflex), and the loop's late cycles (the command for
-joint state k not in before tick k, ``graph_benchmark.cycle_on_time``) are counted from the
+joint state k not in before tick k, ``benchmarks.graph.cycle_on_time``) are counted from the
 plant's and the controller's timing files and reported, in total and within the joins. Nothing
 here asserts a time: the figures are reported (``record_property``), see docs/late_joiners.md.
 """
@@ -43,7 +43,7 @@ from std_msgs.msg import Float64, String  # noqa: E402
 
 from sensorless_impedance.core.conventions import Topics  # noqa: E402
 from sensorless_impedance.core.resources import config_dir  # noqa: E402
-from sensorless_impedance.graph_benchmark import (  # noqa: E402
+from sensorless_impedance.benchmarks.graph import (  # noqa: E402
     _process_options,
     cycle_on_time,
     loop_figures,

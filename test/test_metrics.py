@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from sensorless_impedance import analysis
+from sensorless_impedance.analysis import report as analysis
 from sensorless_impedance.core import metrics
 from sensorless_impedance.core.conventions import JOINT_NAMES, Topics
 from sensorless_impedance.core.series import Bag, JointStateSeries, WrenchSeries

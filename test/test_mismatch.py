@@ -9,7 +9,7 @@ import pytest
 from sensorless_impedance.core.config_file import load_params_file
 from sensorless_impedance.core.conventions import JOINT_NAMES
 from sensorless_impedance.core.resources import config_dir
-from sensorless_impedance.mismatch import (
+from sensorless_impedance.studies.mismatch import (
     MISMATCH_PLANT,
     README_BEGIN,
     README_END,

@@ -92,7 +92,7 @@ def test_viewer_perturbation_reaches_the_ground_truth():
 
 @pytest.fixture(scope="module")
 def contact_run(tmp_path_factory):
-    from sensorless_impedance.experiment import run_experiment
+    from sensorless_impedance.studies.experiment import run_experiment
 
     out = tmp_path_factory.mktemp("contact")
     return run_experiment("table_contact", out_dir=out, progress=False)

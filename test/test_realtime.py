@@ -22,7 +22,7 @@ from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import Float64MultiArray, String  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 
-from sensorless_impedance.graph_benchmark import (  # noqa: E402
+from sensorless_impedance.benchmarks.graph import (  # noqa: E402
     _reflexes,
     format_graph_benchmark,
     loop_figures,
@@ -159,7 +159,7 @@ def test_the_ground_truth_waits_for_the_command_not_the_joint_state(loop, execut
     """Realtime: the truth of a step is published once the command for the joint state after
     it is in, not between that joint state and its command (the loop's critical path); with no
     command, at the next tick. None is lost and each carries its step's stamp."""
-    from sensorless_impedance.core import cdr
+    from sensorless_impedance.formats import cdr
     from sensorless_impedance.core.conventions import Topics
 
     sim, ctrl, ctrl_executor, status, cmd_pub, recovery = loop
@@ -267,7 +267,7 @@ def test_graph_benchmark_reports_finite_figures(tmp_path):
 def _free_motion(seconds: float):
     """The core plant under the core controller in free motion, no observer: per sample the
     joint state (CDR bytes, the plant's) and the controller's reference (CDR bytes)."""
-    from sensorless_impedance.core import cdr
+    from sensorless_impedance.formats import cdr
     from sensorless_impedance.core.controller import ImpedanceController
     from sensorless_impedance.core.conventions import DT, JOINT_NAMES, Q_READY
     from sensorless_impedance.core.params import make_config
@@ -550,7 +550,7 @@ def test_the_controller_commands_before_it_publishes_its_records(ros_context, ex
     (queued by the command) runs before those two publications."""
     from rclpy.parameter import Parameter
 
-    from sensorless_impedance.core import cdr
+    from sensorless_impedance.formats import cdr
     from sensorless_impedance.core.conventions import JOINT_NAMES, Q_READY, Topics
 
     ctrl = ImpedanceControllerNode(context=ros_context, parameter_overrides=[

@@ -21,7 +21,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E
 from rosgraph_utils import spin_until  # noqa: E402
 from std_msgs.msg import Float64MultiArray  # noqa: E402
 
-from sensorless_impedance.core.bag import read_bag  # noqa: E402
+from sensorless_impedance.formats.bag import read_bag  # noqa: E402
 from sensorless_impedance.nodes.recorder import Recorder  # noqa: E402
 
 A, B = "/test_recorder/a", "/test_recorder/b"

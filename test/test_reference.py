@@ -14,7 +14,7 @@ from sensorless_impedance.core.operator import ScriptedOperator, load_scenario, 
 from sensorless_impedance.core.reference import EquilibriumDriver, driver_for
 from sensorless_impedance.core.robot_model import RobotModel
 from sensorless_impedance.core.runner import ClosedLoop, RunSettings
-from sensorless_impedance.experiment import build_settings
+from sensorless_impedance.studies.experiment import build_settings
 
 BASE = {
     "name": "t", "duration": 10.0, "events": [],

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from sensorless_impedance import cli
-from sensorless_impedance.analysis import FIGURES
-from sensorless_impedance.core.bag import REFLEX_RECORD, read_bag
+from sensorless_impedance.analysis.report import FIGURES
+from sensorless_impedance.formats.bag import REFLEX_RECORD, read_bag
 from sensorless_impedance.core.conventions import DT, Q_MAX, Q_MIN, Q_READY, QD_MAX, Topics
 from sensorless_impedance.core.params import make_config
 from sensorless_impedance.core.plant import PandaPlant

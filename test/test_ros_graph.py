@@ -17,7 +17,7 @@ from rclpy.parameter_client import AsyncParameterClient  # noqa: E402
 from rosgraph_utils import NS_PER_SAMPLE, Probe, runner_log, spin_until, stacked  # noqa: E402
 from std_msgs.msg import Float64  # noqa: E402
 
-from sensorless_impedance.analysis import analyze_bag  # noqa: E402
+from sensorless_impedance.analysis.report import analyze_bag  # noqa: E402
 from sensorless_impedance.core import metrics  # noqa: E402
 from sensorless_impedance.core.config_file import (  # noqa: E402
     NODE_ONLY_PARAMS,
@@ -28,7 +28,7 @@ from sensorless_impedance.core.config_file import (  # noqa: E402
 from sensorless_impedance.core.conventions import OBSERVER_PREFIX, Topics  # noqa: E402
 from sensorless_impedance.core.operator import ScriptedOperator, load_scenario  # noqa: E402
 from sensorless_impedance.core.params import CONTROLLER_SPECS, spec_defaults  # noqa: E402
-from sensorless_impedance.core.recording import config_yaml_text, write_run_bag  # noqa: E402
+from sensorless_impedance.formats.recording import config_yaml_text, write_run_bag  # noqa: E402
 from sensorless_impedance.core.resources import config_dir  # noqa: E402
 from sensorless_impedance.nodes.bringup import make_graph  # noqa: E402
 from sensorless_impedance.nodes.ekf_observer import ObserverNode  # noqa: E402

@@ -8,7 +8,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sensorless_impedance.core import cdr, kernels
+from sensorless_impedance.core import kernels
+from sensorless_impedance.formats import cdr
 from sensorless_impedance.core.conventions import BASE_FRAME, JOINT_NAMES
 from sensorless_impedance.core.rotations import exp_so3, quaternion_xyzw_from_matrix
 from sensorless_impedance.core.safety import JointStateGate, is_spd

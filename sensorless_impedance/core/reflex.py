@@ -25,7 +25,7 @@ class Reflex(RuntimeError):
         self.reason, self.sample, self.t, self.log = reason, int(sample), float(t), log
 
     def record(self) -> dict[str, str]:
-        """Its fields as strings (the bag's MCAP metadata record :data:`.bag.REFLEX_RECORD`
+        """Its fields as strings (the bag's MCAP metadata record :data:`..formats.bag.REFLEX_RECORD`
         holds string keys and values)."""
         return {"reason": self.reason, "sample": str(self.sample), "t": repr(self.t)}
 

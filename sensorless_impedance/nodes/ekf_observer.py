@@ -48,7 +48,7 @@ from rclpy.parameter_client import AsyncParameterClient
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from sensorless_impedance.core import cdr
+from sensorless_impedance.formats import cdr
 from sensorless_impedance.core.config_file import NODE_GROUPS, NODE_ONLY_PARAMS, node_specs
 from sensorless_impedance.core.controller import wrench_from_joint_torques
 from sensorless_impedance.core.conventions import (

@@ -33,7 +33,8 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from sensorless_impedance.core import cdr, kernels
+from sensorless_impedance.core import kernels
+from sensorless_impedance.formats import cdr
 from sensorless_impedance.core.config_file import node_specs
 from sensorless_impedance.core.controller import ImpedanceController
 from sensorless_impedance.core.conventions import (

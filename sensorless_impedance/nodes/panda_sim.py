@@ -62,7 +62,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, String
 from std_srvs.srv import Trigger
 
-from sensorless_impedance.core import cdr
+from sensorless_impedance.formats import cdr
 from sensorless_impedance.core.config_file import node_specs
 from sensorless_impedance.core.conventions import (
     BASE_FRAME,

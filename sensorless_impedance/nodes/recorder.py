@@ -1,5 +1,5 @@
 """``recorder``: records topics of the graph to a rosbag2 bag directory (MCAP storage) in the
-core's format (:class:`sensorless_impedance.core.bag.BagWriter`), from the serialized messages,
+core's format (:class:`sensorless_impedance.formats.bag.BagWriter`), from the serialized messages,
 without ever making the executor wait for the disk.
 
 Each topic of the parameter ``topics`` (default: every topic of the table) is subscribed with
@@ -24,7 +24,7 @@ the node's clock at the callback.
 The subscription callback only appends (topic, bytes, log time) to a bounded queue of
 ``queue_capacity`` messages; a writer thread of the node takes them off the queue, cuts off what
 the middleware may leave after the message's exact CDR length (after an empty trailing array,
-:func:`core.cdr.message_length`, so strict CDR readers accept the bag) and writes them. So in
+:func:`formats.cdr.message_length`, so strict CDR readers accept the bag) and writes them. So in
 ``bringup`` (every node on one executor) a slow disk does not delay the 1 kHz control loop: when
 the queue is full, new messages are dropped and counted per topic (``dropped``); a message the
 bag could not take (malformed, or the write raised ``OSError``, e.g. disk full) is counted in
@@ -57,9 +57,9 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from sensorless_impedance.core import cdr
-from sensorless_impedance.core.bag import BagWriter, OfferedQos
-from sensorless_impedance.core.cdr import MsgType
+from sensorless_impedance.formats import cdr
+from sensorless_impedance.formats.bag import BagWriter, OfferedQos
+from sensorless_impedance.formats.cdr import MsgType
 from sensorless_impedance.core.config_file import node_specs
 
 from . import qos

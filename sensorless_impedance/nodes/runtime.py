@@ -267,5 +267,5 @@ def stamp_to_ns(stamp) -> int:
 
 
 def set_stamp(stamp, stamp_ns: int) -> None:
-    """Write int ns into a builtin_interfaces/Time (floor seconds, as core.cdr does)."""
+    """Write int ns into a builtin_interfaces/Time (floor seconds, as formats.cdr does)."""
     stamp.sec, stamp.nanosec = divmod(stamp_ns, 1_000_000_000)

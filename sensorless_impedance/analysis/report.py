@@ -27,10 +27,10 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from .core import metrics
-from .core.bag import REFLEX_RECORD
-from .core.conventions import JOINT_NAMES, Topics
-from .core.series import Bag, JointStateSeries, WrenchSeries
+from ..core import metrics
+from ..formats.bag import REFLEX_RECORD
+from ..core.conventions import JOINT_NAMES, Topics
+from ..core.series import Bag, JointStateSeries, WrenchSeries
 
 #: Stiffness used when the bag's configuration has none: [N/m] x3, [Nm/rad] x3.
 DEFAULT_STIFFNESS = (2000.0, 2000.0, 2000.0, 100.0, 100.0, 100.0)
@@ -175,7 +175,7 @@ def _statistics(columns: np.ndarray, names) -> dict:
 
 
 def _default_fk():
-    from .core.robot_model import RobotModel
+    from ..core.robot_model import RobotModel
 
     return RobotModel().forward_kinematics
 
@@ -265,7 +265,7 @@ def analyze_bag(
 
     Args:
         bag: a :class:`~sensorless_impedance.core.series.Bag`, or a path read with
-            :func:`sensorless_impedance.core.bag.read_bag`.
+            :func:`sensorless_impedance.formats.bag.read_bag`.
         out_dir: if given, folder (created) for ``metrics.json`` and the PNG figures of :data:`FIGURES`.
         fk: ``fk(q (7,) [rad]) -> (p (3,) [m], R (3, 3))``, the TCP pose in the base frame; default
             ``RobotModel().forward_kinematics`` (built only if a hold needs it).
@@ -289,13 +289,13 @@ def analyze_bag(
             ``reflex`` metadata record): its samples end where the run diverged.
     """
     if isinstance(bag, (str, os.PathLike)):
-        from .core.bag import read_bag
+        from ..formats.bag import read_bag
 
         bag = read_bag(bag)
     if not isinstance(bag, Bag):
         raise ValueError(f"bag: expected a series.Bag or a path, got {type(bag).__name__}")
     if REFLEX_RECORD in bag.metadata:  # the experiment stopped early: no metrics to give
-        from .core.reflex import Reflex
+        from ..core.reflex import Reflex
 
         raise Reflex.from_record(bag.metadata[REFLEX_RECORD])
     topics = bag.topics

@@ -45,8 +45,8 @@ from mcap.records import Channel, Schema
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
 from sensorless_impedance import __version__
-from sensorless_impedance.core import cdr
-from sensorless_impedance.core.cdr import MsgType
+from sensorless_impedance.formats import cdr
+from sensorless_impedance.formats.cdr import MsgType
 from sensorless_impedance.core.series import (
     ArraySeries,
     Bag,

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .core.conventions import Q_READY
-from .core.stability import (
+from ..core.conventions import Q_READY
+from ..core.stability import (
     MAX_LAG,
     OBSERVERS,
     REQUIRED_DELAY_MARGIN,
@@ -20,7 +20,7 @@ from .core.stability import (
     WorkspaceSampler,
     limiting_gain,
 )
-from .experiment import build_settings
+from ..studies.experiment import build_settings
 
 
 def loop_gains(params_file=None, observer: str = "ekf") -> LoopGains:

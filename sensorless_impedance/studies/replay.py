@@ -29,17 +29,17 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from .core.bag import CONFIG_KEY, CONFIG_RECORD, BagWriter, _mcap_files, _normalise_type, read_bag
-from .core.cdr import SCHEMAS, JointStateEncoder, MsgType, WrenchStampedEncoder
-from .core.controller import wrench_from_joint_torques
-from .core.conventions import BASE_FRAME, JOINT_NAMES, OBSERVER_PREFIX, Topics
-from .core.ekf import PaperEKF
-from .core.ekf_commanded import CommandedTorqueEKF
-from .core.momentum_observer import MomentumObserver, momentum_terms
-from .core.observers import CompensationResidual, observer_model
-from .core.params import make_config
-from .core.robot_model import RobotModel
-from .core.series import ArraySeries, JointStateSeries
+from ..formats.bag import CONFIG_KEY, CONFIG_RECORD, BagWriter, _mcap_files, _normalise_type, read_bag
+from ..formats.cdr import SCHEMAS, JointStateEncoder, MsgType, WrenchStampedEncoder
+from ..core.controller import wrench_from_joint_torques
+from ..core.conventions import BASE_FRAME, JOINT_NAMES, OBSERVER_PREFIX, Topics
+from ..core.ekf import PaperEKF
+from ..core.ekf_commanded import CommandedTorqueEKF
+from ..core.momentum_observer import MomentumObserver, momentum_terms
+from ..core.observers import CompensationResidual, observer_model
+from ..core.params import make_config
+from ..core.robot_model import RobotModel
+from ..core.series import ArraySeries, JointStateSeries
 
 OBSERVERS = tuple(OBSERVER_PREFIX)
 #: Topics copied from the input bag when present (inputs and ground truth).
@@ -125,7 +125,7 @@ def estimate(bag, observer: str, *, calibration: str | None = None,
         "dt" [s], "notes": [str]}``.
     """
     from .experiment import default_params_file
-    from .core.config_file import load_params_file
+    from ..core.config_file import load_params_file
 
     if observer not in OBSERVERS:
         raise ValueError(f"observer: {observer!r} is not one of {list(OBSERVERS)}")
@@ -286,9 +286,9 @@ def calibrate_bag(bag_path: str | Path, out: str | Path, *, level: str = "auto",
     Returns the :class:`.core.identification.CalibrationResult` (its ``notes`` say what was
     assumed).
     """
-    from .core.calibration import save_calibration
-    from .core.config_file import load_params_file
-    from .core.identification import calibrate, prepare
+    from ..core.calibration import save_calibration
+    from ..core.config_file import load_params_file
+    from ..core.identification import calibrate, prepare
     from .experiment import default_params_file
 
     bag = read_bag(bag_path)

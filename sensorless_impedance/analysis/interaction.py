@@ -15,9 +15,9 @@ import math
 
 import numpy as np
 
-from .analysis import stiffness_from_metadata
-from .core.conventions import JOINT_NAMES, Topics
-from .core.series import JointStateSeries, WrenchSeries
+from .report import stiffness_from_metadata
+from ..core.conventions import JOINT_NAMES, Topics
+from ..core.series import JointStateSeries, WrenchSeries
 
 #: Truth |f_z| above which a sample counts as in contact [N].
 CONTACT_THRESHOLD_N = 1.0
@@ -51,7 +51,7 @@ def interaction_metrics(bag, scenario, *, tip_below_tcp: float | None = None) ->
         "settled_window", "contact_s", "observers": {prefix: {"fz_error_mean_n" (settled),
         "wrench_rmse" (contact) {axis}, "tau_rmse" (contact) {joint}}}}``.
     """
-    from .core.bag import read_bag
+    from ..formats.bag import read_bag
 
     if isinstance(bag, (str, bytes)) or hasattr(bag, "__fspath__"):
         bag = read_bag(bag)
@@ -66,13 +66,13 @@ def interaction_metrics(bag, scenario, *, tip_below_tcp: float | None = None) ->
     stiffness, _ = stiffness_from_metadata(bag.metadata)
     k_z = float(stiffness[2])
     q0 = np.asarray(scenario.initial_configuration, dtype=float)
-    from .core.robot_model import RobotModel
+    from ..core.robot_model import RobotModel
 
     model = RobotModel()
     tcp0 = model.forward_kinematics(q0)[0]
     if tip_below_tcp is None:
-        from .core.params import make_config
-        from .core.plant import PandaPlant
+        from ..core.params import make_config
+        from ..core.plant import PandaPlant
 
         plant = PandaPlant(make_config("plant"))
         plant.reset(q0)

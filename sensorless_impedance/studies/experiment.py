@@ -16,16 +16,16 @@ from pathlib import Path
 
 import numpy as np
 
-from .core.bag import REFLEX_RECORD
-from .core.config_file import load_params_file
-from .core.operator import ScriptedOperator, load_scenario
-from .core.params import make_config
-from .core.recording import BagStream, config_yaml_text
-from .core.reflex import Reflex
-from .core.resources import config_dir
-from .core.reference import driver_for
-from .core.robot_model import RobotModel
-from .core.runner import ClosedLoop, RunSettings
+from ..formats.bag import REFLEX_RECORD
+from ..core.config_file import load_params_file
+from ..core.operator import ScriptedOperator, load_scenario
+from ..core.params import make_config
+from ..formats.recording import BagStream, config_yaml_text
+from ..core.reflex import Reflex
+from ..core.resources import config_dir
+from ..core.reference import driver_for
+from ..core.robot_model import RobotModel
+from ..core.runner import ClosedLoop, RunSettings
 
 
 def default_params_file() -> Path | None:
@@ -69,7 +69,7 @@ def build_settings(params_file: str | Path | None = None, *, seed: int | None = 
 
 def check_configuration(q) -> tuple[float, ...]:
     """q as 7 floats [rad] within the joint limits; ValueError naming what is wrong."""
-    from .core.conventions import JOINT_NAMES, Q_MAX, Q_MIN
+    from ..core.conventions import JOINT_NAMES, Q_MAX, Q_MIN
 
     try:
         values = [float(v) for v in q]
@@ -87,7 +87,7 @@ def check_configuration(q) -> tuple[float, ...]:
 
 def regular_configuration(q) -> bool:
     """Whether q is in the regular workspace (:class:`.core.stability.WorkspaceSampler`)."""
-    from .core.stability import WorkspaceSampler
+    from ..core.stability import WorkspaceSampler
 
     return WorkspaceSampler().regular(np.asarray(q, dtype=float))
 
@@ -95,7 +95,7 @@ def regular_configuration(q) -> bool:
 def _clear_previous(out: Path) -> None:
     """Remove what a previous experiment wrote to ``out`` (its bag, metrics, reflex record and
     figures), so that nothing of it is read as this run's result."""
-    from .analysis import FIGURES
+    from ..analysis.report import FIGURES
 
     bag = out / "bag"
     if bag.is_dir() and (bag / "metadata.yaml").is_file():
@@ -121,7 +121,7 @@ def run_experiment(scenario: str = "paper", *, duration: float | None = None, se
     ``initial_configuration``: (7,) [rad] to start from instead of the scenario's (any
     configuration within the joint limits; ``metrics["run"]["regular_workspace"]`` says whether
     it is in the regular workspace of :mod:`.core.stability`, where the loop has its margin).
-    Scenarios with a surface get ``metrics["interaction"]`` (:mod:`.interaction`).
+    Scenarios with a surface get ``metrics["interaction"]`` (:mod:`..analysis.interaction`).
 
     Returns the metrics dict, with ``run`` timing figures added.
 
@@ -129,7 +129,7 @@ def run_experiment(scenario: str = "paper", *, duration: float | None = None, se
         Reflex: a reflex stopped the run; DIR/bag holds the samples before it (marked with a
             ``reflex`` record) and DIR/reflex.json the reason; no metrics.json or figures.
     """
-    from .analysis import analyze_bag
+    from ..analysis.report import analyze_bag
 
     sc = load_scenario(scenario)
     if initial_configuration is not None:
@@ -182,11 +182,11 @@ def run_experiment(scenario: str = "paper", *, duration: float | None = None, se
     t_total = time.perf_counter() - t0
     metrics = analyze_bag(out / "bag", out_dir=out)
     if sc.surface is not None and sc.equilibrium_moves is not None:
-        from .interaction import interaction_metrics
+        from ..analysis.interaction import interaction_metrics
 
         metrics["interaction"] = interaction_metrics(out / "bag", sc)
     if render_dir is not None:
-        from .core.render import render_run
+        from ..core.render import render_run
 
         metrics["render"] = render_run(settings.plant, log.stamp_ns, log.q_true, render_dir)
     metrics["run"] = {

@@ -12,7 +12,7 @@ follow the plant's /clock):
    its own (in the loop's process the recorder's ~10 kHz of callbacks and bag writes would
    compete with the loop for the Python interpreter lock);
 3. the baseline: a bare rclpy ping-pong between two processes (``python -m
-   sensorless_impedance.graph_benchmark ping|pong``): a JointState sent at 1 kHz from a steady
+   sensorless_impedance.benchmarks.graph ping|pong``): a JointState sent at 1 kHz from a steady
    timer, answered at once with a Float64MultiArray; the EventsExecutor and the realtime QoS,
    as the graph uses;
 4. lockstep through DDS: panda_sim, impedance_controller and ekf_observer as three processes in
@@ -315,7 +315,7 @@ def _env(domain: int, realtime_options: str) -> dict:
 
 
 def _params_file() -> str:
-    from .core.resources import config_dir
+    from ..core.resources import config_dir
 
     return str(config_dir() / "panda.yaml")
 
@@ -419,7 +419,7 @@ def _run_baseline(tmp: Path, seconds: float, rt: str) -> dict:
     out = folder / "ping.npz"
     with _Domain() as domain:
         procs = _Processes(_env(domain, rt), folder)
-        mod = [sys.executable, "-m", "sensorless_impedance.graph_benchmark"]
+        mod = [sys.executable, "-m", "sensorless_impedance.benchmarks.graph"]
         try:
             procs.start("pong", [*mod, "pong"])
             procs.start("ping", [*mod, "ping", "--seconds", str(seconds), "--out", str(out)])
@@ -545,9 +545,9 @@ def _ping_pong(argv: list[str] | None = None) -> int:
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray
 
-    from .core.conventions import JOINT_NAMES
-    from .nodes import qos
-    from .nodes.runtime import apply_realtime_options, make_executor
+    from ..core.conventions import JOINT_NAMES
+    from ..nodes import qos
+    from ..nodes.runtime import apply_realtime_options, make_executor
 
     parser = argparse.ArgumentParser(prog="graph_benchmark", description="the bare baseline")
     parser.add_argument("role", choices=("ping", "pong"))

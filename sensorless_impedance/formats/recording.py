@@ -20,7 +20,7 @@ import numpy as np
 
 from .bag import CONFIG_KEY, CONFIG_RECORD, BagWriter
 from .cdr import Float64MultiArrayEncoder, JointStateEncoder, MsgType, WrenchStampedEncoder
-from .conventions import BASE_FRAME, JOINT_NAMES, Topics
+from ..core.conventions import BASE_FRAME, JOINT_NAMES, Topics
 
 _LEN = struct.Struct("<Q")
 
@@ -130,7 +130,7 @@ def stream_main() -> int:
 class BagStream:
     """Writes a run's bag in a separate process; ``send(rows)`` per block, ``close()`` at the end.
 
-    The writer is a child Python process (``python -m sensorless_impedance.core.recording``)
+    The writer is a child Python process (``python -m sensorless_impedance.formats.recording``)
     fed through a pipe, so the loop only pays for pickling a block; no multiprocessing
     start-method or ``__main__`` guard is involved.
     """
@@ -138,7 +138,7 @@ class BagStream:
     def __init__(self, directory: str | Path, prefixes: dict, config_yaml: str = "",
                  compression: str = "zstd"):
         self._proc = subprocess.Popen(
-            [sys.executable, "-m", "sensorless_impedance.core.recording"],
+            [sys.executable, "-m", "sensorless_impedance.formats.recording"],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE)
         self._send((str(directory), dict(prefixes), config_yaml, compression))
 
@@ -190,7 +190,7 @@ def config_yaml_text(settings) -> str:
     """The run's configuration as YAML (read back by the analysis, e.g. controller.stiffness)."""
     import yaml
 
-    from .params import to_dict
+    from ..core.params import to_dict
 
     data = {
         "controller": to_dict(settings.controller),

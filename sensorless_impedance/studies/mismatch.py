@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .core.conventions import JOINT_NAMES
+from ..core.conventions import JOINT_NAMES
 
 #: The mismatched plant (same values as config/mismatch.yaml; a test checks it).
 MISMATCH_PLANT = {
@@ -158,7 +158,7 @@ def format_report(report: dict) -> str:
 
 def plot_report(report: dict, path: Path) -> None:
     """Bar chart: mean RMSE per observer and condition (+ the interaction's fz RMSE)."""
-    from .analysis import _new_figure
+    from ..analysis.report import _new_figure
 
     fig = _new_figure((11, 4.2))
     ax1, ax2 = fig.subplots(1, 2, width_ratios=[2.2, 1])
@@ -205,9 +205,9 @@ def mismatch_report(out_dir: str | Path = "results/mismatch", *, duration: float
                     seed: int = 0, readme: str | Path | None = None, progress: bool = True,
                     interaction: bool = True, figure: str | Path | None = None) -> dict:
     """Run the five runs of the module docstring and write the report (see there)."""
-    from .analysis import analyze_bag  # noqa: F401  (figures need matplotlib: fail early)
+    from ..analysis.report import analyze_bag  # noqa: F401  (figures need matplotlib: fail early)
     from .experiment import run_experiment
-    from .offline import calibrate_bag
+    from .replay import calibrate_bag
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
