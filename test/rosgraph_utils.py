@@ -10,6 +10,7 @@ from collections import defaultdict
 import numpy as np
 from geometry_msgs.msg import PoseStamped, WrenchStamped
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
@@ -117,3 +118,26 @@ def runner_log(scenario: str, n_steps: int, seed: int = 0, controller_changes=No
                                                    base=loop.controller.config))
         loop.step(log)
     return log.trimmed(), settings
+
+
+def params_of(**values):
+    return [Parameter(k, value=v) for k, v in values.items()]
+
+
+class FaultyController(Node):
+    """Answers each joint state k with ``commands(k)`` (any list of floats)."""
+
+    def __init__(self, context, commands):
+        super().__init__("faulty_controller", context=context)
+        self.commands = commands
+        self.k = 0
+        self.js = []
+        self._pub = self.create_publisher(Float64MultiArray, Topics.EFFORT_COMMAND, qos.LOCKSTEP_STREAM)
+        self.create_subscription(JointState, Topics.JOINT_STATES, self._on_js, qos.LOCKSTEP_STREAM)
+
+    def _on_js(self, msg):
+        self.js.append((np.array(msg.position), np.array(msg.velocity), np.array(msg.effort)))
+        out = Float64MultiArray()
+        out.data = [float(v) for v in self.commands(self.k)]
+        self.k += 1
+        self._pub.publish(out)

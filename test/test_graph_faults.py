@@ -1,6 +1,6 @@
-"""Faults: every bad input gets a defined answer (README, table "Faults"). Each graph test runs in
-lockstep on one executor, with small test nodes standing in for the plant, the controller or the
-observer where the fault is theirs to make."""
+"""Faults in the ROS graph: every bad input reaching a node gets a defined answer (docs/faults.md).
+Each test runs in lockstep on one executor, with small test nodes standing in for the plant, the
+controller or the observer where the fault is theirs to make."""
 
 from __future__ import annotations
 
@@ -10,399 +10,42 @@ import re
 import numpy as np
 import pytest
 
-from sensorless_impedance.core.conventions import DT, JOINT_NAMES, Q_READY, TAU_MAX, TAU_RATE_MAX
+from sensorless_impedance.core.conventions import (
+    DT,
+    JOINT_NAMES,
+    Q_READY,
+    TAU_MAX,
+    TAU_RATE_MAX,
+)
 from sensorless_impedance.core.params import make_config
 from sensorless_impedance.core.robot_model import RobotModel
-from sensorless_impedance.core.rotations import log_so3
 from sensorless_impedance.core.safety import (
-    EkfHealth,
-    EquilibriumLimiter,
-    JointLimitMonitor,
-    JointStateGate,
-    WrenchGate,
-    WrenchRateLimiter,
-    applied_wrench_fault,
-    command_fault,
     is_spd,
-    joint_limit_fault,
-    limit_wrench,
 )
 
 NS = int(round(DT * 1e9))
 
 
-# --------------------------------------------------------------------------------------------
-# Core checks (no ROS)
-# --------------------------------------------------------------------------------------------
 
-def test_command_fault_reasons():
-    assert command_fault(np.zeros(7)) is None
-    assert "wrong length" in command_fault(np.zeros(6))
-    assert "not finite" in command_fault(np.array([0, 0, math.nan, 0, 0, 0, 0.0]))
-    assert "not finite" in command_fault(np.array([0, 0, 0, 0, 0, 0, math.inf]))
+from geometry_msgs.msg import PoseStamped, WrenchStamped
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rosgraph_msgs.msg import Clock as ClockMsg
+from rosgraph_utils import FaultyController, Probe, params_of, spin_until, stacked
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
 
-
-def test_joint_state_gate_maps_by_name_and_refuses_with_a_reason():
-    gate = JointStateGate(need_effort=True)
-    q = Q_READY + 0.01 * np.arange(7)
-    qd = 0.1 * np.arange(7)
-    tau = np.arange(7.0)
-    names = list(JOINT_NAMES)
-    out = gate.check(names, q, qd, tau, 0)
-    np.testing.assert_array_equal(out[0], q)
-    perm = [3, 0, 6, 1, 5, 2, 4]
-    out = gate.check([names[i] for i in perm], q[perm], qd[perm], tau[perm], NS)
-    for got, want in zip(out, (q, qd, tau)):
-        np.testing.assert_array_equal(got, want)
-    assert gate.check(names, q, qd, tau, NS) is None and "not after" in gate.last_reason
-    assert gate.check(names, q[:6], qd, tau, 2 * NS) is None and "6 positions" in gate.last_reason
-    assert gate.check(names, q, qd, [], 2 * NS) is None  # the observer needs the effort
-    assert gate.check(names[:6] + ["panda_joint8"], q, qd, tau, 2 * NS) is None
-    assert "panda_joint7" in gate.last_reason and "panda_joint8" in gate.last_reason
-    assert gate.check([], q, qd, tau, 2 * NS) is None and "no joint names" in gate.last_reason
-    bad = q.copy()
-    bad[2] = math.nan
-    assert gate.check(names, bad, qd, tau, 2 * NS) is None and "not finite" in gate.last_reason
-    assert dict(gate.rejected) == {"stamp": 1, "length": 2, "names": 2, "finite": 1}
-    assert gate.refusal() == ("joint state refused (6 so far), keeping the last valid state: "
-                              "not finite")
-    assert gate.last_stamp_ns == NS  # the last valid sample is kept
-    assert JointStateGate().check(names, q, qd, [], 0) is not None  # the controller does not
-
-
-def test_joint_state_gate_refuses_the_sample_after_a_gap_and_flags_the_next():
-    gate = JointStateGate(max_gap_samples=5)
-    names, q, qd = list(JOINT_NAMES), Q_READY, np.zeros(7)
-    assert gate.check(names, q, qd, [], 0) is not None and not gate.after_gap
-    assert gate.check(names, q, qd, [], 3 * NS) is not None  # 2 samples lost: not a gap
-    assert gate.check(names, q, qd, [], 9 * NS) is None      # 6 ms after the last: a gap
-    assert gate.rejected["gap"] == 1 and "gap of 6 ms" in gate.last_reason
-    assert gate.check(names, q, qd, [], 10 * NS) is not None and gate.after_gap
-    assert gate.check(names, q, qd, [], 11 * NS) is not None and not gate.after_gap
-
-
-def test_wrench_gate_falls_back_on_stale_or_invalid_and_ramps_back():
-    gate = WrenchGate(stale_samples=5, ramp_time=0.01)
-    h = np.array([10.0, 0, 0, 0, 0, 0])
-    assert gate(h, 0, 5 * NS) is h and not gate.fallback
-    assert not gate(h, 0, 6 * NS).any() and "old" in gate.reason  # stale
-    assert not gate(np.full(6, math.nan), 7 * NS, 7 * NS).any() and "finite" in gate.reason
-    ramp = [gate(h, k * NS, k * NS)[0] for k in range(8, 20)]
-    np.testing.assert_allclose(ramp[:10], np.arange(1, 11))  # 10 samples to full
-    assert ramp[-1] == 10.0 and not gate.fallback and gate.fallbacks == 1
-
-
-def _ekf():
-    from sensorless_impedance.core.ekf import PaperEKF
-
-    cfg = make_config("controller")
-    ekf = PaperEKF(RobotModel(), make_config("ekf"), (cfg.kp, cfg.kd, cfg.ki), DT)
-    ekf.step(np.zeros(7), Q_READY, None)
-    return ekf
-
-
-def test_ekf_health_resets_a_diverged_filter_and_repairs_a_bad_covariance():
-    ekf = _ekf()
-    health = EkfHealth(window=10, false_alarm=1e-6, scale=3.0)
-    assert health.bound == pytest.approx(3.0 * 234.6, rel=1e-3)  # chi2(140) quantile x 3
-    assert health.sample_cap == pytest.approx(3.0 * 54.64, rel=0.02)  # chi2(14) quantile x 3
-    ekf.x[21:] = 5.0
-    for _ in range(9):
-        ekf.nis = 20.0  # a consistent-enough filter: no alarm
-        assert health.check(ekf, np.zeros(7), Q_READY) is None
-    # One outlier (in realtime: a late cycle, a held command the model does not know), however
-    # large, is not a divergence; NaN counts as an outlier.
-    for nis in (1e9, math.nan):
-        ekf.nis = nis
-        assert health.check(ekf, np.zeros(7), Q_READY) is None
-        ekf.nis = 20.0
-        for _ in range(9):
-            assert health.check(ekf, np.zeros(7), Q_READY) is None
-    assert ekf.tau_ext.all()
-    # A diverged filter: its NIS stays high, and the test trips once bound / cap samples are in.
-    ekf.nis = 1e4
-    for _ in range(math.ceil(health.bound / health.sample_cap) - 2):
-        assert health.check(ekf, np.zeros(7), Q_READY) is None
-    reason = health.check(ekf, np.zeros(7), Q_READY)
-    assert "divergence" in reason and health.divergences == 1
-    assert not ekf.tau_ext.any() and is_spd(ekf.P)
-    ekf.P[0, 1] += 1.0  # not symmetric (and indefinite)
-    assert "repaired" in health.check(ekf, np.zeros(7), Q_READY) and is_spd(ekf.P)
-    ekf.update_ok = False
-    assert "S not positive-definite" in health.check(ekf, np.zeros(7), Q_READY)
-    ekf.update_ok = True
-    ekf.P[3, 3] = math.nan
-    assert "reset" in health.check(ekf, np.zeros(7), Q_READY)
-    assert is_spd(ekf.P) and health.resets == 1 and health.repairs == 2
-
-
-def test_equilibrium_limiter_refuses_or_approaches_far_targets():
-    from sensorless_impedance.core.rotations import rot_z
-
-    R0, p0 = np.eye(3), np.zeros(3)
-    refuse = EquilibriumLimiter(0.1, 0.5, "refuse")
-    assert refuse.request(p0, R0, np.array([0.05, 0, 0]), R0) is None
-    p, R = refuse.next(p0, R0)
-    assert p[0] == 0.05 and not refuse.approaching  # within the step: at once
-    assert "0.3 m" in refuse.request(p0, R0, np.array([0.3, 0, 0]), R0)
-    assert "rad" in refuse.request(p0, R0, p0, rot_z(1.0))
-    assert refuse.next(p0, R0) is None
-    approach = EquilibriumLimiter(0.1, 0.5, "approach", speed=0.05, angular_speed=0.25)
-    assert approach.request(p0, R0, np.array([0.3, 0, 0]), rot_z(1.0)) is None
-    path = []
-    p, R = p0, R0
-    while approach.approaching:
-        p_next, R_next = approach.next(p, R)
-        path.append((np.linalg.norm(p_next - p), np.linalg.norm(log_so3(R.T @ R_next))))
-        p, R = p_next, R_next
-    steps = np.array(path)
-    assert steps[:, 0].max() <= 0.05 * DT + 1e-15 and steps[:, 1].max() <= 0.25 * DT + 1e-12
-    assert len(path) == pytest.approx(6000, abs=2)  # 0.3 m at 0.05 m/s (1 rad takes 4 s)
-    np.testing.assert_allclose(p, [0.3, 0, 0])
-    np.testing.assert_allclose(R, rot_z(1.0), atol=1e-12)
-
-
-def test_joint_limit_fault_names_the_joint_and_the_libfranka_reflex():
-    from sensorless_impedance.core.conventions import Q_MAX, QD_MAX
-
-    assert joint_limit_fault(Q_READY, np.zeros(7)) is None
-    q = Q_READY.copy()
-    q[3] = Q_MAX[3] + 0.01
-    assert joint_limit_fault(q, np.zeros(7)).startswith(
-        "joint_position_limits_violation: joint 4")
-    assert joint_limit_fault(Q_READY, np.zeros(7), margin=1.0) is not None  # near a limit
-    qd = np.zeros(7)
-    qd[5] = -1.01 * QD_MAX[5]
-    assert joint_limit_fault(Q_READY, qd).startswith("joint_velocity_violation: joint 6")
-
-
-def test_limit_wrench_scales_down_to_the_force_limit():
-    h = np.array([0.0, 0.0, -100.0, 1.0, 0.0, 0.0])
-    out, reason = limit_wrench(h, 150.0)
-    assert out is h and reason is None
-    out, reason = limit_wrench(3 * h, 150.0)
-    assert np.linalg.norm(out[:3]) == pytest.approx(150.0) and "300 N above" in reason
-
-
-#: The package's joint PID gains (Kp [1/s^2], Kd [1/s], Ki [1/s^3]), and joint 7's derivative
-#: gain of the paper (10 Nm s/rad on the hand's 0.0067 kg m^2: dt kd = 1.5).
-DEFAULT_PID = tuple(np.array(getattr(make_config("controller"), n)) for n in ("kp", "kd", "ki"))
-PAPER_KD7 = 10.0 / 0.006684
-
-
-def test_applied_wrench_fault_refuses_beyond_the_bounds_and_accepts_at_them():
-    at_bounds = np.array([180.0, 240.0, 0.0, 0.0, 18.0, 24.0])  # 300 N, 30 Nm
-    assert applied_wrench_fault(at_bounds, 300.0, 30.0) is None
-    assert applied_wrench_fault(at_bounds * [1, 1, 1, 0, 0, 0], 300.0, 30.0) is None
-    assert applied_wrench_fault(at_bounds + [0, 0, 1, 0, 0, 0], 300.0, 30.0) == \
-        "force 300 N is above max_applied_force 300 N"
-    assert applied_wrench_fault(at_bounds + [0, 0, 0, 1, 0, 0], 300.0, 30.0) == \
-        "torque 30.02 Nm is above max_applied_torque 30 Nm"
-    peer = np.array([2.8e-313, 5.0e228, 0.0, 0.0, 0.0, 0.0])  # what a peer once sent
-    assert applied_wrench_fault(peer, 300.0, 30.0) == \
-        "force 5e+228 N is above max_applied_force 300 N"
-    assert applied_wrench_fault(np.r_[np.nan, peer[1:]], 300.0, 30.0).startswith(
-        "not 6 finite values")
-
-
-def test_pid_stability_check_passes_the_defaults_and_names_an_unstable_joint():
-    from sensorless_impedance.core.position_controller import (
-        check_pid_stability,
-        pid_loop_spectral_radius,
-    )
-
-    kp, kd, ki = (g.copy() for g in DEFAULT_PID)
-    check_pid_stability(kp, kd, ki, DT)
-    # The paper's joint 7 damping: stable with the command on time, unstable one sample late.
-    bad_kd = kd.copy()
-    bad_kd[6] = PAPER_KD7
-    check_pid_stability(kp, bad_kd, ki, DT, required_lag=0)
-    with pytest.raises(ValueError, match=r"joint 7 \(panda_joint7\): kp 22000, kd 1496.1.* 1 sample late"):
-        check_pid_stability(kp, bad_kd, ki, DT)
-    # Past dt kd = 2 the loop fails even on time.
-    bad_kd[6] = 2.5 / DT
-    with pytest.raises(ValueError, match=r"joint 7 .*on time"):
-        check_pid_stability(kp, bad_kd, ki, DT, required_lag=0)
-    # An integral gain the proportional and derivative ones cannot carry (the continuous-time
-    # bound is ki < kp kd).
-    bad_ki = ki.copy()
-    bad_ki[0] = 2.0 * kp[0] * kd[0]
-    with pytest.raises(ValueError, match=r"joint 1 .*ki 32000"):
-        check_pid_stability(kp, kd, bad_ki, DT)
-    bad_kp = kp.copy()
-    bad_kp[2] = -1.0
-    with pytest.raises(ValueError, match="kp: joint 3 has a negative gain"):
-        check_pid_stability(bad_kp, kd, ki, DT)
-    # The root test agrees with Jury's conditions of the PD loop (ki = 0), z^2 - (2 - a - c) z
-    # + 1 - a with a = dt kd, c = dt^2 kp: stable iff 0 < a < 2 and c < 4 - 2 a.
-    rng = np.random.default_rng(0)
-    for a, c in rng.uniform([0.01, 0.0], [2.5, 4.0], size=(200, 2)):
-        jury = a < 2.0 and c < 4.0 - 2.0 * a
-        if min(abs(a - 2.0), abs(c - 4.0 + 2.0 * a)) > 1e-6:
-            assert (pid_loop_spectral_radius(c / DT ** 2, a / DT, 0.0, DT) < 1.0) == jury
-
-
-def _simulate_lagged_pid(kp, kd, ki, lag, n=300):
-    """|qd| over n samples of one joint, qdd = e (the inertia-shaped PID's acceleration), the
-    plant's semi-implicit Euler, each command applied ``lag`` samples after the state it was
-    computed from."""
-    qd, q, iq = 0.0, 1e-3, 0.0
-    pending = [0.0] * lag
-    out = []
-    for _ in range(n):
-        pending.append(-(kd * qd + kp * q + ki * iq))
-        acc = pending.pop(0)
-        qd += DT * acc
-        q += DT * qd
-        iq += DT * q
-        out.append(abs(qd))
-    return np.array(out)
-
-
-def test_lag_tolerance_matches_a_simulation_and_the_defaults_tolerate_two_late_samples():
-    """The paper's joint 7 damping (dt kd = 1.5) is stable with the command on time and unstable
-    when commands lag one cycle (the plant holding old ones): the root the analysis gives is the
-    growth a direct simulation shows. The defaults tolerate at least two samples on every joint."""
-    from sensorless_impedance.core.position_controller import (
-        lag_tolerance,
-        pid_loop_lag_spectral_radius,
-    )
-
-    kp, kd, ki = (g.copy() for g in DEFAULT_PID)
-    tolerance, root = lag_tolerance(kp, kd, ki, DT)
-    assert np.all(tolerance >= 2) and np.all(root < 1.0)
-    kd[6] = PAPER_KD7
-    tolerance, root = lag_tolerance(kp, kd, ki, DT)
-    assert tolerance[6] == 0 and np.all(tolerance[:6] >= 2)
-    assert root[6] == pytest.approx(1.232, abs=0.002)
-    assert float(pid_loop_lag_spectral_radius(kp[6], kd[6], ki[6], DT, 0)) < 1.0
-    for lag in (1, 2):  # growing: the largest root dominates after a few samples
-        rho = float(pid_loop_lag_spectral_radius(kp[6], kd[6], ki[6], DT, lag))
-        x = _simulate_lagged_pid(kp[6], kd[6], ki[6], lag)
-        growth = (x[-1] / x[-101]) ** (1 / 100)  # per sample, once the largest root dominates
-        assert growth == pytest.approx(rho, rel=0.01), (lag, growth, rho)
-    nominal = _simulate_lagged_pid(kp[6], kd[6], ki[6], 0)
-    lagged = _simulate_lagged_pid(kp[6], kd[6], ki[6], 1)
-    assert nominal[-1] < 0.2 * nominal.max()
-    assert lagged[-1] > 1e6 * lagged[:10].max()
-    # Halving joint 7's kd buys one cycle of lag.
-    kd[6] /= 2.0
-    assert lag_tolerance(kp, kd, ki, DT)[0][6] >= 1
-
-
-def test_wrench_rate_limiter_ramps_a_step_and_passes_a_push_exactly():
-    rate = WrenchRateLimiter(max_force_rate=5000.0, max_torque_rate=1000.0)
-    # A person's push (25 N over a 0.5 s raised-cosine ramp) with estimator-like noise passes
-    # unchanged: the very arrays, never limited.
-    rng = np.random.default_rng(0)
-    k = np.arange(600)
-    push = 25.0 * 0.5 * (1.0 - np.cos(np.pi * np.minimum(k / 500.0, 1.0)))
-    for f in push:
-        h = np.array([0.0, 0.0, -f, 0.0, 0.0, 0.0]) + rng.normal(0.0, [0.5] * 3 + [0.05] * 3)
-        out, reason = rate(h)
-        assert out is h and reason is None
-    assert rate.limited_samples == 0
-    # A 400 N step (scaled to 150 N first) is followed at 5 N and 1 Nm per 1 ms sample, in the
-    # step's direction; then exactly.
-    rate = WrenchRateLimiter(5000.0, 1000.0)
-    step = np.array([0.0, 300.0, -400.0, 0.0, 0.0, 20.0])
-    limited, _ = limit_wrench(step, 150.0)
-    outs = []
-    for _ in range(40):
-        out, reason = rate(limited)
-        outs.append(out.copy())
-    outs = np.array(outs)
-    dv = np.diff(np.vstack([np.zeros(6), outs]), axis=0)
-    assert np.linalg.norm(dv[:, :3], axis=1).max() == pytest.approx(5.0)
-    assert np.linalg.norm(dv[:, 3:], axis=1).max() <= 1.0 + 1e-12
-    direction = limited[:3] / np.linalg.norm(limited[:3])
-    np.testing.assert_allclose(outs[9, :3], 10 * 5.0 * direction)
-    np.testing.assert_array_equal(outs[-1], limited)  # 150 N reached at the 30th sample,
-    assert reason is None and rate.episodes == 1 and rate.limited_samples == 29  # a last 5 N
-    assert "force changing at" in rate.reason and "5000 N/s" in rate.reason
-    off = WrenchRateLimiter(0.0, 0.0)  # 0: no bound
-    assert off(limited)[0] is limited and off.limited_samples == 0
-    with pytest.raises(ValueError, match="rates must be"):
-        WrenchRateLimiter(-1.0, 0.0)
-
-
-def test_joint_limit_monitor_trips_and_lets_a_recovered_joint_back_in_only():
-    from sensorless_impedance.core.conventions import Q_MAX, Q_MIN, QD_MAX
-
-    monitor = JointLimitMonitor(margin=0.0)
-    zero = np.zeros(7)
-    assert monitor.check(Q_READY, zero) is None
-    q = Q_READY.copy()
-    q[6] = Q_MAX[6] + 0.01
-    assert monitor.check(q, zero) == joint_limit_fault(q, zero)
-    assert monitor.check(q, zero).startswith("joint_position_limits_violation: joint 7")
-    q[6], q[3] = Q_READY[6], Q_MIN[3] - 0.02
-    assert monitor.check(q, zero).startswith("joint_position_limits_violation: joint 4")
-    qd = zero.copy()
-    qd[1] = 1.01 * QD_MAX[1]
-    assert monitor.check(Q_READY, qd).startswith("joint_velocity_violation: joint 2")
-    assert JointLimitMonitor(margin=0.1).check(
-        np.where(np.arange(7) == 6, Q_MAX - 0.05, Q_READY), zero) is not None
-    # Recovered at q (joint 4 0.02 rad past its lower limit): it may stay, not go further out
-    # (by more than the 1 mrad slack), and once back inside the nominal limit is in force.
-    monitor.recover(q)
-    assert monitor.check(q, zero) is None
-    further = q.copy()
-    further[3] -= 0.002
-    assert "further out" in monitor.check(further, zero)
-    inside = q.copy()
-    inside[3] = Q_MIN[3] + 0.05
-    assert monitor.check(inside, zero) is None
-    assert monitor.low[3] == Q_MIN[3] and monitor.check(q, zero) is not None
-
-
-# --------------------------------------------------------------------------------------------
-# Graph tests
-# --------------------------------------------------------------------------------------------
-
-rclpy = pytest.importorskip("rclpy")
-
-from rclpy.node import Node  # noqa: E402
-from rosgraph_msgs.msg import Clock as ClockMsg  # noqa: E402
-from rosgraph_utils import Probe, spin_until, stacked  # noqa: E402
-from sensor_msgs.msg import JointState  # noqa: E402
-from std_msgs.msg import Float64MultiArray  # noqa: E402
-from geometry_msgs.msg import PoseStamped, WrenchStamped  # noqa: E402
-from rclpy.parameter import Parameter  # noqa: E402
-
-from sensorless_impedance.core.conventions import Topics  # noqa: E402
-from sensorless_impedance.core.controller import ImpedanceController  # noqa: E402
-from sensorless_impedance.nodes import qos  # noqa: E402
-from sensorless_impedance.nodes.bringup import make_graph, sim_time  # noqa: E402
-from sensorless_impedance.nodes.ekf_observer import ObserverNode  # noqa: E402
-from sensorless_impedance.nodes.impedance_controller import ImpedanceControllerNode  # noqa: E402
-from sensorless_impedance.nodes.panda_sim import PandaSim  # noqa: E402
-from sensorless_impedance.nodes.runtime import set_stamp  # noqa: E402
+from sensorless_impedance.core.controller import ImpedanceController
+from sensorless_impedance.core.conventions import Topics
+from sensorless_impedance.nodes import qos
+from sensorless_impedance.nodes.bringup import make_graph, sim_time
+from sensorless_impedance.nodes.ekf_observer import ObserverNode
+from sensorless_impedance.nodes.impedance_controller import ImpedanceControllerNode
+from sensorless_impedance.nodes.panda_sim import PandaSim
+from sensorless_impedance.nodes.runtime import set_stamp
 
 STREAM = qos.LOCKSTEP_STREAM
-
-
-def _params(**values):
-    return [Parameter(k, value=v) for k, v in values.items()]
-
-
-class FaultyController(Node):
-    """Answers each joint state k with ``commands(k)`` (any list of floats)."""
-
-    def __init__(self, context, commands):
-        super().__init__("faulty_controller", context=context)
-        self.commands = commands
-        self.k = 0
-        self.js = []
-        self._pub = self.create_publisher(Float64MultiArray, Topics.EFFORT_COMMAND, STREAM)
-        self.create_subscription(JointState, Topics.JOINT_STATES, self._on_js, STREAM)
-
-    def _on_js(self, msg):
-        self.js.append((np.array(msg.position), np.array(msg.velocity), np.array(msg.effort)))
-        out = Float64MultiArray()
-        out.data = [float(v) for v in self.commands(self.k)]
-        self.k += 1
-        self._pub.publish(out)
+DEFAULT_PID = tuple(np.array(getattr(make_config("controller"), n)) for n in ("kp", "kd", "ki"))
 
 
 def test_bad_commands_are_held_or_saturated_and_never_applied(ros_context, executor, nodes):
@@ -413,7 +56,7 @@ def test_bad_commands_are_held_or_saturated_and_never_applied(ros_context, execu
         return {10: nan7, 11: [0.0] * 6, 12: [math.inf] + [0.0] * 6, 13: [0.0] * 8}.get(
             k, big if 50 <= k < 150 else [0.0] * 7)
 
-    sim = PandaSim(context=ros_context, parameter_overrides=_params(
+    sim = PandaSim(context=ros_context, parameter_overrides=params_of(
         scenario="none", duration=n * DT, lockstep_observers=[""]))
     applied = []
     step = sim.plant.step
@@ -469,7 +112,7 @@ class FakePlant(Node):
 
 def test_bad_joint_states_are_refused_and_reordered_names_mapped(ros_context, executor, nodes):
     controller = ImpedanceControllerNode(context=ros_context,
-                                         parameter_overrides=_params(wrench_topic=""))
+                                         parameter_overrides=params_of(wrench_topic=""))
     observer = ObserverNode("momentum_observer", context=ros_context)
     plant = FakePlant(ros_context)
     nodes.add(controller, observer, plant)
@@ -504,7 +147,7 @@ def test_bad_joint_states_are_refused_and_reordered_names_mapped(ros_context, ex
 
 def test_stale_joint_states_stop_the_commands_with_a_reason(ros_context, executor, nodes):
     controller = ImpedanceControllerNode(context=ros_context, parameter_overrides=sim_time()
-                                         + _params(wrench_topic=""))
+                                         + params_of(wrench_topic=""))
     plant = FakePlant(ros_context)
     nodes.add(controller, plant)
     assert spin_until(executor, lambda: plant.pub_js.get_subscription_count() >= 1,
@@ -552,10 +195,10 @@ def test_invalid_wrench_estimate_holds_position_and_ramps_back(ros_context, exec
     def wrench(k):
         return np.full(6, math.nan) if 500 <= k < 900 else push
 
-    sim = PandaSim(context=ros_context, parameter_overrides=_params(
+    sim = PandaSim(context=ros_context, parameter_overrides=params_of(
         scenario="none", duration=n * DT, lockstep_observers=[""]))
     controller = ImpedanceControllerNode(context=ros_context, parameter_overrides=sim_time()
-                                         + _params(wrench_topic="/fake_observer/wrench"))
+                                         + params_of(wrench_topic="/fake_observer/wrench"))
     fake = FakeObserver(ros_context, wrench)
     cmds = []
     controller.create_subscription(Float64MultiArray, Topics.EFFORT_COMMAND,
@@ -704,10 +347,10 @@ def _pose_msg(p, R):
 def test_far_equilibrium_is_refused_or_approached_at_bounded_speed(policy, ros_context,
                                                                    executor, nodes):
     n = 1500
-    sim = PandaSim(context=ros_context, parameter_overrides=_params(
+    sim = PandaSim(context=ros_context, parameter_overrides=params_of(
         scenario="none", duration=n * DT, lockstep_observers=[""]))
     controller = ImpedanceControllerNode(context=ros_context, parameter_overrides=sim_time()
-                                         + _params(wrench_topic="", equilibrium_policy=policy,
+                                         + params_of(wrench_topic="", equilibrium_policy=policy,
                                                    equilibrium_speed=0.1))
     poses = []
     controller.create_subscription(PoseStamped, Topics.CURRENT_POSE,
@@ -748,10 +391,10 @@ def test_far_equilibrium_is_refused_or_approached_at_bounded_speed(policy, ros_c
 def test_estimated_force_above_the_limit_stops_yielding(ros_context, executor, nodes):
     n = 2000
     push = np.array([0.0, 0.0, -400.0, 0.0, 0.0, 0.0])  # ramped in over 0.8 s from sample 100
-    sim = PandaSim(context=ros_context, parameter_overrides=_params(
+    sim = PandaSim(context=ros_context, parameter_overrides=params_of(
         scenario="none", duration=n * DT, lockstep_observers=[""]))
     controller = ImpedanceControllerNode(context=ros_context, parameter_overrides=sim_time()
-                                         + _params(wrench_topic="/fake_observer/wrench"))
+                                         + params_of(wrench_topic="/fake_observer/wrench"))
     fake = FakeObserver(ros_context, lambda k: push * min(1.0, max(0.0, (k - 100) / 800)))
     poses = []
     controller.create_subscription(PoseStamped, Topics.CURRENT_POSE,
@@ -771,7 +414,7 @@ def test_unstable_pid_gains_are_refused_at_run_time_naming_the_joint(ros_context
     from rclpy.parameter_client import AsyncParameterClient
 
     controller = ImpedanceControllerNode(context=ros_context,
-                                         parameter_overrides=_params(wrench_topic=""))
+                                         parameter_overrides=params_of(wrench_topic=""))
     probe = Node("pid_probe", context=ros_context)
     nodes.add(controller, probe)
     client = AsyncParameterClient(probe, "impedance_controller")
@@ -820,7 +463,7 @@ def test_a_gain_change_without_margin_is_refused_by_the_node(ros_context, execut
     from rclpy.parameter_client import AsyncParameterClient
 
     controller = ImpedanceControllerNode(context=ros_context,
-                                         parameter_overrides=_params(wrench_topic=""))
+                                         parameter_overrides=params_of(wrench_topic=""))
     probe = Node("margin_probe", context=ros_context)
     nodes.add(controller, probe)
     pub = probe.create_publisher(JointState, Topics.JOINT_STATES, STREAM)
@@ -856,7 +499,7 @@ def test_the_controller_node_reports_reduced_compliance(ros_context, executor, n
         if 0.002 < sampler.sigma(q) < 0.02 and not sampler.self_collision(q):
             break
     controller = ImpedanceControllerNode(context=ros_context,
-                                         parameter_overrides=_params(wrench_topic=""))
+                                         parameter_overrides=params_of(wrench_topic=""))
     probe = Node("status_probe", context=ros_context)
     nodes.add(controller, probe)
     statuses = []
@@ -949,7 +592,7 @@ def test_joint_limit_reflex_brakes_reports_and_needs_recovery(limit, ros_context
         tau[6] = 1.5  # [Nm]: joint 7 (0.0067 kg m^2) passes 2.61 rad/s within ~15 ms
         return tau
 
-    sim = PandaSim(context=ros_context, parameter_overrides=_params(
+    sim = PandaSim(context=ros_context, parameter_overrides=params_of(
         scenario=str(scenario), lockstep_observers=[""], gravity_compensation=True,
         autostart=False))
     pusher = LimitPusher(ros_context, torque, pause_at=pause_at)
@@ -1020,7 +663,7 @@ def test_apply_wrench_beyond_the_bounds_is_refused_and_the_previous_wrench_stays
     N, 300.1 N and 30.1 Nm are refused with a warning naming the value, the bound and the
     parameter: the plant goes on, every step with the wrench accepted before."""
     n = 100
-    sim = PandaSim(context=ros_context, parameter_overrides=_params(
+    sim = PandaSim(context=ros_context, parameter_overrides=params_of(
         scenario="none", duration=n * DT, lockstep_observers=[""], gravity_compensation=True,
         autostart=False))
     accepted = np.array([180.0, 240.0, 0.0, 0.0, 18.0, 24.0])
@@ -1058,8 +701,8 @@ def test_panda_sim_refuses_a_scenario_beyond_the_wrench_bound(ros_context, tmp_p
                     "    ramp: 0.2\n")
     with pytest.raises(ValueError, match=re.escape(f"{path}:5: events[0].vector: torque 31 Nm "
                                                    "is above max_applied_torque 30 Nm")):
-        PandaSim(context=ros_context, parameter_overrides=_params(scenario=str(path)))
-    raised = PandaSim(context=ros_context, parameter_overrides=_params(  # the bound decides
+        PandaSim(context=ros_context, parameter_overrides=params_of(scenario=str(path)))
+    raised = PandaSim(context=ros_context, parameter_overrides=params_of(  # the bound decides
         scenario=str(path), max_applied_torque=31.0, autostart=False))
     raised.destroy_node()
 
@@ -1080,11 +723,11 @@ def test_wrench_step_is_followed_at_a_bounded_rate(bounded, ros_context, executo
         step = np.array([0.0, 0.0, -400.0, 0.0, 0.0, 0.0]) * (k >= k_step)
         return push + step + noise[k]
 
-    sim = PandaSim(context=ros_context, parameter_overrides=_params(
+    sim = PandaSim(context=ros_context, parameter_overrides=params_of(
         scenario="none", duration=n * DT, lockstep_observers=[""]))
     off = {} if bounded else {"max_wrench_force_rate": 0.0, "max_wrench_torque_rate": 0.0}
     controller = ImpedanceControllerNode(context=ros_context, parameter_overrides=sim_time()
-                                         + _params(wrench_topic="/fake_observer/wrench", **off))
+                                         + params_of(wrench_topic="/fake_observer/wrench", **off))
     fake = FakeObserver(ros_context, wrench)
     used, z = [], []  # the wrench the impedance law got, the TCP height
     core_step = controller.controller.step
@@ -1109,124 +752,3 @@ def test_wrench_step_is_followed_at_a_bounded_rate(bounded, ros_context, executo
         assert np.abs(np.diff(used[:, 2])).max() > 100.0  # [N] in one sample
 
 
-# --------------------------------------------------------------------------------------------
-# Recording: a SIGKILLed writer leaves an .mcap readable up to its last chunk on disk
-# --------------------------------------------------------------------------------------------
-
-_KILLED_WRITER = """
-import sys, time
-from sensorless_impedance.formats.bag import BagWriter
-from sensorless_impedance.formats.cdr import MsgType, encode_clock
-bag = BagWriter(sys.argv[1], chunk_size=4096)
-bag.add_topic("/clock", MsgType.CLOCK)
-for k in range(5000):
-    bag.write("/clock", encode_clock(k * 1000000), k * 1000000)
-print("written", flush=True)
-time.sleep(60)
-"""
-
-
-def test_bag_of_a_killed_writer_is_readable_up_to_the_last_chunk(tmp_path):
-    import signal
-    import subprocess
-    import sys
-
-    from mcap.records import Message
-    from mcap.stream_reader import StreamReader
-
-    from sensorless_impedance.formats.cdr import decode_clock
-
-    bag = tmp_path / "bag"
-    p = subprocess.Popen([sys.executable, "-c", _KILLED_WRITER, str(bag)],
-                         stdout=subprocess.PIPE, text=True)
-    try:
-        assert p.stdout.readline().strip() == "written"
-    finally:
-        p.send_signal(signal.SIGKILL)
-        p.wait(timeout=10)
-    (path,) = bag.glob("*.mcap")
-    stamps = []
-    with open(path, "rb") as f:
-        with pytest.raises(Exception) as truncated:  # noqa: PT011 (mcap's EndOfFile)
-            for record in StreamReader(f).records:
-                if isinstance(record, Message):
-                    stamps.append(decode_clock(bytes(record.data)))
-    assert type(truncated.value).__name__ == "EndOfFile"  # no summary, no footer: cut short
-    # Every complete chunk is read: the messages are a prefix of what was written, all but the
-    # last chunk or two (in the writer's buffers when it was killed).
-    assert len(stamps) >= 4500
-    assert stamps == [k * 1000000 for k in range(len(stamps))]
-
-
-def test_recorder_killed_leaves_a_bag_readable_up_to_the_last_chunk(ros_domain, tmp_path):
-    """bringup with the recorder (4 KiB chunks) SIGKILLed mid-run: mcap's stream reader reads
-    the joint states of every chunk that reached the disk, in order."""
-    import os
-    import signal
-    import subprocess
-    import sys
-    import time
-    from pathlib import Path
-
-    from mcap.records import Channel, Message
-    from mcap.stream_reader import StreamReader
-
-    from sensorless_impedance.formats.cdr import decode_joint_state
-    from sensorless_impedance.core.resources import config_dir
-
-    exe = Path(sys.executable).parent / "bringup"
-    if not exe.is_file():
-        pytest.skip(f"{exe} is not installed")
-    bag = tmp_path / "bag"
-    p = subprocess.Popen([str(exe), "--no-momentum", "--record", str(bag), "--ros-args",
-                          "--params-file", str(config_dir() / "panda.yaml"),
-                          "-p", "panda_sim:scenario:=none", "-p", "recorder:chunk_size:=4096"],
-                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                         env=os.environ.copy())
-    try:
-        deadline = time.monotonic() + 60.0
-        path = bag / "bag_0.mcap"
-        while not (path.exists() and path.stat().st_size > 300_000):
-            assert p.poll() is None and time.monotonic() < deadline, "the bag does not grow"
-            time.sleep(0.05)
-    finally:
-        p.send_signal(signal.SIGKILL)
-        p.wait(timeout=10)
-    channels, stamps = {}, []
-    with open(path, "rb") as f:
-        try:
-            for record in StreamReader(f).records:
-                if isinstance(record, Channel):
-                    channels[record.id] = record.topic
-                elif isinstance(record, Message) and channels[record.channel_id] == \
-                        Topics.JOINT_STATES:
-                    stamps.append(decode_joint_state(bytes(record.data)).stamp_ns)
-        except Exception as e:  # noqa: BLE001 (the file ends mid-record: where it was killed)
-            assert type(e).__name__ == "EndOfFile", e
-    assert len(stamps) > 100
-    assert stamps == [k * NS for k in range(len(stamps))]
-
-
-def test_recorder_reports_messages_it_could_not_write(ros_context, executor, nodes, tmp_path):
-    from sensorless_impedance.nodes.recorder import Recorder
-
-    sim = PandaSim(context=ros_context, parameter_overrides=_params(
-        scenario="none", duration=300 * DT, lockstep_observers=[""]))
-    fake = FaultyController(ros_context, lambda k: [0.0] * 7)
-    recorder = Recorder(context=ros_context, output=tmp_path / "bag",
-                        parameter_overrides=_params(topics=[Topics.JOINT_STATES]))
-    write = recorder.bag.write
-    calls = []
-
-    def failing_write(topic, data, t_ns):
-        calls.append(t_ns)
-        if len(calls) % 10 == 0:
-            raise OSError(28, "No space left on device")
-        write(topic, data, t_ns)
-
-    recorder.bag.write = failing_write
-    nodes.add(sim, fake, recorder)
-    assert spin_until(executor, lambda: sim.done and len(calls) == 300, timeout_s=60.0)
-    assert recorder.failed == {Topics.JOINT_STATES: 30}
-    assert recorder.counts[Topics.JOINT_STATES] == 270
-    recorder.close()
