@@ -1,13 +1,43 @@
 """Fixtures of the ROS graph tests: each test gets its own ROS_DOMAIN_ID (unique on this machine,
-held with a lock file), discovery confined to localhost, its own rclpy Context and executor."""
+held with a lock file), discovery confined to localhost, its own rclpy Context and executor.
+
+Under CI (environment variable ``CI`` set to anything but '', '0' or 'false') a skipped test or
+module is a failure that gives the skip's reason: a broken install (no rclpy, no console scripts,
+no OpenGL for the render) cannot pass as skips. Outside CI a skip stays a skip with its reason.
+"""
 
 from __future__ import annotations
 
 import fcntl
+import os
 import tempfile
 from pathlib import Path
 
 import pytest
+
+#: True where skips count as failures.
+UNDER_CI = os.environ.get("CI", "").strip().lower() not in ("", "0", "false")
+
+
+def _fail_skip(report) -> None:
+    """Turn a skipped report into a failed one that says why (CI only)."""
+    if UNDER_CI and report.skipped and not hasattr(report, "wasxfail"):
+        reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else str(report.longrepr)
+        report.outcome = "failed"
+        report.longrepr = f"skipped under CI, which counts as a failure: {reason}"
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    _fail_skip(outcome.get_result())
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_make_collect_report(collector):
+    outcome = yield
+    _fail_skip(outcome.get_result())
+
 
 #: Domain ids handed out (0 and the top of the range are left to people at work).
 DOMAIN_IDS = range(30, 100)
@@ -37,7 +67,8 @@ def ros_domain(monkeypatch):
 
 @pytest.fixture
 def ros_context(ros_domain):
-    rclpy = pytest.importorskip("rclpy")
+    import rclpy
+
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=ros_domain)
     yield context

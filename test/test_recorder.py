@@ -12,7 +12,6 @@ import time
 import numpy as np
 import pytest
 
-pytest.importorskip("rclpy")
 
 from rcl_interfaces.msg import Log  # noqa: E402
 from rclpy.node import Node  # noqa: E402

@@ -6,7 +6,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-pytest.importorskip("rclpy")
 
 import rclpy  # noqa: E402
 import yaml  # noqa: E402

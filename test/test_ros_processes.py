@@ -14,7 +14,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-pytest.importorskip("rclpy")
 
 from rosgraph_utils import Probe, runner_log, spin_until  # noqa: E402
 
