@@ -1,4 +1,5 @@
-"""``sensorless-impedance``: the experiment, the analysis of any bag, and the benchmark.
+"""``sensorless-impedance``: the experiment, the analysis of any bag, the benchmarks, the studies
+and the generated tables of the documents.
 
     sensorless-impedance experiment [--scenario NAME|FILE] [--duration S] [--seed N] [--out DIR]
     sensorless-impedance analyze BAG [--out DIR]
@@ -9,11 +10,14 @@
     sensorless-impedance observe BAG --observer NAME [--calibration FILE] --out BAG2
     sensorless-impedance calibrate BAG --out FILE.yaml [--level LEVEL]
     sensorless-impedance mismatch-report [--out DIR] [--readme README.md]
+    sensorless-impedance docs-tables [--check] [--root DIR]
 
-Exit codes: 0 done; 2 a bad argument, parameter or file (the message names it); 3 a reflex
-stopped a simulated run (the plant diverged, a joint beyond its limits, a non-finite command):
-the reason, its time and sample are printed, and no metrics or figures are written; 3 also for
-``analyze`` of the bag of such a run.
+Exit codes: 0 done; 1 ``stability`` found a configuration without the required margin, or
+``docs-tables --check`` found a generated block that differs from its source (both named);
+2 a bad argument, parameter or file (the message names it); 3 a reflex stopped a simulated run
+(the plant diverged, a joint beyond its limits, a non-finite command): the reason, its time and
+sample are printed, and no metrics or figures are written; 3 also for ``analyze`` of the bag of
+such a run.
 """
 
 from __future__ import annotations
@@ -168,6 +172,20 @@ def _cmd_params_file(args) -> int:
     return 0
 
 
+def _cmd_docs_tables(args) -> int:
+    from .analysis.tables import check_documents, update_documents
+
+    if args.check:
+        stale = check_documents(args.root)
+        for line in stale:
+            print(f"sensorless-impedance docs-tables: {line}; run `sensorless-impedance "
+                  f"docs-tables` to regenerate it", file=sys.stderr)
+        return 1 if stale else 0
+    for line in update_documents(args.root):
+        print(f"generated {line}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="sensorless-impedance", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -273,6 +291,12 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--no-interaction", action="store_true", help="skip the table-contact run")
     m.add_argument("--no-progress", action="store_true", help="no progress bars")
     m.set_defaults(func=_cmd_mismatch_report)
+    d = sub.add_parser("docs-tables", help="rewrite the generated tables of README.md and "
+                                           "docs/*.md from their sources in docs/results/")
+    d.add_argument("--check", action="store_true",
+                   help="write nothing; exit 1 naming each block that differs from its source")
+    d.add_argument("--root", default=".", help="the package's checkout (default: .)")
+    d.set_defaults(func=_cmd_docs_tables)
     return p
 
 

@@ -398,7 +398,9 @@ def _wrench_label(wrench, kind: str) -> str:
     return " ".join(parts)
 
 
-def _new_figure(figsize):
+def new_figure(figsize):
+    """A matplotlib Figure of ``figsize`` (width, height) [inch] on the Agg canvas, constrained
+    layout: no pyplot state, no display needed."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -438,7 +440,7 @@ def _message_panel(ax, text: str) -> None:
 def _plot_joint_torques(an: _Analysis, path: Path) -> None:
     n = max(1, len(an.joints))
     rows = math.ceil((n + 1) / 2)
-    fig = _new_figure((12, 2.4 * rows))
+    fig = new_figure((12, 2.4 * rows))
     axes = fig.subplots(rows, 2, sharex=True, squeeze=False).ravel()
     styles = _observer_styles(an)
     for j, name in enumerate(an.joints):
@@ -466,7 +468,7 @@ def _plot_joint_torques(an: _Analysis, path: Path) -> None:
 
 
 def _plot_wrench(an: _Analysis, path: Path) -> None:
-    fig = _new_figure((12, 8))
+    fig = new_figure((12, 8))
     axes = fig.subplots(3, 2, sharex=True)
     styles = _observer_styles(an)
     units = ["N"] * 3 + ["Nm"] * 3
@@ -493,7 +495,7 @@ def _plot_compliance(an: _Analysis, path: Path) -> None:
     n = len(an.holds)
     cols = min(3, max(1, n))
     rows = max(1, math.ceil(n / cols))
-    fig = _new_figure((max(8.0, 4.5 * cols), 3.2 * rows + 0.6))
+    fig = new_figure((max(8.0, 4.5 * cols), 3.2 * rows + 0.6))
     axes = fig.subplots(rows, cols, squeeze=False).ravel()
     if n == 0:
         reason = "no holds detected in the ground-truth wrench" if an.truth_wrench is not None else (
@@ -534,7 +536,7 @@ def _plot_errors(an: _Analysis, path: Path) -> None:
     observers = an.result["observers"]
     prefixes = [p for p in observers if "joints" in observers[p]]
     truth = an.result["ground_truth"]
-    fig = _new_figure((13, 4.2) if truth else (8, 4.2))
+    fig = new_figure((13, 4.2) if truth else (8, 4.2))
     axes = fig.subplots(1, 3 if truth else 1, squeeze=False, width_ratios=[2.2, 1, 1] if truth else None)[0]
     width = 0.8 / max(1, len(prefixes))
     key = "rmse" if truth else "rms"

@@ -75,6 +75,16 @@ def config_dir() -> Path:
     )
 
 
+def default_params_file() -> Path | None:
+    """``panda.yaml`` of :func:`config_dir` (the deployment's parameters), or None when no config
+    folder or no such file is found."""
+    try:
+        path = config_dir() / "panda.yaml"
+    except FileNotFoundError:
+        return None
+    return path if path.is_file() else None
+
+
 def available_scenarios() -> list[str]:
     """Names of the scenarios in ``config_dir()/scenarios``, sorted."""
     folder = config_dir() / "scenarios"

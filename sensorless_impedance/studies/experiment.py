@@ -22,19 +22,10 @@ from ..core.operator import ScriptedOperator, load_scenario
 from ..core.params import make_config
 from ..formats.recording import BagStream, config_yaml_text
 from ..core.reflex import Reflex
-from ..core.resources import config_dir
+from ..core.resources import default_params_file  # noqa: F401  (re-exported: studies.replay)
 from ..core.reference import driver_for
 from ..core.robot_model import RobotModel
 from ..core.runner import ClosedLoop, RunSettings
-
-
-def default_params_file() -> Path | None:
-    """config/panda.yaml where the package finds its config folder, or None."""
-    try:
-        path = config_dir() / "panda.yaml"
-    except FileNotFoundError:
-        return None
-    return path if path.is_file() else None
 
 
 def build_settings(params_file: str | Path | None = None, *, seed: int | None = None,
