@@ -1,7 +1,7 @@
-# A plant that differs from the observers' and the controller's model (issue 6, section 4), in
-# ROS 2 params-file format; sections not given keep the defaults of config/panda.yaml:
+# A plant that differs from the observers' and the controller's model, in ROS 2 params-file
+# format; sections not given keep the defaults of config/panda.yaml:
 #   sensorless-impedance experiment --params-file config/mismatch.yaml
-#   sensorless-impedance mismatch-report       (uses the same values, see mismatch.py)
+#   sensorless-impedance mismatch-report       (reads this file's panda_sim section)
 panda_sim:
   ros__parameters:
     # link masses and inertias +-10 %, alternating along the chain (the last entry also scales

@@ -94,11 +94,11 @@ ekf_observer:
     mode: "lockstep"
     # node whose kp, kd, ki the EKF's model follows (read at start, then from /parameter_events); '' to use the default gains of core/params.py (read-only)
     controller_node: "/impedance_controller"
-    # realtime mode: process joint state k when the controller's reference of k arrives (published right after the command for k, so in one process after the plant's receipt of it) instead of at once: 'always', 'never', or 'auto': when the controller_node shares this node's executor (one process, e.g. bringup), else not. Its estimate comes ~0.2 ms later. Measured 2026-12-17 (60 s): bringup latency p50 257-268 us and p99 369-397 us with it, p50 411-455 and p99 627-761 without (in one executor the filter's step sits between the command and the plant's receipt); in the graph of separate processes it only delays the estimate (observer latency p50 715 against 491-505 us). Ignored in lockstep (read-only)
+    # realtime mode: process joint state k when the controller's reference of k arrives (published right after the command for k, so in one process after the plant's receipt of it) instead of at once: 'always', 'never', or 'auto': when the controller_node shares this node's executor (one process, e.g. bringup), else not. In one executor this keeps the filter's step from running between the controller's command and the plant's receipt of it; in separate processes it would only delay the estimate. The estimates are the same either way. Ignored in lockstep (read-only)
     process_on_reference: "auto"
     # a joint state stamped more than this many samples (1 ms each) after the last valid one is refused as a gap (a filter restarts at the next one; a single lost best-effort sample is not a gap) [samples] (read-only)
     max_joint_state_gap: 5
-    # publish ~/diagnostics (innovation norms and NIS of that step) every this many filter steps; 1: every step. The health monitor checks every step whatever this is. Default 10 (100 Hz): one 1 kHz publication less (~50 us of the observer's cycle here with a recorder subscribed) [steps] (read-only)
+    # publish ~/diagnostics (innovation norms and NIS of that step) every this many filter steps; 1: every step. The health monitor checks every step whatever this is. Default 10 (100 Hz), which keeps a 1 kHz publication off the observer's cycle [steps] (read-only)
     diagnostics_period: 10
     # samples of the windowed NIS divergence test [samples] (read-only)
     nis_window: 100
@@ -135,7 +135,7 @@ ekf_commanded_torque_observer:
     mode: "lockstep"
     # a joint state stamped more than this many samples (1 ms each) after the last valid one is refused as a gap (a filter restarts at the next one; a single lost best-effort sample is not a gap) [samples] (read-only)
     max_joint_state_gap: 5
-    # publish ~/diagnostics (innovation norms and NIS of that step) every this many filter steps; 1: every step. The health monitor checks every step whatever this is. Default 10 (100 Hz): one 1 kHz publication less (~50 us of the observer's cycle here with a recorder subscribed) [steps] (read-only)
+    # publish ~/diagnostics (innovation norms and NIS of that step) every this many filter steps; 1: every step. The health monitor checks every step whatever this is. Default 10 (100 Hz), which keeps a 1 kHz publication off the observer's cycle [steps] (read-only)
     diagnostics_period: 10
     # samples of the windowed NIS divergence test [samples] (read-only)
     nis_window: 100
@@ -197,7 +197,7 @@ panda_sim:
     scenario: "paper"
     # simulated time to run [s]; 0: the scenario's duration (without a scenario: until stopped) (read-only)
     duration: 0.0
-    # publish /clock (the simulated time t_k, before joint state k) for the nodes on use_sim_time. Realtime: false when every node runs on the wall clock, as with a robot, which publishes no /clock: one 1 kHz publication less (~50 us of the plant's cycle here with a recorder subscribed). Lockstep needs it (its nodes follow /clock): false is refused there (read-only)
+    # publish /clock (the simulated time t_k, before joint state k) for the nodes on use_sim_time. Realtime: false when every node runs on the wall clock, as with a robot, which publishes no /clock: one 1 kHz publication less on the plant's cycle. Lockstep needs it (its nodes follow /clock): false is refused there (read-only)
     publish_clock: true
     # publish /panda_sim/external_joint_torques and /panda_sim/external_wrench_in_base_frame
     publish_ground_truth: true
@@ -213,7 +213,7 @@ panda_sim:
     lockstep_observers: ["ekf_observer"]
     # start stepping once the controller (and the lockstep observers) are connected; false: wait for the ~/start service (std_srvs/Trigger) (read-only)
     autostart: true
-    # with autostart: the /joint_states subscribers to wait for (e.g. 3: the controller, the EKF and a recorder), so that no endpoint joins the running loop: a subscriber that matches during a realtime run was measured to stall the plant's executor for ~330 ms (in some runs) [subscribers] (read-only)
+    # with autostart: the /joint_states subscribers to wait for (e.g. 3: the controller, the EKF and a recorder), so that no endpoint joins the running loop: a subscriber that matches during a realtime run can stall the plant's publication for up to ~330 ms (docs/late_joiners.md) [subscribers] (read-only)
     autostart_subscribers: 1
     # with autostart: wall time to wait once connected before the first sample, for the discovery of the matched endpoints to settle [s] (read-only)
     autostart_delay: 0.0

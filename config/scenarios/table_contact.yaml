@@ -1,4 +1,4 @@
-# Interaction with an environment (issue 6, section 5): a stiff table 10 mm below the fingertips
+# Interaction with an environment: a stiff table 10 mm below the fingertips
 # of the ready pose. No operator: the impedance equilibrium of the TCP is moved 20 mm down over
 # 2 s (10 mm to reach the table, 10 mm of commanded penetration below its top), held for 6 s, and
 # moved back. With K_z = 2000 N/m the impedance law asks for K_z x 10 mm = 20 N on the table.

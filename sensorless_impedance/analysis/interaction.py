@@ -1,5 +1,5 @@
 """Interaction with an environment: the contact force a scenario commands and achieves, and the
-observers' errors during the contact (issue 6, section 5).
+observers' errors during the contact.
 
 A contact scenario (e.g. ``table_contact``) has a plant ``surface`` (a stiff table) and
 ``equilibrium_moves`` that put the TCP's impedance equilibrium below the table top. With the

@@ -96,8 +96,8 @@ def _nis_specs() -> tuple[ParamSpec, ...]:
         ParamSpec("diagnostics_period", 10,
                   "publish ~/diagnostics (innovation norms and NIS of that step) every this "
                   "many filter steps; 1: every step. The health monitor checks every step "
-                  "whatever this is. Default 10 (100 Hz): one 1 kHz publication less (~50 us "
-                  "of the observer's cycle here with a recorder subscribed) [steps]",
+                  "whatever this is. Default 10 (100 Hz), which keeps a 1 kHz publication off "
+                  "the observer's cycle [steps]",
                   1, 100000, read_only=True),
         ParamSpec("nis_window", 100, "samples of the windowed NIS divergence test [samples]",
                   10, 100000, read_only=True),
@@ -175,12 +175,10 @@ NODE_ONLY_PARAMS: dict[str, tuple[ParamSpec, ...]] = {
                   "arrives (published right after the command for k, so in one process after "
                   "the plant's receipt of it) instead of at once: 'always', 'never', or 'auto': "
                   "when the controller_node shares this node's executor (one process, e.g. "
-                  "bringup), else not. Its estimate comes ~0.2 ms later. Measured 2026-12-17 "
-                  "(60 s): bringup latency p50 257-268 us and p99 369-397 us with it, p50 "
-                  "411-455 and p99 627-761 without (in one executor the filter's step sits "
-                  "between the command and the plant's receipt); in the graph of separate "
-                  "processes it only delays the estimate (observer latency p50 715 against "
-                  "491-505 us). Ignored in lockstep", read_only=True,
+                  "bringup), else not. In one executor this keeps the filter's step from "
+                  "running between the controller's command and the plant's receipt of it; in "
+                  "separate processes it would only delay the estimate. The estimates are the "
+                  "same either way. Ignored in lockstep", read_only=True,
                   choices=("auto", "always", "never")),
         _max_gap(),
         *_nis_specs(),
@@ -209,8 +207,8 @@ NODE_ONLY_PARAMS: dict[str, tuple[ParamSpec, ...]] = {
         ParamSpec("publish_clock", True,
                   "publish /clock (the simulated time t_k, before joint state k) for the nodes "
                   "on use_sim_time. Realtime: false when every node runs on the wall clock, as "
-                  "with a robot, which publishes no /clock: one 1 kHz publication less (~50 us "
-                  "of the plant's cycle here with a recorder subscribed). Lockstep needs it "
+                  "with a robot, which publishes no /clock: one 1 kHz publication less on the "
+                  "plant's cycle. Lockstep needs it "
                   "(its nodes follow /clock): false is refused there", read_only=True),
         ParamSpec("publish_ground_truth", True,
                   "publish /panda_sim/external_joint_torques and "
@@ -240,8 +238,8 @@ NODE_ONLY_PARAMS: dict[str, tuple[ParamSpec, ...]] = {
         ParamSpec("autostart_subscribers", 1,
                   "with autostart: the /joint_states subscribers to wait for (e.g. 3: the "
                   "controller, the EKF and a recorder), so that no endpoint joins the running "
-                  "loop: a subscriber that matches during a realtime run was measured to stall "
-                  "the plant's executor for ~330 ms (in some runs) [subscribers]", 1, 100,
+                  "loop: a subscriber that matches during a realtime run can stall the plant's "
+                  "publication for up to ~330 ms (docs/late_joiners.md) [subscribers]", 1, 100,
                   read_only=True),
         ParamSpec("autostart_delay", 0.0,
                   "with autostart: wall time to wait once connected before the first sample, "

@@ -1,8 +1,8 @@
 """Compiled (numba) kernels of the 1 kHz hot path.
 
 The EKF and the controller are a few hundred tiny array operations per sample; as NumPy calls
-each costs ~0.3-0.5 us of interpreter overhead, which put the EKF at ~60 us and the controller
-at ~55 us per step on the CI machine. These kernels do the same arithmetic in compiled loops.
+each carries interpreter overhead that dominates the arithmetic. These kernels do the same
+arithmetic in compiled loops (cached on disk after the first run).
 Pinocchio calls (ABA derivatives, kinematics, Coriolis) stay in Python around them.
 
 Every kernel is pure (inputs are not modified unless named ``out``) and is tested against
@@ -509,8 +509,8 @@ def damped_wrench(J, tau, damping2, out):
 @njit(cache=True)
 def singular_values_above(J, s0, buf):
     """Whether every singular value of J (m, n), m <= n, is above s0: J J^T - s0^2 I is
-    positive-definite (a Cholesky factorisation into ``buf`` (m, m) succeeds; ~0.5 us against
-    ~15 us for an SVD)."""
+    positive-definite (a Cholesky factorisation into ``buf`` (m, m) succeeds: far cheaper than an
+    SVD)."""
     buf[:, :] = 0.0
     return cholesky_into(shifted_gram(J, -s0 * s0), buf)
 
@@ -518,7 +518,7 @@ def singular_values_above(J, s0, buf):
 @njit(cache=True)
 def all_finite3(a, b, c):
     """Whether the 1-D arrays a, b and c are all finite (one call instead of three NumPy
-    reductions: ~0.4 us against ~4 us)."""
+    reductions)."""
     for v in a:
         if not math.isfinite(v):
             return False

@@ -1,8 +1,8 @@
 """Small dense linear algebra for the 1 kHz loop.
 
-``numpy.linalg.solve`` costs ~10 us of Python overhead per call on a 6x6 system; LAPACK's
-``dposv`` called directly through SciPy costs ~2.5 us (measured on the CI machine), and the
-loop solves three symmetric positive-definite systems per sample.
+``numpy.linalg.solve`` carries several times the Python overhead per call of LAPACK's ``dposv``
+called directly through SciPy, and the loop solves three symmetric positive-definite systems
+per sample.
 """
 
 from __future__ import annotations
