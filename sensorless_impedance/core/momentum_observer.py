@@ -60,6 +60,24 @@ class MomentumObserver:
         self.integral[:] = 0.0
         self.p0 = None
 
+    @property
+    def initialized(self) -> bool:
+        """Whether the observer has its first sample (p_0)."""
+        return self.p0 is not None
+
+    def restart(self, p: np.ndarray, beta: np.ndarray) -> np.ndarray:
+        """Start again at this sample's momentum terms, keeping r (after a gap in the samples,
+        whose integral is lost): p_0 = p and the integral such that r is unchanged, so that the
+        residual goes on from r. Returns r. At the first sample (r = 0) this is the start
+        :meth:`step` makes."""
+        if self.p0 is None:
+            self.p0 = p.copy()
+        else:
+            self.p0[:] = p
+        np.divide(self.r, -self.k_o, out=self.integral)  # k_o (p - p_0 - integral) = r
+        self._beta_prev[:] = beta
+        return self.r
+
     def step(self, p: np.ndarray, beta: np.ndarray, tau_m: np.ndarray) -> np.ndarray:
         """Advance with the momentum terms of this sample and the torque tau_m (7,) [Nm] the
         motors applied over the last period (the terms of the previous sample are used with it)."""

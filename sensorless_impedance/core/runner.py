@@ -33,13 +33,10 @@ from typing import Callable
 
 import numpy as np
 
-from .controller import ImpedanceController, wrench_from_joint_torques
-from .conventions import DT, N_JOINTS
-from .ekf import PaperEKF
-from .ekf_commanded import PREFIX as EKF_COMMANDED_PREFIX
-from .ekf_commanded import CommandedTorqueEKF
-from .momentum_observer import MomentumObserver, momentum_terms
-from .observers import CompensationResidual, observer_model
+from .controller import ImpedanceController
+from .conventions import DT
+from .observer_pipeline import ObserverPipeline
+from .observers import OBSERVERS, make_observer
 from .params import (
     ControllerConfig,
     EkfCommandedConfig,
@@ -140,32 +137,33 @@ class ClosedLoop:
         self.plant = PandaPlant(settings.plant, dt)
         self.plant.reset(np.asarray(q0, dtype=float))
         self.controller = ImpedanceController(self.model, c, dt)
-        ekf_model = observer_model(settings.ekf.armature, settings.ekf.calibration)
-        self.ekf = PaperEKF(ekf_model, settings.ekf, (c.kp, c.kd, c.ki), dt,
-                            pid_model=self.model)
-        #: With a calibration, the paper EKF's estimate less the compensation error d(q, qd).
-        self.ekf_correction = (CompensationResidual(self.model, ekf_model, c)
-                               if ekf_model.calibration is not None else None)
-        self.ekf_commanded = None
-        if settings.commanded_torque_ekf:
-            cfg = settings.ekf_commanded
-            self.ekf_commanded = CommandedTorqueEKF(observer_model(cfg.armature, cfg.calibration),
-                                                    cfg, dt)
-        mo_model = observer_model(settings.momentum.armature, settings.momentum.calibration)
-        self.mo_model = mo_model
-        # Row 0: the configured observer; rows 1..: the K_O sweep, one vectorised bank.
+        # One pipeline per observer (registry name -> pipeline), in the order they step. The
+        # momentum observer is a bank: row 0 the configured gain, rows 1.. the K_O sweep.
+        names = ("ekf", "momentum") + (("ekf_commanded_torque",)
+                                       if settings.commanded_torque_ekf else ())
+        self.observers: dict[str, ObserverPipeline] = {
+            name: ObserverPipeline(make_observer(
+                name, getattr(settings, OBSERVERS[name].group), dt, controller=c,
+                controller_model=self.model, sweep=settings.momentum_sweep),
+                kinematics=self.model)
+            for name in names}
+        ekf_observer = self.observers["ekf"].observer
+        #: The paper's EKF (its filter), and with a calibration its output correction d(q, qd).
+        self.ekf = ekf_observer.filter
+        self.ekf_correction = ekf_observer.correction
+        self.momentum = self.observers["momentum"].observer
+        self.mo_model = self.momentum.model
+        #: The commanded-torque EKF's filter (None when it does not run).
+        self.ekf_commanded = (self.observers["ekf_commanded_torque"].observer.filter
+                              if "ekf_commanded_torque" in self.observers else None)
         self.sweep = tuple(momentum_prefix(k) for k in settings.momentum_sweep)
-        gains = np.vstack([settings.momentum.k_o]
-                          + [np.full(N_JOINTS, k) for k in settings.momentum_sweep])
-        self.momentum = MomentumObserver(mo_model, gains, dt)
         self.k = 0
         self.h_est = np.zeros(6)
         self.u_prev = None
         #: Observer prefix -> whether its wrench is logged (not for the K_O sweep).
-        self.prefixes = {"ekf_observer": True, "momentum_observer": True,
-                         **{name: False for name in self.sweep}}
-        if self.ekf_commanded is not None:
-            self.prefixes[EKF_COMMANDED_PREFIX] = True
+        self.prefixes = {OBSERVERS["ekf"].prefix: True, OBSERVERS["momentum"].prefix: True,
+                         **{name: False for name in self.sweep},
+                         **{OBSERVERS[n].prefix: True for n in names[2:]}}
         #: Optional (n_steps, 4) array: when set, step k writes the wall time [ns] spent in the
         #: controller, the EKF, the momentum observer and the plant (for the benchmark); a 5th
         #: column, if present, gets the commanded-torque EKF's.
@@ -194,29 +192,22 @@ class ClosedLoop:
         fault = command_fault(tau)
         if fault is not None:
             raise Reflex(f"command of the controller {fault}", k, k * dt)
-        # Observers of sample k.
-        te_ekf = self.ekf.step(qd, q, self.u_prev)
+        # Observers of sample k (each pipeline: observer, health monitor, wrench J^-T tau as the
+        # observer nodes compute it); the paper's EKF with the reference of k-1.
+        observers = self.observers
+        J = self.model.jacobian(q)
+        observers["ekf"].step(q, qd, effort, self.u_prev, jacobian=J)
         if self._pending_ekf_gains is not None:
             # u_k (below) is the first reference computed with the new gains.
             self.ekf.set_pid_gains(*self._pending_ekf_gains)
             self._pending_ekf_gains = None
         t2 = perf_counter_ns()
         self.u_prev = self.controller.reference()
-        p_mo, beta = momentum_terms(self.mo_model, q, qd)
-        r_bank = self.momentum.step(p_mo, beta, effort)
-        te_mo = r_bank[0]
+        observers["momentum"].step(q, qd, effort, jacobian=J)
         t3 = perf_counter_ns()
-        if self.ekf_correction is not None:
-            te_ekf = te_ekf - self.ekf_correction(q, qd)
-        te_cmd = None
-        if self.ekf_commanded is not None:
-            te_cmd = self.ekf_commanded.step(qd, q, effort)
+        for name in tuple(observers)[2:]:
+            observers[name].step(q, qd, effort, jacobian=J)
         t_cmd = perf_counter_ns() - t3
-        # The wrench of each estimate, J^-T tau, as the observer nodes compute it.
-        J = self.model.jacobian(q)
-        h_ekf = wrench_from_joint_torques(J, te_ekf)
-        h_mo = wrench_from_joint_torques(J, te_mo)
-        h_cmd = None if te_cmd is None else wrench_from_joint_torques(J, te_cmd)
         t = k * dt
         h_true = self.wrench_fn(t)
         q_true = plant.q.copy()
@@ -236,12 +227,8 @@ class ClosedLoop:
         fault = plant_fault(plant, self.joint_limits)
         if fault is not None:  # the state of sample k + 1 tripped it
             raise Reflex(fault, k + 1, (k + 1) * dt)
-        if s.wrench_source == "ekf":
-            self.h_est = h_ekf
-        elif s.wrench_source == "momentum":
-            self.h_est = h_mo
-        elif s.wrench_source == "ekf_commanded_torque":
-            self.h_est = h_cmd
+        if s.wrench_source in observers:
+            self.h_est = observers[s.wrench_source].estimate.wrench.copy()
         elif s.wrench_source == "truth":
             self.h_est = plant.truth_wrench.copy()
         else:
@@ -256,13 +243,11 @@ class ClosedLoop:
             log.truth_wrench[i] = plant.truth_wrench
             log.q_true[i] = q_true
             log.ekf_nis[i] = self.ekf.nis
-            log.estimates["ekf_observer"][0][i] = te_ekf
-            log.estimates["ekf_observer"][1][i] = h_ekf
-            log.estimates["momentum_observer"][0][i] = te_mo
-            log.estimates["momentum_observer"][1][i] = h_mo
-            if te_cmd is not None:
-                log.estimates[EKF_COMMANDED_PREFIX][0][i] = te_cmd
-                log.estimates[EKF_COMMANDED_PREFIX][1][i] = h_cmd
+            for name, pipeline in observers.items():
+                tau_log, wrench_log = log.estimates[OBSERVERS[name].prefix]
+                tau_log[i] = pipeline.estimate.tau_ext
+                wrench_log[i] = pipeline.estimate.wrench
+            r_bank = self.momentum.bank
             for j, name in enumerate(self.sweep, start=1):
                 log.estimates[name][0][i] = r_bank[j]
             log.n += 1

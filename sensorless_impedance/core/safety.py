@@ -57,6 +57,7 @@ class JointStateGate:
         rejected: Counter reason kind -> samples refused ('malformed', 'length', 'finite', 'names',
             'stamp', 'gap').
         last_reason: the reason of the last refusal ('' if none).
+        last_kind: the kind (a key of ``rejected``) of the last refusal ('' if none).
         after_gap: the last accepted sample is the first after a gap.
     """
 
@@ -68,6 +69,7 @@ class JointStateGate:
         self.last_stamp_ns: int | None = None
         self.rejected: Counter[str] = Counter()
         self.last_reason = ""
+        self.last_kind = ""
         self.after_gap = False
         self._gap = False
         self._names: tuple[str, ...] = tuple(JOINT_NAMES)
@@ -78,6 +80,7 @@ class JointStateGate:
     def _refuse(self, kind: str, reason: str) -> None:
         self.rejected[kind] += 1
         self.last_reason = reason
+        self.last_kind = kind
 
     def refusal(self) -> str:
         """What a node says of the last refusal: the count so far and the reason."""
@@ -240,6 +243,7 @@ class EkfHealth:
         sample_cap: the most one sample adds to the windowed sum [-].
         divergences, repairs, resets: counts of each recovery.
         reason: why the last recovery happened.
+        kind: which recovery it was ('divergence', 'repair' or 'reset'; '' before one).
     """
 
     def __init__(self, window: int = 100, false_alarm: float = 1e-6, scale: float = 3.0,
@@ -255,6 +259,7 @@ class EkfHealth:
         self.repairs = 0
         self.resets = 0
         self.reason = ""
+        self.kind = ""
 
     @property
     def windowed_nis(self) -> float:
@@ -270,7 +275,8 @@ class EkfHealth:
             kf.reset(qd, q)
             self.resets += 1
             self._clear()
-            return self._say("state or covariance not finite: filter reset at the measurement")
+            return self._say("reset", "state or covariance not finite: filter reset at the "
+                             "measurement")
         if not kf.update_ok or code == 2:
             P = 0.5 * (kf.P + kf.P.T)
             w, V = np.linalg.eigh(P)
@@ -279,7 +285,8 @@ class EkfHealth:
             self.repairs += 1
             what = "S not positive-definite (update skipped)" if not kf.update_ok \
                 else "covariance not symmetric positive-definite"
-            return self._say(f"{what}: covariance repaired (min eigenvalue {w.min():.3g})")
+            return self._say("repair",
+                             f"{what}: covariance repaired (min eigenvalue {w.min():.3g})")
         nis = kf.nis
         self._nis[self._i] = nis if nis < self.sample_cap else self.sample_cap  # NaN: the cap
         self._i = (self._i + 1) % self.window
@@ -290,7 +297,8 @@ class EkfHealth:
                 kf.reset_tau_ext()
                 self.divergences += 1
                 self._clear()
-                return self._say(f"NIS over the last {self.window} samples {total:.4g} > "
+                return self._say("divergence",
+                                 f"NIS over the last {self.window} samples {total:.4g} > "
                                  f"{self.bound:.4g}: divergence, tau_ext and its covariance reset")
         return None
 
@@ -298,7 +306,8 @@ class EkfHealth:
         self._nis[:] = 0.0
         self._n = 0
 
-    def _say(self, reason: str) -> str:
+    def _say(self, kind: str, reason: str) -> str:
+        self.kind = kind
         self.reason = reason
         return reason
 

@@ -24,6 +24,7 @@ its joint-state sample's header stamp and log time, so ``analyze`` and ``calibra
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -31,22 +32,18 @@ import yaml
 
 from ..formats.bag import CONFIG_KEY, CONFIG_RECORD, BagWriter, _mcap_files, _normalise_type, read_bag
 from ..formats.cdr import SCHEMAS, JointStateEncoder, MsgType, WrenchStampedEncoder
-from ..core.controller import wrench_from_joint_torques
-from ..core.conventions import BASE_FRAME, JOINT_NAMES, OBSERVER_PREFIX, Topics
-from ..core.ekf import PaperEKF
-from ..core.ekf_commanded import CommandedTorqueEKF
-from ..core.momentum_observer import MomentumObserver, momentum_terms
-from ..core.observers import CompensationResidual, observer_model
+from ..core.conventions import BASE_FRAME, JOINT_NAMES, Topics
+from ..core.observer_pipeline import ObserverPipeline
+from ..core.observers import OBSERVERS as REGISTRY
+from ..core.observers import REFERENCE, make_observer, observer_entry
 from ..core.params import make_config
-from ..core.robot_model import RobotModel
 from ..core.series import ArraySeries, JointStateSeries
 
-OBSERVERS = tuple(OBSERVER_PREFIX)
+OBSERVERS = tuple(REGISTRY)
 #: Topics copied from the input bag when present (inputs and ground truth).
 COPIED_TOPICS = (Topics.JOINT_STATES, Topics.EFFORT_COMMAND, Topics.REFERENCE,
                  Topics.CURRENT_POSE, Topics.EQUILIBRIUM_POSE, Topics.TRUTH_TORQUES,
                  Topics.TRUTH_WRENCH, Topics.CLOCK)
-_GROUP = {"ekf": "ekf", "ekf_commanded_torque": "ekf_commanded", "momentum": "momentum"}
 
 
 def run_config(metadata: dict) -> dict:
@@ -127,8 +124,7 @@ def estimate(bag, observer: str, *, calibration: str | None = None,
     from .experiment import default_params_file
     from ..core.config_file import load_params_file
 
-    if observer not in OBSERVERS:
-        raise ValueError(f"observer: {observer!r} is not one of {list(OBSERVERS)}")
+    entry = observer_entry(observer)  # ValueError naming the choices
     if isinstance(bag, (str, Path)):
         bag = read_bag(bag)
     js, q, qd, effort, stamp, dt = _joint_state_input(bag, "to replay")
@@ -143,51 +139,43 @@ def estimate(bag, observer: str, *, calibration: str | None = None,
     if not config:
         notes.append("bag has no run configuration: observer parameters from "
                      f"{path if path is not None else 'the defaults'}")
-    group = _GROUP[observer]
-    cfg = _observer_config(group, config, params, calibration)
-    model = observer_model(cfg.armature, cfg.calibration)
-    kin = RobotModel()
+    cfg = _observer_config(entry.group, config, params, calibration)
+    prefix = entry.prefix
+    if k_o is not None and hasattr(cfg, "k_o"):  # an observer with a gain k_o [1/s]
+        cfg = replace(cfg, k_o=np.full(7, float(k_o)))
+        prefix = f"{prefix}_ko{k_o:g}"
+    u = ctrl = None
+    if entry.input == REFERENCE:
+        u = _references(bag, js, observer)
+        ctrl = make_config("controller", _stored(config.get("controller"), params.get("controller")))
+    pipeline = ObserverPipeline(make_observer(observer, cfg, dt, controller=ctrl))
     n = len(stamp)
     tau = np.zeros((n, 7))
-    if observer == "ekf_commanded_torque":
-        ekf = CommandedTorqueEKF(model, cfg, dt)
-        for k in range(n):
-            tau[k] = ekf.step(qd[k], q[k], effort[k])
-    elif observer == "momentum":
-        gain = cfg.k_o if k_o is None else np.full(7, float(k_o))
-        mo = MomentumObserver(model, gain, dt)
-        for k in range(n):
-            p, beta = momentum_terms(model, q[k], qd[k])
-            tau[k] = mo.step(p, beta, effort[k])
-    else:
-        ref = bag.topics.get(Topics.REFERENCE)
-        if not isinstance(ref, ArraySeries) or ref.data.shape[1:] != (21,):
-            raise ValueError(f"observer 'ekf' (the paper's) needs {Topics.REFERENCE} "
-                             f"(qd_d, q_d, int q_d: 21 values per sample), which this bag lacks; "
-                             f"use ekf_commanded_torque or momentum")
-        where = {int(t): i for i, t in enumerate(ref.log_time_ns)}
-        rows = [where.get(int(t)) for t in js.log_time_ns]
-        if any(r is None for r in rows):
-            missing = sum(r is None for r in rows)
-            raise ValueError(f"{Topics.REFERENCE}: {missing} joint-state samples have no reference "
-                             f"with the same log time")
-        u = ref.data[np.array(rows)]
-        ctrl = make_config("controller", _stored(config.get("controller"), params.get("controller")))
-        ekf = PaperEKF(model, cfg, (ctrl.kp, ctrl.kd, ctrl.ki), dt,
-                       pid_model=RobotModel(armature=ctrl.armature))
-        correction = (CompensationResidual(RobotModel(armature=ctrl.armature), model, ctrl)
-                      if model.calibration is not None else None)
-        for k in range(n):
-            te = ekf.step(qd[k], q[k], u[k - 1] if k > 0 else None)
-            tau[k] = te if correction is None else te - correction(q[k], qd[k])
     wrench = np.empty((n, 6))
     for k in range(n):
-        wrench_from_joint_torques(kin.jacobian(q[k]), tau[k], out=wrench[k])  # as the nodes
-    prefix = OBSERVER_PREFIX[observer]
-    if observer == "momentum" and k_o is not None:
-        prefix = f"momentum_observer_ko{k_o:g}"
+        est = pipeline.step(q[k], qd[k], effort[k], u[k - 1] if u is not None and k > 0 else None)
+        tau[k] = est.tau_ext
+        wrench[k] = est.wrench
+    if pipeline.faults:
+        notes.append(f"observer faults {dict(pipeline.faults)}; the last: {pipeline.last_fault}")
     return {"prefix": prefix, "stamp_ns": stamp, "log_time_ns": np.asarray(js.log_time_ns),
             "tau": tau, "wrench": wrench, "dt": dt, "notes": notes}
+
+
+def _references(bag, js: JointStateSeries, observer: str) -> np.ndarray:
+    """The reference (N, 21) logged with each joint-state sample; ValueError if there is none."""
+    ref = bag.topics.get(Topics.REFERENCE)
+    if not isinstance(ref, ArraySeries) or ref.data.shape[1:] != (21,):
+        raise ValueError(f"observer {observer!r} needs {Topics.REFERENCE} "
+                         f"(qd_d, q_d, int q_d: 21 values per sample), which this bag lacks; "
+                         f"use one of {[n for n, e in REGISTRY.items() if e.input != REFERENCE]}")
+    where = {int(t): i for i, t in enumerate(ref.log_time_ns)}
+    rows = [where.get(int(t)) for t in js.log_time_ns]
+    if any(r is None for r in rows):
+        missing = sum(r is None for r in rows)
+        raise ValueError(f"{Topics.REFERENCE}: {missing} joint-state samples have no reference "
+                         f"with the same log time")
+    return ref.data[np.array(rows)]
 
 
 def _stored(stored, fallback) -> dict:
@@ -315,8 +303,6 @@ def calibrate_bag(bag_path: str | Path, out: str | Path, *, level: str = "auto",
     fit = dict(result.calibration.fit)
     fit["source_bag"] = str(bag_path)
     fit["cutoff_hz"] = cutoff_hz
-    from dataclasses import replace
-
     result.calibration = replace(result.calibration, fit=fit)
     save_calibration(result.calibration, out)
     return result

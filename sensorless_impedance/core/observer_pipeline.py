@@ -1,0 +1,174 @@
+"""The per-sample pipeline of an external-torque observer, the same in the runner, the replay of
+a bag and the observer node.
+
+Per joint-state sample:
+
+1. the joint-state gate (:class:`.safety.JointStateGate`, optional: the node feeds it decoded
+   names and arrays; the runner and the replay feed arrays already in URDF order): a refused
+   sample is counted and changes nothing;
+2. the observer (:class:`.observers.Observer`) steps with the measurement and its input (the
+   controller's reference of the previous sample or the joint state's effort, as the observer
+   says); at the first sample it starts, and at the first sample after a gap it restarts at the
+   measurement keeping tau_ext (no prediction over the gap as one step);
+3. the health monitor (:class:`.safety.EkfHealth`, for the observers with a Kalman filter)
+   recovers a diverged filter or a bad covariance in place;
+4. the wrench ``h = J^-T tau_ext`` (:func:`.controller.wrench_from_joint_torques`) at the TCP in
+   the base frame [N, Nm].
+
+Faults (refused samples, recoveries, restarts) are counted here (:attr:`ObserverPipeline.faults`
+and :attr:`ObserverPipeline.last_fault`), never logged: a caller reports them at its own pace.
+``tau_ext`` is the torque the environment applies to the joints (:mod:`.conventions`).
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import numpy as np
+
+from .controller import wrench_from_joint_torques
+from .observers import REFERENCE, Observer
+from .robot_model import RobotModel
+from .safety import EkfHealth, JointStateGate
+
+#: Fault kind of a restart after a gap (the gate counts the gap itself as 'gap').
+RESTART = "restart"
+RESTART_REASON = ("joint states resume after a gap: observer restarted at the measurement, "
+                  "tau_ext kept")
+
+
+class Estimate:
+    """What one sample gives (the pipeline's own buffers, overwritten by the next sample).
+
+    Attributes:
+        stamp_ns: the joint state's stamp [ns] (None when the caller gave none).
+        tau_ext: the estimate (7,) [Nm].
+        wrench: ``J^-T tau_ext`` (6,) [N, Nm], base frame, at the TCP.
+        diagnostics: the observer's diagnostics of this step (:meth:`.observers.Observer.
+            diagnostics`) when this sample is one to publish them (see ``diagnostics_period``),
+            else None.
+        health: the reason of a recovery of the filter at this sample, else None.
+        restarted: whether the observer restarted at this sample after a gap.
+    """
+
+    __slots__ = ("stamp_ns", "tau_ext", "wrench", "diagnostics", "health", "restarted")
+
+    def __init__(self):
+        self.stamp_ns: int | None = None
+        self.tau_ext = np.zeros(7)
+        self.wrench = np.zeros(6)
+        self.diagnostics: np.ndarray | None = None
+        self.health: str | None = None
+        self.restarted = False
+
+
+class ObserverPipeline:
+    """Gate -> observer -> health monitor -> restart after a gap -> wrench, one call a sample.
+
+    Args:
+        observer: the observer (:func:`.observers.make_observer`).
+        kinematics: the model whose Jacobian gives the wrench (default the observer's).
+        gate: the joint-state gate of :meth:`admit` and :meth:`admit_message` (None: the caller
+            checks its samples).
+        health: the filter's health monitor (default :class:`.safety.EkfHealth` with its
+            defaults); none for an observer without a Kalman filter.
+        diagnostics_period: give the observer's diagnostics with the first step's estimate and
+            then every ``diagnostics_period``-th [samples]; 0 for never.
+
+    Attributes:
+        faults: Counter fault kind -> count: the gate's refusals (its kinds, e.g. 'gap',
+            'finite'), the health monitor's recoveries ('divergence', 'repair', 'reset'),
+            'restart', and whatever a caller adds with :meth:`count` (e.g. 'reference').
+        last_fault: the reason of the last fault ('' before one).
+        samples: samples processed.
+        estimate: the :class:`Estimate` of the last sample.
+    """
+
+    def __init__(self, observer: Observer, *, kinematics: RobotModel | None = None,
+                 gate: JointStateGate | None = None, health: EkfHealth | None = None,
+                 diagnostics_period: int = 0):
+        self.observer = observer
+        self.kinematics = observer.model if kinematics is None else kinematics
+        self.gate = gate
+        self.health = None if observer.filter is None else \
+            (EkfHealth() if health is None else health)
+        self.faults: Counter[str] = Counter()
+        self.last_fault = ""
+        self.samples = 0
+        self.estimate = Estimate()
+        self._takes_reference = observer.input == REFERENCE
+        has_diagnostics = observer.diagnostics().size > 0
+        self._diag_period = int(diagnostics_period) if has_diagnostics else 0
+        self._diag_countdown = 1  # steps until the next diagnostics
+
+    def count(self, kind: str, reason: str) -> None:
+        """Count a fault of ``kind`` and remember its reason."""
+        self.faults[kind] += 1
+        self.last_fault = reason
+
+    # --- the gate ---------------------------------------------------------------------------
+    def admit(self, names, position, velocity, effort, stamp_ns: int):
+        """A joint state through the gate: the sample ``(stamp_ns, q, qd, effort, after_gap)``
+        for :meth:`process` (arrays (7,) in URDF order), or None (refused and counted)."""
+        return self._admitted(self.gate.check(names, position, velocity, effort, stamp_ns))
+
+    def admit_message(self, decoder, data: bytes):
+        """:meth:`admit` of a serialized JointState (CDR bytes) decoded by ``decoder``."""
+        return self._admitted(self.gate.check_message(decoder, data))
+
+    def _admitted(self, checked):
+        gate = self.gate
+        if checked is None:
+            self.count(gate.last_kind, gate.last_reason)
+            return None
+        return (gate.last_stamp_ns, *checked, gate.after_gap)
+
+    # --- one sample -------------------------------------------------------------------------
+    def process(self, sample, reference: np.ndarray | None = None) -> Estimate:
+        """:meth:`step` of a sample :meth:`admit` gave."""
+        stamp_ns, q, qd, effort, after_gap = sample
+        return self.step(q, qd, effort, reference, after_gap=after_gap, stamp_ns=stamp_ns)
+
+    def step(self, q: np.ndarray, qd: np.ndarray, effort: np.ndarray | None,
+             reference: np.ndarray | None = None, *, after_gap: bool = False,
+             stamp_ns: int | None = None, jacobian: np.ndarray | None = None) -> Estimate:
+        """One sample of a valid measurement.
+
+        Args:
+            q: joint positions (7,) [rad]; qd: velocities (7,) [rad/s].
+            effort: torque applied over the last period (7,) [Nm] (the input of the observers
+                that take the applied torque; may be None for the others).
+            reference: the controller's reference of the previous sample (21,) (the input of the
+                paper's EKF; None at its first sample: it starts with int q = dt q).
+            after_gap: the sample is the first after a gap: the observer restarts at it.
+            stamp_ns: the sample's stamp [ns], passed on in the estimate.
+            jacobian: J(q) (6, 7) if the caller has it (else the kinematics model's).
+        """
+        obs, est = self.observer, self.estimate
+        u = reference if self._takes_reference else effort
+        est.restarted = after_gap
+        if after_gap or not obs.initialized:
+            if after_gap:
+                self.count(RESTART, RESTART_REASON)
+            tau = obs.reset(qd, q, u)
+        else:
+            tau = obs.step(qd, q, u)
+        est.health = None
+        if self.health is not None:
+            reason = self.health.check(obs.filter, qd, q)
+            if reason is not None:
+                self.count(self.health.kind, reason)
+                est.health = reason
+                tau = obs.current(q, qd)
+        J = self.kinematics.jacobian(q) if jacobian is None else jacobian
+        wrench_from_joint_torques(J, tau, out=est.wrench)
+        est.tau_ext = tau
+        est.stamp_ns = stamp_ns
+        est.diagnostics = None
+        if self._diag_period:
+            self._diag_countdown -= 1
+            if self._diag_countdown == 0:  # the first step's, then every period-th
+                self._diag_countdown = self._diag_period
+                est.diagnostics = obs.diagnostics()
+        self.samples += 1
+        return est
