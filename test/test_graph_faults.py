@@ -134,9 +134,9 @@ def test_bad_joint_states_are_refused_and_reordered_names_mapped(ros_context, ex
     plant.joint_state(0, q0, qd0)                                         # stamp backwards
     expected = {"finite": 1, "length": 1, "names": 2, "stamp": 1, "malformed": 1}
     assert spin_until(executor, lambda: dict(controller.gate.rejected) == expected
-                      and dict(observer.gate.rejected) == expected
+                      and dict(observer.pipeline.gate.rejected) == expected
                       and len(plant.commands) == 2, timeout_s=10.0), \
-        (controller.gate.rejected, observer.gate.rejected)
+        (controller.gate.rejected, observer.pipeline.gate.rejected)
     assert controller.cycles == 2 and observer.cycles == 2
     # The reordered sample gives the command of the same state in URDF order.
     core = ImpedanceController(RobotModel(), make_config("controller"), DT)
@@ -238,13 +238,13 @@ def test_diverged_ekf_is_reset_reported_and_recovers(ros_context, executor, node
                               qos.LOW_RATE)
     nodes.add(*graph, probe)
     assert spin_until(executor, lambda: ekf.cycles >= 300, timeout_s=60.0)
-    ekf.ekf.x[21:] += 200.0  # the fault: a diverged tau_ext
+    ekf.pipeline.observer.filter.x[21:] += 200.0  # the fault: a diverged tau_ext
     k_fault = ekf.cycles
-    assert spin_until(executor, lambda: ekf.health.divergences >= 1, timeout_s=30.0)
-    assert ekf.cycles - k_fault <= ekf.health.window + 1
-    ekf.ekf.P[0, 1] += 1.0  # the fault: a covariance that is not symmetric
-    assert spin_until(executor, lambda: ekf.health.repairs >= 1, timeout_s=30.0)
-    assert is_spd(ekf.ekf.P)
+    assert spin_until(executor, lambda: ekf.pipeline.health.divergences >= 1, timeout_s=30.0)
+    assert ekf.cycles - k_fault <= ekf.pipeline.health.window + 1
+    ekf.pipeline.observer.filter.P[0, 1] += 1.0  # the fault: a covariance that is not symmetric
+    assert spin_until(executor, lambda: ekf.pipeline.health.repairs >= 1, timeout_s=30.0)
+    assert is_spd(ekf.pipeline.observer.filter.P)
     assert spin_until(executor, lambda: sim.done and len(statuses) >= 2, timeout_s=60.0)
     assert statuses[0].level == DiagnosticStatus.WARN and "divergence" in statuses[0].message
     assert any("repaired" in s.message for s in statuses)

@@ -311,8 +311,8 @@ def test_an_ekf_started_after_the_controller_estimates_no_phantom_torque(ros_con
                 continue  # the observer is not running yet
             ekf._on_joint_state(js)
             ekf._on_reference(ref)
-            if ekf.ekf.initialized:
-                estimates.append(ekf.ekf.tau_ext.copy())
+            if ekf.pipeline.observer.filter.initialized:
+                estimates.append(ekf.pipeline.observer.filter.tau_ext.copy())
         assert len(estimates) > 250
         worst = np.abs(np.array(estimates[-100:])).max()
         assert worst < 0.5, f"phantom external torque {worst:.3g} Nm"
@@ -333,8 +333,9 @@ def test_processing_on_the_reference_gives_the_same_estimates_later(ros_context)
             for node in (at_once, deferred):
                 node._on_reference(ref)
             assert deferred.cycles == at_once.cycles
-            if at_once.ekf.initialized:
-                np.testing.assert_array_equal(deferred.ekf.x, at_once.ekf.x)
+            if at_once.pipeline.observer.filter.initialized:
+                np.testing.assert_array_equal(deferred.pipeline.observer.filter.x,
+                                              at_once.pipeline.observer.filter.x)
         assert at_once.cycles > 250
     finally:
         at_once.destroy_node()
@@ -351,16 +352,18 @@ def test_the_ekf_restarts_after_a_gap_in_the_joint_states(ros_context, deferred)
             if 400 <= k < 450:
                 continue
             if k == 451:
-                kept = ekf.ekf.tau_ext.copy()
+                kept = ekf.pipeline.observer.filter.tau_ext.copy()
             ekf._on_joint_state(js)
             ekf._on_reference(ref)
             if k == 450:
-                assert ekf.gate.rejected["gap"] == 1 and "gap of 51 ms" in ekf.gate.last_reason
-                assert ekf.restarts == 0
+                gate = ekf.pipeline.gate
+                assert gate.rejected["gap"] == 1 and "gap of 51 ms" in gate.last_reason
+                assert ekf.pipeline.faults["restart"] == 0
             if k == 451:
-                assert ekf.restarts == 1  # restarted at 451, the estimate kept
-                np.testing.assert_array_equal(ekf.ekf.tau_ext, kept)
-        assert ekf.restarts == 1 and np.abs(ekf.ekf.tau_ext).max() < 0.5
+                assert ekf.pipeline.faults["restart"] == 1  # restarted at 451, the estimate kept
+                np.testing.assert_array_equal(ekf.pipeline.observer.filter.tau_ext, kept)
+        assert ekf.pipeline.faults["restart"] == 1
+        assert np.abs(ekf.pipeline.observer.filter.tau_ext).max() < 0.5
     finally:
         ekf.destroy_node()
 
@@ -473,7 +476,7 @@ def test_a_late_reference_steps_the_ekf_at_the_next_reference(ros_context, execu
             for node in (at_once, deferred):
                 if k not in delivered[node]:
                     node._on_joint_state(js)
-            if k % 10 == 8 and not last and deferred._js:  # (b): k+1's callback first
+            if k % 10 == 8 and not last and deferred.scheduler._js:  # (b): k+1's callback first
                 before = deferred.cycles
                 for node in (at_once, deferred):
                     node._on_joint_state(samples[k + 1][0])
@@ -481,7 +484,7 @@ def test_a_late_reference_steps_the_ekf_at_the_next_reference(ros_context, execu
                 delivered[at_once].add(k + 1)
                 delivered[deferred].add(k + 1)
                 behind = True
-            elif k % 10 == 5 and not last and deferred._js:  # (a): k+1 in the reader
+            elif k % 10 == 5 and not last and deferred.scheduler._js:  # (a): k+1 in the reader
                 js_pub.publish(samples[k + 1][0])
                 before = deferred.cycles
                 deferred._on_reference(ref)
@@ -495,11 +498,12 @@ def test_a_late_reference_steps_the_ekf_at_the_next_reference(ros_context, execu
             at_once._on_reference(ref)
             deferred._on_reference(ref)
             assert deferred.cycles == at_once.cycles, f"sample {k}"
-            np.testing.assert_array_equal(deferred.ekf.x, at_once.ekf.x)
+            np.testing.assert_array_equal(deferred.pipeline.observer.filter.x,
+                                          at_once.pipeline.observer.filter.x)
             behind = False
         assert not behind and at_once.cycles > 150
         lates = sum(1 for k in range(len(samples) - 1) if k % 10 in (5, 8))
-        assert deferred.postponed_steps == lates
+        assert deferred.scheduler.postponed_steps == lates
     finally:
         for node in (probe, at_once, deferred):
             node.destroy_node()
@@ -525,7 +529,7 @@ def test_process_on_reference_auto_is_on_with_the_controller_on_the_same_executo
 
     def spin() -> bool:
         other.spin_once(timeout_sec=0.001)
-        return ekf.gains_known
+        return ekf.gains.known
     try:
         assert spin_until(executor, spin, timeout_s=30.0)  # the controller's PID gains
         samples = _free_motion(0.01)
@@ -534,7 +538,7 @@ def test_process_on_reference_auto_is_on_with_the_controller_on_the_same_executo
         ekf._on_reference(ref)
         js, ref = next(samples)
         ekf._on_joint_state(js)  # the filter has a reference: steps now unless deferred
-        assert ekf._deferred is shared
+        assert ekf.scheduler.deferred is shared
         assert ekf.cycles == (0 if shared else 1)
         ekf._on_reference(ref)
         assert ekf.cycles == 1
@@ -654,8 +658,9 @@ def test_the_ekf_publishes_the_diagnostics_of_every_nth_step(ros_context, execut
             ekf._on_joint_state(js)
             ekf._on_reference(ref)
             if ekf.cycles > before and (ekf.cycles - 1) % period == 0:
-                y = ekf.ekf.y
-                expected.append([np.linalg.norm(y[:7]), np.linalg.norm(y[7:]), ekf.ekf.nis])
+                y = ekf.pipeline.observer.filter.y
+                expected.append([np.linalg.norm(y[:7]), np.linalg.norm(y[7:]),
+                                 ekf.pipeline.observer.filter.nis])
             executor.spin_once(timeout_sec=0.0005)
         assert ekf.cycles > 90
         n = len(expected)

@@ -248,7 +248,7 @@ def test_pid_gain_change_keeps_the_estimate_continuous(ros_context, executor, no
     assert result.successful, result.reason
     t_change = probe.t
     assert spin_until(executor, lambda: sim.done and probe.complete(sim.k), timeout_s=60.0)
-    np.testing.assert_array_equal(ekf.pid_gains[0], kp)
+    np.testing.assert_array_equal(ekf.gains.pid_gains[0], kp)
     # Exactly the runner's numbers with the change at the sample the controller applied it,
     # the EKF following one sample later (its first prediction over a new command).
     m = controller.config_applied_at_ns // NS_PER_SAMPLE

@@ -1,0 +1,150 @@
+"""When the observer node steps its pipeline: which joint state with which reference, and at which
+callback (the executor-ordering policy of :mod:`.ekf_observer`).
+
+An observer whose input is the controller's reference (the paper's EKF) processes joint state k
+with the reference of sample k-1:
+
+- lockstep: the references in order, one per joint state (reliable transport); the first joint
+  state is processed without one;
+- realtime: the newest reference; a joint state that comes before any reference is dropped (the
+  filter starts later, from the reference's int q_d), and the node never processes behind time
+  (a joint state waiting when the next one comes is dropped, or processed at once, see below).
+
+``process_on_reference`` (realtime, an observer that takes the reference): when the controller
+node shares this node's executor (one process, one thread of callbacks), a step run when joint
+state k arrives would fall between the controller's command k and the plant's receipt of it.
+Then joint state k is processed when the reference of k arrives (published right after the
+command), with the reference of k-1 as without it. If joint state k+1 is already waiting in the
+reader queue then (that reference came late in the cycle), the controller's callback for k+1
+and the plant's for its command are still to come: step k is postponed to the next reference.
+At most one step waits. 'always' / 'never' / 'auto' (on when the controller node is on this
+node's executor, decided at the first joint state).
+
+Observers whose input is the applied torque step at once on every joint state.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable, Iterable
+
+import numpy as np
+
+
+class StepScheduler:
+    """Queues the joint states and references of an observer node and calls ``process`` for each
+    step, in the order the module docstring gives.
+
+    Args:
+        mode: 'lockstep' or 'realtime'.
+        takes_reference: whether the observer's input is the controller's reference.
+        process_on_reference: 'always', 'never' or 'auto'.
+        process: ``process(sample, reference)``: one step of the pipeline with an admitted
+            sample and the reference of the previous sample (None without one).
+        ready: whether the node can step (e.g. the controller's PID gains are known).
+        waiting: the joint-state messages (CDR bytes) waiting in the subscription's reader
+            queue, taken out of it.
+        resubmit: hands such a message to the node's joint-state callback.
+
+    Attributes:
+        deferred: whether joint states are processed when their reference arrives.
+        postponed_steps: steps postponed to the next reference (see the module docstring).
+    """
+
+    def __init__(self, mode: str, takes_reference: bool, process_on_reference: str,
+                 process: Callable[[tuple, np.ndarray | None], None], ready: Callable[[], bool],
+                 waiting: Callable[[], Iterable[bytes]], resubmit: Callable[[bytes], None]):
+        self.realtime = mode == "realtime"
+        self.takes_reference = takes_reference
+        self.deferred = takes_reference and self.realtime and process_on_reference == "always"
+        self.decided = process_on_reference != "auto"
+        self.postponed_steps = 0
+        self._process, self._ready = process, ready
+        self._waiting, self._resubmit = waiting, resubmit
+        self._js: deque[tuple] = deque()
+        self._refs: deque[np.ndarray] = deque()
+        self._postponed: list[tuple] = []
+        self._first = True
+
+    def decide(self, local_nodes: Iterable[str] | None, controller_node: str) -> bool:
+        """'auto': decide, from the fully qualified names of the nodes on this node's executor
+        (None: none), whether ``controller_node`` shares it; returns :attr:`deferred`."""
+        self.decided = True
+        if self.takes_reference and self.realtime and local_nodes is not None \
+                and controller_node:
+            self.deferred = controller_node in set(local_nodes)
+        return self.deferred
+
+    # --- inputs ---------------------------------------------------------------------------
+    def joint_state(self, sample: tuple) -> None:
+        """An admitted joint-state sample (``ObserverPipeline.admit``)."""
+        if self.realtime:
+            if self._js:
+                if self.deferred and self._refs:
+                    # Its reference has not come (yet, or lost): with the input it has, at the
+                    # next reference, not here, where in one process the controller's callback
+                    # for this joint state and the plant's for its command may still be queued.
+                    self._process_pending(self._refs[0], postpone=True)
+                self._js.clear()  # never process behind time
+            if self.takes_reference and not self._refs:
+                return  # no reference of a previous sample yet: the filter starts later
+        self._js.append(sample)
+        if not self.deferred:
+            self.flush()
+
+    def reference(self, u: np.ndarray) -> None:
+        """A valid reference (21,) (the node's own copy)."""
+        newer = []
+        if self.realtime:
+            if self.deferred and self._js and self._refs:
+                # The reference of the pending joint state k: process k now, with the
+                # reference of k-1, unless k+1 is already out (then at the next reference).
+                newer = list(self._waiting())
+                self._process_pending(self._refs[0], postpone=len(newer) == 1)
+            elif self.deferred and self._postponed:
+                self._run_postponed()
+            self._refs.clear()
+        self._refs.append(u)
+        for data in newer:  # k+1 pending (or, two or more behind, processed)
+            self._resubmit(data)
+        if not self.deferred:
+            self.flush()
+
+    # --- steps ----------------------------------------------------------------------------
+    def flush(self) -> None:
+        """Process the joint states that have their input (when :attr:`ready`)."""
+        while self._js and self._ready():
+            # In realtime the first sample has a reference too (a joint state that comes
+            # before any is dropped): a filter that starts after the controller takes its int q
+            # from it.
+            if self.takes_reference and (not self._first or self.realtime):
+                if not self._refs:
+                    return  # the reference of the previous sample is not in yet
+                u = self._refs[0] if self.realtime else self._refs.popleft()
+            else:
+                u = None
+            self._step(self._js.popleft(), u)
+
+    def _step(self, sample: tuple, u: np.ndarray | None) -> None:
+        self._process(sample, u)
+        self._first = False
+
+    def _process_pending(self, u: np.ndarray, postpone: bool = False) -> None:
+        """The pending joint state, with input u, after the steps postponed before it; with
+        ``postpone``, at the next reference (or the next step not postponed). At most one step
+        waits: a second one runs the first now."""
+        if not self._ready():
+            return
+        sample = self._js.popleft()
+        if postpone:
+            self.postponed_steps += 1
+            if self._postponed:
+                self._run_postponed()  # two behind: the older one now
+            self._postponed.append((sample, u))
+        else:
+            self._run_postponed()
+            self._step(sample, u)
+
+    def _run_postponed(self) -> None:
+        while self._postponed:
+            self._step(*self._postponed.pop(0))
