@@ -13,9 +13,12 @@ Deterministic for a given seed. Which wrench closes the impedance loop is ``wren
 'ekf' (default), 'ekf_commanded_torque', 'momentum', 'truth' or 'none' (stiff position control).
 
 Observers: the paper's EKF, the commanded-torque EKF (:mod:`.ekf_commanded`, input effort_k like
-the momentum observers) and the momentum observers; each loads its ``calibration`` parameter
-(:mod:`.observers`). An optional ``reference`` (:class:`.reference.EquilibriumDriver`) moves the
-impedance equilibrium along a scenario's trajectory before the controller's step.
+the momentum observers) and the momentum observers, built by the registry of :mod:`.observers`
+(each loads its ``calibration`` parameter) and each run through the per-sample pipeline the
+observer nodes run (:class:`.observer_pipeline.ObserverPipeline`: observer, health monitor,
+wrench J^-T tau_ext), so that a lockstep graph gives the runner's numbers. An optional
+``reference`` (:class:`.reference.EquilibriumDriver`) moves the impedance equilibrium along a
+scenario's trajectory before the controller's step.
 
 Reflexes: as panda_sim checks the true state after every step and brakes, the runner checks it
 (:func:`.safety.plant_fault`: a MuJoCo warning such as mjWARN_BADQACC, a non-finite state, a
@@ -205,7 +208,7 @@ class ClosedLoop:
         self.u_prev = self.controller.reference()
         observers["momentum"].step(q, qd, effort, jacobian=J)
         t3 = perf_counter_ns()
-        for name in tuple(observers)[2:]:
+        for name in tuple(observers)[2:]:  # the commanded-torque EKF, when it runs
             observers[name].step(q, qd, effort, jacobian=J)
         t_cmd = perf_counter_ns() - t3
         t = k * dt

@@ -147,7 +147,8 @@ def estimate(bag, observer: str, *, calibration: str | None = None,
     u = ctrl = None
     if entry.input == REFERENCE:
         u = _references(bag, js, observer)
-        ctrl = make_config("controller", _stored(config.get("controller"), params.get("controller")))
+        ctrl = make_config("controller",
+                           _stored(config.get("controller"), params.get("controller")))
     pipeline = ObserverPipeline(make_observer(observer, cfg, dt, controller=ctrl))
     n = len(stamp)
     tau = np.zeros((n, 7))
