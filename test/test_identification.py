@@ -94,7 +94,6 @@ def test_calibration_halves_held_out_error_of_joints_2_and_4(results, level):
 
 def test_saved_file_predicts_like_the_fit(recording, results, tmp_path):
     from sensorless_impedance.core.calibration import save_calibration
-    from sensorless_impedance.core.identification import _rmse
 
     result = results["inertial"]
     # The richer model wins where the plant differs in every link.
@@ -107,7 +106,8 @@ def test_saved_file_predicts_like_the_fit(recording, results, tmp_path):
                      + model.friction(test.qd[k]) for k in range(len(test.t))])
     # RNEA of the calibrated Pinocchio model includes its armature (Pinocchio 3 rnea does not):
     pred += model.model.armature * test.qdd if not _rnea_has_armature() else 0.0
-    assert np.allclose(_rmse(pred, test.tau), result.rmse_after, rtol=1e-3, atol=1e-4)
+    rmse = np.sqrt(np.mean((pred - test.tau) ** 2, axis=0))
+    assert np.allclose(rmse, result.rmse_after, rtol=1e-3, atol=1e-4)
 
 
 def _rnea_has_armature() -> bool:

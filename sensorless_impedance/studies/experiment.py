@@ -22,7 +22,7 @@ from ..core.operator import ScriptedOperator, load_scenario
 from ..core.params import make_config
 from ..formats.recording import BagStream, config_yaml_text
 from ..core.reflex import Reflex
-from ..core.resources import default_params_file  # noqa: F401  (re-exported: studies.replay)
+from ..core.resources import default_params_file
 from ..core.reference import driver_for
 from ..core.robot_model import RobotModel
 from ..core.runner import ClosedLoop, RunSettings

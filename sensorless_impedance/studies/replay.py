@@ -121,7 +121,7 @@ def estimate(bag, observer: str, *, calibration: str | None = None,
         ``{"prefix", "stamp_ns" (N,), "log_time_ns" (N,), "tau" (N, 7) [Nm], "wrench" (N, 6),
         "dt" [s], "notes": [str]}``.
     """
-    from .experiment import default_params_file
+    from ..core.resources import default_params_file
     from ..core.config_file import load_params_file
 
     entry = observer_entry(observer)  # ValueError naming the choices
@@ -278,7 +278,7 @@ def calibrate_bag(bag_path: str | Path, out: str | Path, *, level: str = "auto",
     from ..core.calibration import save_calibration
     from ..core.config_file import load_params_file
     from ..core.identification import calibrate, prepare
-    from .experiment import default_params_file
+    from ..core.resources import default_params_file
 
     bag = read_bag(bag_path)
     _, q, qd, effort, stamp, _ = _joint_state_input(bag, "to calibrate from")
