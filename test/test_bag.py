@@ -1,16 +1,16 @@
-"""Tests of the recording format: CDR encoders/decoders, schemas, BagWriter and read_bag.
+"""Tests of the recording format: schemas and type hashes of the installed interfaces,
+BagWriter and read_bag. (The CDR codecs are tested in test_wire.py.)
 
-Independent oracles: ``rclpy.serialization`` (Fast-CDR, the middleware's own serializer),
-mcap_ros2's dynamic CDR encoder/decoder (built from our schema texts), the installed Jazzy .msg
-and type-description files, PyYAML for metadata.yaml. The rclpy tests are skipped where rclpy is
-not installed; everything else runs without ROS.
+Independent oracles: the installed Jazzy .msg and type-description files, rosbags' rosbag2
+Reader and its own Jazzy typestore, mcap_ros2's decoder and reader, ``rclpy.serialization``,
+PyYAML for metadata.yaml. The rclpy tests are skipped where rclpy is not installed; everything
+else runs without ROS.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import struct
 import sys
 import warnings
 from pathlib import Path
@@ -20,10 +20,11 @@ import pytest
 import yaml
 from mcap.reader import make_reader
 from mcap.writer import Writer
-from mcap_ros2._dynamic import serialize_dynamic
 from mcap_ros2.decoder import DecoderFactory
+from rosbags.rosbag2 import Reader
+from rosbags.typesys import Stores, get_typestore
 
-from sensorless_impedance.formats import cdr
+from sensorless_impedance.formats import cdr, interfaces
 from sensorless_impedance.formats.bag import (
     CONFIG_KEY,
     CONFIG_RECORD,
@@ -48,86 +49,6 @@ STAMP_NS = 1_723_456_789_123_456_789  # a wall-clock-like stamp [ns]
 # ------------------------------------------------------------------------------------------
 # Helpers
 # ------------------------------------------------------------------------------------------
-
-
-def cdr_layout(data: bytes, program: list) -> tuple[int, set[int]]:
-    """Walk CDR ``data`` by a field program; return (end offset, padding byte positions).
-
-    Independent of the module under test. Ops: "i32"/"u32", "str", "seq_str", "seq_f64",
-    ("f64", k) for k fixed float64 fields.
-    """
-    pos = 4
-    padding: set[int] = set()
-
-    def align(n: int) -> None:
-        nonlocal pos
-        new = pos + (-(pos - 4)) % n
-        padding.update(range(pos, new))
-        pos = new
-
-    def u32() -> int:
-        nonlocal pos
-        align(4)
-        (value,) = struct.unpack_from("<I", data, pos)
-        pos += 4
-        return value
-
-    def string() -> None:
-        nonlocal pos
-        length = u32()  # (not "pos += u32()": that would add to the pos before the count)
-        pos += length
-
-    for op in program:
-        if op in ("i32", "u32"):
-            u32()
-        elif op == "str":
-            string()
-        elif op == "seq_str":
-            for _ in range(u32()):
-                string()
-        elif op == "seq_f64":
-            k = u32()
-            if k:
-                align(8)
-                pos += 8 * k
-        elif op[0] == "f64":
-            for _ in range(op[1]):
-                align(8)
-                pos += 8
-        else:
-            raise AssertionError(op)
-    return pos, padding
-
-
-PROGRAMS = {
-    MsgType.JOINT_STATE: ["i32", "u32", "str", "seq_str", "seq_f64", "seq_f64", "seq_f64"],
-    MsgType.WRENCH_STAMPED: ["i32", "u32", "str", ("f64", 6)],
-    MsgType.POSE_STAMPED: ["i32", "u32", "str", ("f64", 7)],
-    MsgType.FLOAT64_MULTI_ARRAY: ["u32", "u32", "seq_f64"],  # empty dim list
-    MsgType.CLOCK: ["i32", "u32"],
-}
-
-
-def assert_equal_but_padding(ours: bytes, theirs: bytes, msg_type: str) -> None:
-    """``ours`` is exactly the CDR of ``theirs``: same bytes except padding (ours zero)."""
-    end, padding = cdr_layout(theirs, PROGRAMS[msg_type])
-    assert len(ours) == end, f"ours has {len(ours)} bytes, the CDR encoding has {end}"
-    assert len(theirs) >= end
-    for i in range(end):
-        if i in padding:
-            assert ours[i] == 0, f"padding byte {i} is {ours[i]}"
-        else:
-            assert ours[i] == theirs[i], f"byte {i}: ours {ours[i]:#04x}, rclpy {theirs[i]:#04x}"
-
-
-def mcap_ros2_encode(msg_type: str, message: dict) -> bytes:
-    """Encode with mcap_ros2's dynamic serializer, built from our schema text."""
-    return bytes(serialize_dynamic(msg_type, cdr.SCHEMAS[msg_type])[msg_type](message))
-
-
-def time_dict(stamp_ns: int) -> dict:
-    sec, nanosec = divmod(stamp_ns, 1_000_000_000)
-    return {"sec": sec, "nanosec": nanosec}
 
 
 def share_dir(package: str) -> Path:
@@ -200,9 +121,11 @@ def recorded(tmp_path: Path, rng: np.random.Generator, encoders) -> dict:
             bag.write(Topics.EFFORT_COMMAND, encoders["array"].encode(tau[k]), ti)
             bag.write(Topics.CURRENT_POSE, encoders["pose"].encode(int(stamp[k]), p[k], quat[k]), ti)
         counts = bag.counts
+        types = bag.types
     return {
         "dir": directory,
         "counts": counts,
+        "types": types,
         "t": t,
         "stamp": stamp,
         "q": q,
@@ -213,236 +136,6 @@ def recorded(tmp_path: Path, rng: np.random.Generator, encoders) -> dict:
         "quat": quat,
         "config": config,
     }
-
-
-# ------------------------------------------------------------------------------------------
-# CDR encoders
-# ------------------------------------------------------------------------------------------
-
-
-def test_joint_state_matches_rclpy(rclpy_ser, rng, encoders):
-    from sensor_msgs.msg import JointState
-
-    q, qd, tau = rng.standard_normal((3, 7))
-    ours = encoders["js"].encode(STAMP_NS, q, qd, tau)
-    msg = JointState()
-    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(STAMP_NS, 1_000_000_000)
-    msg.name = list(JOINT_NAMES)
-    msg.position, msg.velocity, msg.effort = q.tolist(), qd.tolist(), tau.tolist()
-    theirs = rclpy_ser.serialize_message(msg)
-    assert len(theirs) == len(ours)
-    assert_equal_but_padding(ours, theirs, MsgType.JOINT_STATE)
-
-
-def test_wrench_pose_array_clock_match_rclpy(rclpy_ser, rng, encoders):
-    from geometry_msgs.msg import PoseStamped, WrenchStamped
-    from rosgraph_msgs.msg import Clock
-    from std_msgs.msg import Float64MultiArray
-
-    sec, nanosec = divmod(STAMP_NS, 1_000_000_000)
-    h = rng.standard_normal(6)
-    w = WrenchStamped()
-    w.header.stamp.sec, w.header.stamp.nanosec = sec, nanosec
-    w.header.frame_id = BASE_FRAME
-    w.wrench.force.x, w.wrench.force.y, w.wrench.force.z = h[:3].tolist()
-    w.wrench.torque.x, w.wrench.torque.y, w.wrench.torque.z = h[3:].tolist()
-    pose = rng.standard_normal(7)
-    ps = PoseStamped()
-    ps.header.stamp.sec, ps.header.stamp.nanosec = sec, nanosec
-    ps.header.frame_id = BASE_FRAME
-    ps.pose.position.x, ps.pose.position.y, ps.pose.position.z = pose[:3].tolist()
-    o = ps.pose.orientation
-    o.x, o.y, o.z, o.w = pose[3:].tolist()
-    fa = Float64MultiArray()
-    fa.data = h.tolist() + [0.5]
-    clock = Clock()
-    clock.clock.sec, clock.clock.nanosec = sec, nanosec
-    cases = [
-        (MsgType.WRENCH_STAMPED, encoders["wrench"].encode(STAMP_NS, h[:3], h[3:]), w),
-        (MsgType.POSE_STAMPED, encoders["pose"].encode(STAMP_NS, pose[:3], pose[3:]), ps),
-        (MsgType.FLOAT64_MULTI_ARRAY, cdr.Float64MultiArrayEncoder(7).encode(fa.data), fa),
-        (MsgType.CLOCK, cdr.encode_clock(STAMP_NS), clock),
-    ]
-    for msg_type, ours, msg in cases:
-        theirs = rclpy_ser.serialize_message(msg)
-        assert len(theirs) == len(ours), msg_type
-        assert_equal_but_padding(ours, theirs, msg_type)
-
-
-def test_rclpy_deserializes_exact_encodings_with_empty_arrays(rclpy_ser):
-    """Empty arrays: our bytes are the exact CDR (rclpy may add trailing bytes), still valid."""
-    from sensor_msgs.msg import JointState
-    from std_msgs.msg import Float64MultiArray
-
-    names = ["b_joint", "a"]
-    ours = cdr.JointStateEncoder(names, "base").encode(-1_700_000_000, [1.0, 2.0], None, None)
-    assert len(ours) == cdr_layout(ours, PROGRAMS[MsgType.JOINT_STATE])[0]
-    msg = rclpy_ser.deserialize_message(ours, JointState)
-    assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (-2, 300_000_000)
-    assert msg.header.frame_id == "base"
-    assert list(msg.name) == names
-    assert list(msg.position) == [1.0, 2.0]
-    assert len(msg.velocity) == 0 and len(msg.effort) == 0
-    assert_equal_but_padding(ours, rclpy_ser.serialize_message(msg), MsgType.JOINT_STATE)
-
-    empty = cdr.Float64MultiArrayEncoder(0).encode([])
-    assert empty == b"\x00\x01\x00\x00" + bytes(12)
-    assert len(rclpy_ser.deserialize_message(empty, Float64MultiArray).data) == 0
-
-
-def test_encoders_byte_exact_against_mcap_ros2_serializer(rng, encoders):
-    q, qd, tau = rng.standard_normal((3, 7))
-    header = {"stamp": time_dict(STAMP_NS), "frame_id": ""}
-    full = {"header": header, "name": list(JOINT_NAMES), "position": q.tolist(),
-            "velocity": qd.tolist(), "effort": tau.tolist()}
-    assert encoders["js"].encode(STAMP_NS, q, qd, tau) == mcap_ros2_encode(MsgType.JOINT_STATE, full)
-    partial = {**full, "velocity": [], "effort": tau.tolist()}
-    assert encoders["js"].encode(STAMP_NS, q, None, tau) == mcap_ros2_encode(
-        MsgType.JOINT_STATE, partial
-    )
-    none = {"header": header, "name": [], "position": [], "velocity": [], "effort": []}
-    no_joints = cdr.JointStateEncoder([])
-    assert no_joints.encode(STAMP_NS, [], [], []) == mcap_ros2_encode(MsgType.JOINT_STATE, none)
-    assert no_joints.encode(STAMP_NS, None, [], None) == mcap_ros2_encode(MsgType.JOINT_STATE, none)
-
-    h = rng.standard_normal(6)
-    frame = {"stamp": time_dict(STAMP_NS), "frame_id": BASE_FRAME}
-    vec = lambda v: dict(zip("xyz", v.tolist()))  # noqa: E731
-    wrench = {"header": frame, "wrench": {"force": vec(h[:3]), "torque": vec(h[3:])}}
-    assert encoders["wrench"].encode(STAMP_NS, h[:3], h[3:]) == mcap_ros2_encode(
-        MsgType.WRENCH_STAMPED, wrench
-    )
-    pose = {"header": frame, "pose": {"position": vec(h[:3]),
-                                      "orientation": dict(zip("xyzw", [0.1, 0.2, 0.3, 0.9]))}}
-    assert encoders["pose"].encode(STAMP_NS, h[:3], [0.1, 0.2, 0.3, 0.9]) == mcap_ros2_encode(
-        MsgType.POSE_STAMPED, pose
-    )
-    for k in (0, 1, 7):
-        data = rng.standard_normal(k)
-        msg = {"layout": {"dim": [], "data_offset": 0}, "data": data.tolist()}
-        assert cdr.Float64MultiArrayEncoder(k).encode(data) == mcap_ros2_encode(
-            MsgType.FLOAT64_MULTI_ARRAY, msg
-        )
-    assert cdr.encode_clock(STAMP_NS) == mcap_ros2_encode(
-        MsgType.CLOCK, {"clock": time_dict(STAMP_NS)}
-    )
-
-
-def test_encoders_accept_lists_and_views_but_check_shapes(encoders):
-    h = np.arange(12.0).reshape(2, 6)
-    assert encoders["wrench"].encode(0, h[1, :3], h[1, 3:]) == encoders["wrench"].encode(
-        0, [6, 7, 8], (9.0, 10.0, 11.0)
-    )
-    strided = np.arange(14.0)[::2]  # non-contiguous (7,)
-    assert encoders["array"].encode(strided) == encoders["array"].encode(strided.copy())
-    with pytest.raises(ValueError, match=r"position: expected shape \(7,\)"):
-        encoders["js"].encode(0, np.zeros(6), np.zeros(7), np.zeros(7))
-    with pytest.raises(ValueError, match="torque"):
-        encoders["wrench"].encode(0, np.zeros(3), np.zeros(4))
-    with pytest.raises(ValueError, match="float64"):
-        encoders["array"].encode(["a"] * 7)
-    with pytest.raises(ValueError, match="stamp_ns"):
-        encoders["pose"].encode(1.5e9, np.zeros(3), np.zeros(4))  # float stamp
-    with pytest.raises(ValueError, match="stamp_ns"):
-        cdr.encode_clock(2**31 * 1_000_000_000)  # seconds overflow int32
-    with pytest.raises(ValueError, match="NUL"):
-        cdr.JointStateEncoder(["a\x00b"])
-    with pytest.raises(ValueError, match="length"):
-        cdr.Float64MultiArrayEncoder(-1)
-
-
-# ------------------------------------------------------------------------------------------
-# CDR decoders
-# ------------------------------------------------------------------------------------------
-
-
-def test_decoders_round_trip(rng, encoders):
-    q, qd, tau = rng.standard_normal((3, 7))
-    m = cdr.decode_joint_state(encoders["js"].encode(STAMP_NS, q, qd, tau))
-    assert m.stamp_ns == STAMP_NS and m.frame_id == "" and m.names == JOINT_NAMES
-    assert np.array_equal(m.position, q) and np.array_equal(m.velocity, qd)
-    assert np.array_equal(m.effort, tau)
-    m = cdr.decode_joint_state(cdr.JointStateEncoder(["x"]).encode(-1, [1.0], None, [2.0]))
-    assert m.stamp_ns == -1 and m.velocity.shape == (0,) and list(m.effort) == [2.0]
-
-    h = rng.standard_normal(6)
-    w = cdr.decode_wrench_stamped(encoders["wrench"].encode(STAMP_NS, h[:3], h[3:]))
-    assert (w.stamp_ns, w.frame_id) == (STAMP_NS, BASE_FRAME)
-    assert np.array_equal(np.r_[w.force, w.torque], h)
-    p = cdr.decode_pose_stamped(encoders["pose"].encode(7, h[:3], np.r_[h[3:], 1.0]))
-    assert p.stamp_ns == 7 and np.array_equal(np.r_[p.position, p.orientation_xyzw], np.r_[h, 1])
-    a = cdr.decode_float64_multi_array(encoders["array"].encode(np.r_[h, 3.0]))
-    assert a.dims == () and a.data_offset == 0 and np.array_equal(a.data, np.r_[h, 3.0])
-    assert cdr.decode_clock(cdr.encode_clock(STAMP_NS)) == STAMP_NS
-
-
-def test_decoders_read_foreign_encodings(rclpy_ser):
-    """rclpy's bytes: garbage padding is ignored, trailing bytes only rejected when strict."""
-    from sensor_msgs.msg import JointState
-    from std_msgs.msg import Float64MultiArray, MultiArrayDimension
-
-    msg = JointState()
-    msg.name = ["j2", "j1"]
-    msg.position = [0.5, -0.5]
-    data = rclpy_ser.serialize_message(msg)
-    assert len(data) > cdr_layout(data, PROGRAMS[MsgType.JOINT_STATE])[0]  # trailing bytes
-    with pytest.raises(ValueError, match="trailing bytes"):
-        cdr.decode_joint_state(data)
-    m = cdr.decode_joint_state(data, strict=False)
-    assert m.names == ("j2", "j1") and list(m.position) == [0.5, -0.5] and m.effort.size == 0
-
-    fa = Float64MultiArray()
-    fa.layout.dim = [MultiArrayDimension(label="rows", size=2, stride=4),
-                     MultiArrayDimension(label="cols", size=2, stride=2)]
-    fa.layout.data_offset = 1
-    fa.data = [1.0, 2.0, 3.0, 4.0, 5.0]
-    a = cdr.decode_float64_multi_array(rclpy_ser.serialize_message(fa))
-    assert a.dims == (("rows", 2, 4), ("cols", 2, 2)) and a.data_offset == 1
-    assert list(a.data) == fa.data.tolist()
-
-
-def test_truncated_messages_raise_value_error(rng, encoders):
-    q = rng.standard_normal(7)
-    cases = [
-        (cdr.decode_joint_state, encoders["js"].encode(1, q, q, q)),
-        (cdr.decode_wrench_stamped, encoders["wrench"].encode(1, q[:3], q[3:6])),
-        (cdr.decode_pose_stamped, encoders["pose"].encode(1, q[:3], q[3:])),
-        (cdr.decode_float64_multi_array, encoders["array"].encode(q)),
-        (cdr.decode_clock, cdr.encode_clock(1)),
-    ]
-    for decode, data in cases:
-        decode(data)
-        for cut in range(len(data)):
-            with pytest.raises(ValueError, match="truncated"):
-                decode(data[:cut])
-
-
-def test_malformed_messages_raise_value_error(encoders):
-    good = encoders["js"].encode(1, np.zeros(7), np.zeros(7), np.zeros(7))
-    with pytest.raises(ValueError, match="encapsulation"):
-        cdr.decode_joint_state(b"\x00\x00\x00\x00" + good[4:])  # big-endian CDR
-    with pytest.raises(ValueError, match="encapsulation"):
-        cdr.decode_clock(b"\x00\x07\x00\x00" + bytes(8))
-    with pytest.raises(ValueError, match="trailing bytes"):
-        cdr.decode_joint_state(good + bytes(8))
-    with pytest.raises(ValueError, match="trailing bytes"):
-        cdr.decode_clock(cdr.encode_clock(1) + b"\x00")
-    # name count claims 2**31 strings
-    bad_count = good[:20] + struct.pack("<I", 2**31) + good[24:]
-    with pytest.raises(ValueError, match="bad length of name"):
-        cdr.decode_joint_state(bad_count)
-    # frame_id length larger than the message
-    with pytest.raises(ValueError, match="truncated buffer reading header.frame_id"):
-        cdr.decode_wrench_stamped(cdr.ENCAPSULATION + bytes(8) + struct.pack("<I", 1000))
-    frame = encoders["wrench"].encode(0, np.zeros(3), np.zeros(3))
-    no_nul = frame[:27] + b"X" + frame[28:]  # length 12 at 12, "panda_link0" at 16, NUL at 27
-    with pytest.raises(ValueError, match="not NUL-terminated"):
-        cdr.decode_wrench_stamped(no_nul)
-    not_utf8 = frame[:16] + b"\xff" + frame[17:]
-    with pytest.raises(ValueError, match="not UTF-8"):
-        cdr.decode_wrench_stamped(not_utf8)
-    with pytest.raises(TypeError):
-        cdr.decode_clock("not bytes")
 
 
 # ------------------------------------------------------------------------------------------
@@ -461,6 +154,11 @@ SCHEMA_ORDER = {
         "std_msgs/Header", "builtin_interfaces/Time",
     ],
     MsgType.CLOCK: ["builtin_interfaces/Time"],
+    "sensor_msgs/msg/Imu": [
+        "geometry_msgs/Quaternion", "geometry_msgs/Vector3", "std_msgs/Header",
+        "builtin_interfaces/Time",
+    ],
+    "std_msgs/msg/String": [],
 }
 
 
@@ -469,20 +167,36 @@ def _msg_file(name: str) -> str:
     return (share_dir(package) / "msg" / f"{msg}.msg").read_text()
 
 
-@pytest.mark.parametrize("msg_type", cdr.SUPPORTED_TYPES)
+@pytest.mark.parametrize("msg_type", sorted(SCHEMA_ORDER))
 def test_schema_is_installed_msg_text_with_dependencies(msg_type):
     expected = _msg_file(msg_type) + "".join(
         f"\n{'=' * 80}\nMSG: {dep}\n{_msg_file(dep)}" for dep in SCHEMA_ORDER[msg_type]
     )
-    assert cdr.SCHEMAS[msg_type] == expected
+    assert interfaces.ros2msg_schema(msg_type) == expected
+    assert interfaces.ros2msg_schema(msg_type.replace("/msg/", "/")) == expected  # ROS 1 style
 
 
-@pytest.mark.parametrize("msg_type", cdr.SUPPORTED_TYPES)
-def test_type_hashes_match_installed_type_descriptions(msg_type):
+@pytest.mark.parametrize("msg_type", sorted(SCHEMA_ORDER))
+def test_type_hashes_match_installed_type_descriptions_and_the_definition(msg_type):
     package, _, name = msg_type.partition("/msg/")
     description = json.loads((share_dir(package) / "msg" / f"{name}.json").read_text())
     hashes = {h["type_name"]: h["hash_string"] for h in description["type_hashes"]}
-    assert cdr.TYPE_DESCRIPTION_HASHES[msg_type] == hashes[msg_type]
+    assert interfaces.type_hash(msg_type) == hashes[msg_type]
+    # rosbags computes the RIHS01 hash from the schema text: the same definition.
+    types = interfaces.InstalledTypes()
+    types.msgdef(msg_type)
+    assert types.store.hash_rihs01(msg_type) == hashes[msg_type]
+
+
+def test_a_type_that_is_not_installed_is_named_in_the_error():
+    assert interfaces.is_installed("sensor_msgs/msg/Imu")
+    assert not interfaces.is_installed("no_such_pkg/msg/Thing")
+    with pytest.raises(ValueError, match="no_such_pkg/msg/Thing.*not installed"):
+        interfaces.ros2msg_schema("no_such_pkg/msg/Thing")
+    with pytest.raises(ValueError, match="no_such_pkg"):
+        interfaces.type_hash("no_such_pkg/msg/Thing")
+    with pytest.raises(ValueError, match="pkg/msg/Name"):
+        interfaces.ros2msg_schema("just_a_name")
 
 
 # ------------------------------------------------------------------------------------------
@@ -501,17 +215,17 @@ def test_bag_layout_and_mcap_records(recorded):
     assert header.profile == "ros2"
     assert header.library.startswith("sensorless_impedance/")
     schemas = {s.name: s for s in summary.schemas.values()}
-    assert sorted(schemas) == sorted(cdr.SUPPORTED_TYPES)  # one schema per type
+    assert sorted(schemas) == sorted(set(recorded["types"].values()))  # one schema per type
     for name, schema in schemas.items():
         assert schema.encoding == "ros2msg"
-        assert schema.data.decode() == cdr.SCHEMAS[name]
+        assert schema.data.decode() == interfaces.ros2msg_schema(name)
     channels = {c.topic: c for c in summary.channels.values()}
     assert len(channels) == 5
     for channel in channels.values():
         assert channel.message_encoding == "cdr"
         qos = yaml.safe_load(channel.metadata["offered_qos_profiles"])
         schema_name = summary.schemas[channel.schema_id].name
-        assert channel.metadata["topic_type_hash"] == cdr.TYPE_DESCRIPTION_HASHES[schema_name]
+        assert channel.metadata["topic_type_hash"] == interfaces.type_hash(schema_name)
         assert len(qos) == 1 and qos[0]["durability"] == "volatile"
         assert qos[0]["deadline"] == {"sec": 9223372036, "nsec": 854775807}
     wrench_qos = yaml.safe_load(channels[Topics.TRUTH_WRENCH].metadata["offered_qos_profiles"])
@@ -577,13 +291,85 @@ def test_mcap_ros2_reader_sees_topics_types_and_counts(recorded):
     }
 
 
+def test_rosbags_reader_opens_the_bag_and_its_jazzy_typestore_decodes_every_message(recorded):
+    """rosbags reads metadata.yaml and the MCAP storage itself, and its own copy of Jazzy's
+    definitions (not the installed files this package uses) decodes every message strictly."""
+    r = recorded
+    store = get_typestore(Stores.ROS2_JAZZY)
+    seen = dict.fromkeys(r["counts"], 0)
+    with Reader(r["dir"]) as reader:
+        assert {c.topic: c.msgtype for c in reader.connections} == r["types"]
+        for c in reader.connections:
+            assert c.digest == store.hash_rihs01(c.msgtype)  # type_description_hash
+            assert c.msgcount == r["counts"][c.topic]
+        for connection, log_time, data in reader.messages():
+            msg = store.deserialize_cdr(data, connection.msgtype)  # rejects trailing bytes
+            k = int((log_time - T0_NS) // STEP_NS)
+            seen[connection.topic] += 1
+            if connection.topic == Topics.JOINT_STATES:
+                assert list(msg.name) == list(JOINT_NAMES)
+                assert np.array_equal(msg.position, r["q"][k])
+                assert np.array_equal(msg.velocity, r["qd"][k])
+                assert np.array_equal(msg.effort, r["tau"][k])
+            elif connection.topic == Topics.EFFORT_COMMAND:
+                assert np.array_equal(msg.data, r["tau"][k])
+            elif connection.topic == Topics.CLOCK:
+                assert msg.clock.sec * 10**9 + msg.clock.nanosec == log_time
+    assert seen == r["counts"]
+
+
+def test_any_installed_type_is_recorded_with_its_installed_definition(tmp_path, rclpy_ser):
+    """Imu and String (no hand-written codec): BagWriter takes their schema and hash from the
+    installed interface files; rosbags' Reader decodes them field by field; read_bag lists
+    them without decoding."""
+    from sensor_msgs.msg import Imu
+    from std_msgs.msg import String
+
+    imu = Imu()
+    imu.header.frame_id = "imu_link"
+    imu.header.stamp.sec, imu.header.stamp.nanosec = 12, 345
+    imu.orientation.x, imu.orientation.w = 0.6, 0.8
+    imu.angular_velocity.z = -1.5
+    imu.linear_acceleration.z = 9.81
+    imu.orientation_covariance[0] = 0.01
+    directory = tmp_path / "any"
+    with BagWriter(directory) as bag:
+        bag.add_topic("/imu", "sensor_msgs/msg/Imu", qos=OfferedQos("best_effort"))
+        bag.add_topic("/chatter", "std_msgs/msg/String")
+        for k in range(3):
+            bag.write("/imu", rclpy_ser.serialize_message(imu), 1_000 + k)
+            bag.write("/chatter", rclpy_ser.serialize_message(String(data=f"hällo {k}")),
+                      1_000 + k)
+    store = get_typestore(Stores.ROS2_JAZZY)
+    got = {"/imu": [], "/chatter": []}
+    with Reader(directory) as reader:
+        for c in reader.connections:
+            assert c.digest == store.hash_rihs01(c.msgtype) == interfaces.type_hash(c.msgtype)
+            assert c.msgdef.data == interfaces.ros2msg_schema(c.msgtype)
+        for connection, log_time, data in reader.messages():
+            got[connection.topic].append((log_time, store.deserialize_cdr(data,
+                                                                            connection.msgtype)))
+    assert [t for t, _ in got["/imu"]] == [1_000, 1_001, 1_002]
+    for _, m in got["/imu"]:
+        assert (m.header.stamp.sec, m.header.stamp.nanosec, m.header.frame_id) == (
+            12, 345, "imu_link")
+        assert (m.orientation.x, m.orientation.y, m.orientation.z, m.orientation.w) == (
+            0.6, 0.0, 0.0, 0.8)
+        assert m.angular_velocity.z == -1.5 and m.linear_acceleration.z == 9.81
+        assert m.orientation_covariance[0] == 0.01 and m.orientation_covariance[1:].sum() == 0
+    assert [m.data for _, m in got["/chatter"]] == ["hällo 0", "hällo 1", "hällo 2"]
+    back = read_bag(directory)
+    assert back.types == {"/imu": "sensor_msgs/msg/Imu", "/chatter": "std_msgs/msg/String"}
+    assert back.counts == {"/imu": 3, "/chatter": 3} and back.topics == {}
+
+
 def test_metadata_yaml(recorded):
     r = recorded
     document = yaml.safe_load((r["dir"] / "metadata.yaml").read_text())
     info = document["rosbag2_bagfile_information"]
     assert info["version"] == METADATA_VERSION == 9
     assert info["storage_identifier"] == "mcap"
-    assert info["ros_distro"] == "jazzy"
+    assert isinstance(info["ros_distro"], str)  # the writer's name (rosbags)
     assert info["message_count"] == sum(r["counts"].values())
     assert info["starting_time"] == {"nanoseconds_since_epoch": int(r["t"][0])}
     assert info["duration"] == {"nanoseconds": int(r["t"][-1] - r["t"][0])}
@@ -601,7 +387,7 @@ def test_metadata_yaml(recorded):
         meta = entry["topic_metadata"]
         counts[meta["name"]] = entry["message_count"]
         assert meta["serialization_format"] == "cdr"
-        assert meta["type_description_hash"] == cdr.TYPE_DESCRIPTION_HASHES[meta["type"]]
+        assert meta["type_description_hash"] == interfaces.type_hash(meta["type"])
         (qos,) = meta["offered_qos_profiles"]
         assert set(qos) == {
             "history", "depth", "reliability", "durability", "deadline", "lifespan",
@@ -652,8 +438,8 @@ def test_writer_rejects_misuse(tmp_path):
     with pytest.raises(ValueError, match="chunk_size"):
         BagWriter(tmp_path / "b", chunk_size=0)
     bag = BagWriter(tmp_path / "c")
-    with pytest.raises(ValueError, match="unsupported message type"):
-        bag.add_topic("/s", "std_msgs/msg/String")
+    with pytest.raises(ValueError, match="not installed"):
+        bag.add_topic("/s", "std_msgs/msg/NoSuchType")
     with pytest.raises(ValueError, match="fully qualified"):
         bag.add_topic("joint_states", MsgType.JOINT_STATE)
     bag.add_topic("/j", MsgType.JOINT_STATE)
@@ -752,7 +538,7 @@ def test_read_bag_of_a_foreign_recording(tmp_path, rclpy_ser):
         w = Writer(f)
         w.start(profile="ros2", library="someone else")
         js_schema = w.register_schema(
-            MsgType.JOINT_STATE, "ros2msg", cdr.SCHEMAS[MsgType.JOINT_STATE].encode()
+            MsgType.JOINT_STATE, "ros2msg", interfaces.ros2msg_schema(MsgType.JOINT_STATE).encode()
         )
         str_schema = w.register_schema("std_msgs/msg/String", "ros2msg", b"string data\n")
         js_channel = w.register_channel("/arm/joint_states", "cdr", js_schema)

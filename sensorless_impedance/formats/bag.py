@@ -5,48 +5,57 @@ A bag is what ``ros2 bag record -s mcap`` on Jazzy writes::
     DIR/metadata.yaml       rosbag2 metadata, version 9
     DIR/DIR_0.mcap          MCAP, profile "ros2"
 
-In the MCAP file there is one schema per message type (name ``sensor_msgs/msg/JointState``,
-encoding ``ros2msg``, data the .msg text with its dependencies, see :data:`cdr.SCHEMAS`) and one
-channel per topic (message encoding ``cdr``, metadata ``offered_qos_profiles`` and
-``topic_type_hash``). At close a metadata record ``rosbag2`` holds the bag metadata as YAML under
-``serialized_metadata`` (rosbag2 reads it when the .mcap file is opened on its own), and
-metadata.yaml is written next to the file. Any number of further metadata records can be added;
-this package stores its run configuration as record ``sensorless_impedance``, key
-``config_yaml``.
+Two maintained libraries do the work. rosbags' rosbag2 ``Writer`` keeps the bag: its
+connections, message counts and time range, the QoS profiles in the version-9 layout, and
+metadata.yaml (also stored in the MCAP file as the metadata record ``rosbag2``, key
+``serialized_metadata``, which rosbag2 reads when the .mcap file is opened on its own). The
+``mcap`` library writes the MCAP storage under it: one schema per message type (encoding
+``ros2msg``, the installed definition with its dependencies, :func:`.interfaces.ros2msg_schema`),
+one channel per topic (message encoding ``cdr``, metadata ``offered_qos_profiles`` and
+``topic_type_hash``), chunks of ``chunk_size`` bytes compressed with zstd by default, with CRCs,
+and any number of further metadata records; this package stores its run configuration as record
+``sensorless_impedance``, key ``config_yaml``. (rosbags' own MCAP storage writes neither
+metadata records nor ``topic_type_hash``, and has a fixed chunk size.)
+
+Reading goes through the ``mcap`` reader (a bag directory, or one .mcap file alone, with its
+metadata records) and decodes the four series types with the hand-written decoders of
+:mod:`.cdr`, whose fallback for any other layout is rosbags' deserialiser built from the bag's
+own schema.
 
 Time stamps are integer nanoseconds: ``log_time_ns`` is the time a message was recorded (the
 rosbag2 ``recv_timestamp``), ``publish_time_ns`` when it was published (``send_timestamp``;
 defaults to the log time).
-
-Where this differs from rosbag2 (all allowed by the MCAP and rosbag2 formats): the MCAP library
-string names this package and mcap-python; chunks are zstd-compressed by default (rosbag2's
-default is uncompressed; any MCAP reader decompresses either) and carry CRCs.
 
 No rclpy import here: the ROS-free runner uses this module.
 """
 
 from __future__ import annotations
 
-import json
 import operator
-import re
 import struct
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any
 
 import numpy as np
 import yaml
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.records import Channel, Schema
-from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
+from mcap.writer import LIBRARY_IDENTIFIER, CompressionType
+from mcap.writer import Writer as McapWriter
+from rosbags.interfaces import (
+    Qos,
+    QosDurability,
+    QosHistory,
+    QosLiveliness,
+    QosReliability,
+    QosTime,
+)
+from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
 
 from sensorless_impedance import __version__
-from sensorless_impedance.formats import cdr
-from sensorless_impedance.formats.cdr import MsgType
 from sensorless_impedance.core.series import (
     ArraySeries,
     Bag,
@@ -54,10 +63,17 @@ from sensorless_impedance.core.series import (
     PoseSeries,
     WrenchSeries,
 )
+from sensorless_impedance.formats import cdr, interfaces
+from sensorless_impedance.formats.cdr import MsgType
+from sensorless_impedance.formats.interfaces import InstalledTypes, normalise_type
+
+__all__ = [
+    "CONFIG_KEY", "CONFIG_RECORD", "DEFAULT_CHUNK_SIZE", "METADATA_VERSION", "REFLEX_RECORD",
+    "ROSBAG2_RECORD", "BagWriter", "OfferedQos", "mcap_files", "normalise_type", "read_bag",
+]
 
 #: rosbag2 metadata version that Jazzy writes (QoS profiles as YAML lists with named policies).
 METADATA_VERSION = 9
-ROS_DISTRO = "jazzy"
 STORAGE_IDENTIFIER = "mcap"
 PROFILE = "ros2"
 SCHEMA_ENCODING = "ros2msg"
@@ -79,9 +95,11 @@ _COMPRESSION = MappingProxyType(
     {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 )
 # RMW_DURATION_INFINITE as rmw reports it for deadline, lifespan and liveliness lease [s, ns].
-_INFINITE = (9223372036, 854775807)
-_RELIABILITY = ("reliable", "best_effort")
-_DURABILITY = ("volatile", "transient_local")
+_INFINITE = QosTime(9223372036, 854775807)
+_RELIABILITY = MappingProxyType(
+    {"reliable": QosReliability.RELIABLE, "best_effort": QosReliability.BEST_EFFORT})
+_DURABILITY = MappingProxyType(
+    {"volatile": QosDurability.VOLATILE, "transient_local": QosDurability.TRANSIENT_LOCAL})
 
 
 @dataclass(frozen=True)
@@ -99,54 +117,74 @@ class OfferedQos:
     def __post_init__(self) -> None:
         if self.reliability not in _RELIABILITY:
             raise ValueError(
-                f"reliability must be one of {_RELIABILITY}, got {self.reliability!r}"
+                f"reliability must be one of {tuple(_RELIABILITY)}, got {self.reliability!r}"
             )
         if self.durability not in _DURABILITY:
             raise ValueError(
-                f"durability must be one of {_DURABILITY}, got {self.durability!r}"
+                f"durability must be one of {tuple(_DURABILITY)}, got {self.durability!r}"
             )
 
-    def yaml_lines(self) -> list[str]:
-        """The profile as a one-element YAML sequence, in yaml-cpp's layout (no indent)."""
-        sec, nsec = _INFINITE
-        infinite = [f"    sec: {sec}", f"    nsec: {nsec}"]
-        return [
-            "- history: unknown",
-            "  depth: 0",
-            f"  reliability: {self.reliability}",
-            f"  durability: {self.durability}",
-            "  deadline:",
-            *infinite,
-            "  lifespan:",
-            *infinite,
-            "  liveliness: automatic",
-            "  liveliness_lease_duration:",
-            *infinite,
-            "  avoid_ros_namespace_conventions: false",
-        ]
+    def profile(self) -> Qos:
+        """The profile as rosbags' ``Qos``."""
+        return Qos(QosHistory.UNKNOWN, 0, _RELIABILITY[self.reliability],
+                   _DURABILITY[self.durability], _INFINITE, _INFINITE, QosLiveliness.AUTOMATIC,
+                   _INFINITE, False)
 
 
 # ---------------------------------------------------------------------------------------------
 # Writing
 # ---------------------------------------------------------------------------------------------
 
-_PLAIN_SCALAR = re.compile(r"[A-Za-z_/][A-Za-z0-9_./\-]*\Z")
-_YAML_WORDS = frozenset({"true", "false", "yes", "no", "on", "off", "null", "y", "n"})
 
+class _McapStorage:
+    """rosbags' storage-writer interface, implemented with the ``mcap`` library's writer.
 
-def _yaml_str(value: str) -> str:
-    """A YAML scalar for ``value``: plain when unambiguous, else double-quoted (as JSON)."""
-    if _PLAIN_SCALAR.match(value) and value.lower() not in _YAML_WORDS:
-        return value
-    return json.dumps(value, ensure_ascii=False)
+    Args:
+        path: the bag directory (rosbags creates it).
+        compression_mode: rosbags' bag compression mode (always none here: the chunks are
+            compressed by the MCAP writer instead).
+        compression: MCAP chunk compression.
+        chunk_size: uncompressed size [bytes] at which a chunk is closed.
+    """
 
+    def __init__(self, path: Path, compression_mode: object, *, compression: CompressionType,
+                 chunk_size: int) -> None:
+        self.path = path / f"{path.resolve().name}_0.mcap"
+        self._stream = open(self.path, "xb")  # noqa: SIM115 (closed in close())
+        self.mcap = McapWriter(self._stream, chunk_size=chunk_size, compression=compression)
+        self.mcap.start(profile=PROFILE, library=LIBRARY)
+        self._schema_ids: dict[str, int] = {}
+        self._channel_ids: dict[int, int] = {}
+        #: Publication time [ns] of the next message written; None: its log time.
+        self.publish_time_ns: int | None = None
 
-@dataclass(frozen=True)
-class _Topic:
-    name: str
-    msg_type: str
-    qos: OfferedQos
-    channel_id: int
+    def add_msgtype(self, connection) -> None:
+        self._schema_ids[connection.msgtype] = self.mcap.register_schema(
+            name=connection.msgtype, encoding=SCHEMA_ENCODING,
+            data=connection.msgdef.data.encode())
+
+    def add_connection(self, connection, offered_qos_profiles: str) -> None:
+        self._channel_ids[connection.id] = self.mcap.register_channel(
+            topic=connection.topic,
+            message_encoding=connection.ext.serialization_format,
+            schema_id=self._schema_ids[connection.msgtype],
+            metadata={"offered_qos_profiles": offered_qos_profiles,
+                      "topic_type_hash": connection.digest},
+        )
+
+    def write(self, connection, timestamp: int, data: bytes) -> None:
+        publish = timestamp if self.publish_time_ns is None else self.publish_time_ns
+        self.mcap.add_message(self._channel_ids[connection.id], timestamp, data, publish)
+
+    def close(self, version: int, metadata: str) -> None:
+        try:
+            self.mcap.add_metadata(ROSBAG2_RECORD, {"serialized_metadata": metadata})
+            self.mcap.finish()
+        finally:
+            self._stream.close()
+
+    def abort(self) -> None:
+        self._stream.close()
 
 
 class BagWriter:
@@ -192,70 +230,56 @@ class BagWriter:
                 raise FileExistsError(
                     f"refusing to overwrite {self.directory}: the directory is not empty"
                 )
-        self.directory.mkdir(parents=True, exist_ok=True)
-        self.file_name = f"{self.directory.resolve().name}_0.mcap"
+            self.directory.rmdir()  # rosbags creates the bag directory itself
+        self._rosbag = Writer(self.directory, version=METADATA_VERSION,
+                              storage_plugin=StoragePlugin.MCAP)
+        # The storage under rosbags' writer, with this bag's options (an instance attribute
+        # in place of rosbags' class-level table of storage plugins).
+        self._rosbag.STORAGE_PLUGINS = {StoragePlugin.MCAP: lambda path, mode: _McapStorage(
+            path, mode, compression=_COMPRESSION[compression], chunk_size=chunk_size)}
+        self._rosbag.open()
+        self._storage: _McapStorage = self._rosbag.storage
         #: The .mcap file of the bag.
-        self.path = self.directory / self.file_name
-        self._stream = open(self.path, "xb")  # noqa: SIM115 (closed in close())
-        self._writer = Writer(
-            self._stream, chunk_size=chunk_size, compression=_COMPRESSION[compression]
-        )
-        self._writer.start(profile=PROFILE, library=LIBRARY)
-        self._schema_ids: dict[str, int] = {}
-        self._topics: dict[str, _Topic] = {}
-        self._channel_ids: dict[str, int] = {}
-        self._counts: dict[str, int] = {}
-        self._t_min = 2**64
-        self._t_max = -1
+        self.path = self._storage.path
+        self.file_name = self.path.name
+        self._connections: dict[str, object] = {}
+        self._types: dict[str, str] = {}
         self._closed = False
         for name, data in (metadata or {}).items():
             self.add_metadata(name, data)
 
     # -- setup --------------------------------------------------------------------------------
 
-    def add_topic(self, topic: str, msg_type: str, *, qos: OfferedQos | None = None) -> None:
+    def add_topic(self, topic: str, msg_type: str, *, qos: OfferedQos | None = None,
+                  definition: str | None = None, type_hash: str | None = None) -> None:
         """Add a channel (and the schema of its type, once per type).
 
         Args:
             topic: fully qualified topic name, e.g. "/joint_states".
-            msg_type: one of :data:`cdr.SUPPORTED_TYPES`, e.g. "sensor_msgs/msg/JointState".
+            msg_type: a message type name, e.g. "sensor_msgs/msg/JointState".
             qos: the QoS the topic's publisher offers (default reliable, volatile).
+            definition: the ros2msg schema text (default: the installed definition).
+            type_hash: the RIHS01 type hash (default: the installed type description's).
 
         Raises:
-            ValueError: bad topic name, unsupported type, topic already added, writer closed.
+            ValueError: bad topic name, type not installed (and not given), topic already
+                added, writer closed.
         """
         self._check_open()
         if not isinstance(topic, str) or not topic.startswith("/") or len(topic) < 2:
             raise ValueError(
                 f"topic must be a fully qualified name like '/joint_states', got {topic!r}"
             )
-        if msg_type not in cdr.SCHEMAS:
-            raise ValueError(
-                f"unsupported message type {msg_type!r}; supported: {cdr.SUPPORTED_TYPES}"
-            )
-        if topic in self._topics:
-            raise ValueError(
-                f"topic {topic!r} was already added (as {self._topics[topic].msg_type})"
-            )
+        if topic in self._connections:
+            raise ValueError(f"topic {topic!r} was already added (as {self._types[topic]})")
+        msg_type = normalise_type(msg_type)
+        definition = interfaces.ros2msg_schema(msg_type) if definition is None else definition
+        type_hash = interfaces.type_hash(msg_type) if type_hash is None else type_hash
         qos = OfferedQos() if qos is None else qos
-        schema_id = self._schema_ids.get(msg_type)
-        if schema_id is None:
-            schema_id = self._writer.register_schema(
-                name=msg_type, encoding=SCHEMA_ENCODING, data=cdr.SCHEMAS[msg_type].encode()
-            )
-            self._schema_ids[msg_type] = schema_id
-        channel_id = self._writer.register_channel(
-            topic=topic,
-            message_encoding=MESSAGE_ENCODING,
-            schema_id=schema_id,
-            metadata={
-                "offered_qos_profiles": "\n".join(qos.yaml_lines()),
-                "topic_type_hash": cdr.TYPE_DESCRIPTION_HASHES[msg_type],
-            },
-        )
-        self._topics[topic] = _Topic(topic, msg_type, qos, channel_id)
-        self._channel_ids[topic] = channel_id
-        self._counts[topic] = 0
+        self._connections[topic] = self._rosbag.add_connection(
+            topic, msg_type, msgdef=definition, rihs01=type_hash,
+            serialization_format=MESSAGE_ENCODING, offered_qos_profiles=[qos.profile()])
+        self._types[topic] = msg_type
 
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
         """Write an MCAP metadata record ``name`` with string keys and values.
@@ -275,7 +299,7 @@ class BagWriter:
                     f"metadata {name!r}: keys and values must be str, got {key!r}: "
                     f"{type(value).__name__}"
                 )
-        self._writer.add_metadata(name, record)
+        self._storage.mcap.add_metadata(name, record)
 
     # -- hot path -----------------------------------------------------------------------------
 
@@ -297,39 +321,35 @@ class BagWriter:
         if self._closed:
             raise ValueError(f"{self.path}: write() after close()")
         try:
-            channel_id = self._channel_ids[topic]
+            connection = self._connections[topic]
         except KeyError:
             raise ValueError(f"topic {topic!r} was not added (call add_topic first)") from None
         log_time_ns = operator.index(log_time_ns)
-        if publish_time_ns is None:
-            publish_time_ns = log_time_ns
-        else:
+        if publish_time_ns is not None:
             publish_time_ns = operator.index(publish_time_ns)
-        if not (0 <= log_time_ns < 2**64 and 0 <= publish_time_ns < 2**64):
+        if not (0 <= log_time_ns < 2**63
+                and (publish_time_ns is None or 0 <= publish_time_ns < 2**64)):
             raise ValueError(
-                f"{topic}: times must be in [0, 2^64) ns, got log {log_time_ns}, "
+                f"{topic}: times must be in [0, 2^63) ns, got log {log_time_ns}, "
                 f"publish {publish_time_ns}"
             )
         if not isinstance(data, (bytes, bytearray, memoryview)):
             raise TypeError(f"{topic}: data must be bytes, got {type(data).__name__}")
-        self._writer.add_message(channel_id, log_time_ns, data, publish_time_ns)
-        self._counts[topic] += 1
-        if log_time_ns < self._t_min:
-            self._t_min = log_time_ns
-        if log_time_ns > self._t_max:
-            self._t_max = log_time_ns
+        self._storage.publish_time_ns = publish_time_ns
+        self._rosbag.write(connection, log_time_ns, data)
 
     # -- results ------------------------------------------------------------------------------
 
     @property
     def counts(self) -> dict[str, int]:
         """Messages written per topic."""
-        return dict(self._counts)
+        counts = self._rosbag.counts
+        return {topic: counts[c.id] for topic, c in self._connections.items()}
 
     @property
     def types(self) -> dict[str, str]:
         """Message type per topic."""
-        return {name: t.msg_type for name, t in self._topics.items()}
+        return dict(self._types)
 
     @property
     def closed(self) -> bool:
@@ -341,13 +361,9 @@ class BagWriter:
             return
         self._closed = True
         try:
-            body = self._metadata_lines()
-            self._writer.add_metadata(ROSBAG2_RECORD, {"serialized_metadata": "\n".join(body)})
-            self._writer.finish()
-        finally:
-            self._stream.close()
-        text = "\n".join(["rosbag2_bagfile_information:", *("  " + line for line in body)])
-        (self.directory / "metadata.yaml").write_text(text + "\n", encoding="utf-8")
+            self._rosbag.close()
+        except WriterError as err:
+            raise OSError(f"{self.directory}: the bag could not be closed: {err}") from err
 
     def __enter__(self) -> BagWriter:
         return self
@@ -359,67 +375,21 @@ class BagWriter:
         if self._closed:
             raise ValueError(f"{self.path}: the bag is closed")
 
-    def _metadata_lines(self) -> list[str]:
-        """rosbag2 BagMetadata (version 9) as YAML lines in yaml-cpp's layout, no root key."""
-        total = sum(self._counts.values())
-        start = self._t_min if total else 0
-        duration = self._t_max - self._t_min if total else 0
-        lines = [
-            f"version: {METADATA_VERSION}",
-            f"storage_identifier: {STORAGE_IDENTIFIER}",
-            "duration:",
-            f"  nanoseconds: {duration}",
-            "starting_time:",
-            f"  nanoseconds_since_epoch: {start}",
-            f"message_count: {total}",
-        ]
-        if self._topics:
-            lines.append("topics_with_message_count:")
-            for t in self._topics.values():
-                lines += [
-                    "  - topic_metadata:",
-                    f"      name: {_yaml_str(t.name)}",
-                    f"      type: {t.msg_type}",
-                    f"      serialization_format: {MESSAGE_ENCODING}",
-                    "      offered_qos_profiles:",
-                    *("        " + line for line in t.qos.yaml_lines()),
-                    f"      type_description_hash: {cdr.TYPE_DESCRIPTION_HASHES[t.msg_type]}",
-                    f"    message_count: {self._counts[t.name]}",
-                ]
-        else:
-            lines.append("topics_with_message_count: []")
-        file_name = _yaml_str(self.file_name)
-        lines += [
-            'compression_format: ""',
-            'compression_mode: ""',
-            "relative_file_paths:",
-            f"  - {file_name}",
-            "files:",
-            f"  - path: {file_name}",
-            "    starting_time:",
-            f"      nanoseconds_since_epoch: {start}",
-            "    duration:",
-            f"      nanoseconds: {duration}",
-            f"    message_count: {total}",
-            "custom_data: ~",
-            f"ros_distro: {ROS_DISTRO}",
-        ]
-        return lines
-
 
 # ---------------------------------------------------------------------------------------------
 # Reading
 # ---------------------------------------------------------------------------------------------
 
 
-def _normalise_type(name: str) -> str:
-    """'pkg/Name' (ROS 1 style, used by some writers) -> 'pkg/msg/Name'; others unchanged."""
-    parts = name.split("/")
-    return f"{parts[0]}/msg/{parts[1]}" if len(parts) == 2 else name
+def mcap_files(path: str | Path) -> list[Path]:
+    """The .mcap files of a bag directory (from metadata.yaml if present) or of a file path.
 
-
-def _mcap_files(path: Path) -> list[Path]:
-    """The .mcap files of a bag directory (from metadata.yaml if present) or of a file path."""
+    Raises:
+        FileNotFoundError: no bag at ``path``, or a listed file is missing.
+        ValueError: metadata.yaml is not rosbag2's, or the storage or compression is not
+            supported.
+    """
+    path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no bag at {path}")
     if not path.is_dir():
@@ -461,11 +431,12 @@ def _mcap_files(path: Path) -> list[Path]:
 class _Accumulator:
     """Messages of one topic collected while reading: log times and CDR bytes."""
 
-    __slots__ = ("msg_type", "encoding", "count", "log_times", "payloads")
+    __slots__ = ("msg_type", "encoding", "schema", "count", "log_times", "payloads")
 
-    def __init__(self, msg_type: str, encoding: str) -> None:
+    def __init__(self, msg_type: str, encoding: str, schema: str) -> None:
         self.msg_type = msg_type
         self.encoding = encoding
+        self.schema = schema
         self.count = 0
         self.log_times: list[int] = []
         self.payloads: list[bytes] = []
@@ -476,13 +447,13 @@ def read_bag(
 ) -> Bag:
     """Read a bag directory (or one .mcap file) into numpy series, without ROS.
 
-    Every topic is listed in ``types`` and ``counts``; the topics of the supported types are
+    Every topic is listed in ``types`` and ``counts``; the topics of the series types are
     decoded into ``topics`` (JointState -> :class:`JointStateSeries`, WrenchStamped ->
     :class:`WrenchSeries`, Float64MultiArray -> :class:`ArraySeries`, PoseStamped ->
-    :class:`PoseSeries`; Clock and unknown types are counted, not decoded). Samples are in
-    log-time order (ties in file order). JointState keeps the joint names as recorded; if later
-    messages list the same joints in another order they are reordered to the first message's;
-    an empty array (e.g. no effort) becomes NaN. ``metadata`` holds the MCAP metadata records.
+    :class:`PoseSeries`; other types are counted, not decoded). Samples are in log-time order
+    (ties in file order). JointState keeps the joint names as recorded; if later messages list
+    the same joints in another order they are reordered to the first message's; an empty array
+    (e.g. no effort) becomes NaN. ``metadata`` holds the MCAP metadata records.
 
     Args:
         path: bag directory or .mcap file.
@@ -495,7 +466,7 @@ def read_bag(
         ValueError: not an MCAP file, unsupported bag, malformed message, or a topic whose
             messages cannot form one series (names, frame or length change).
     """
-    files = _mcap_files(Path(path))
+    files = mcap_files(path)
     wanted = None if topics is None else set(topics)
     acc: dict[str, _Accumulator] = {}
     metadata: dict[str, dict[str, str]] = {}
@@ -517,8 +488,13 @@ def read_bag(
         order = np.argsort(log_times, kind="stable")
         log_time_ns = log_times[order]
         payloads = [a.payloads[i] for i in order]
+        # Layouts the fast decoders do not take are read with the bag's own definition.
+        types = InstalledTypes(
+            lambda t, a=a: a.schema if a.schema and t == a.msg_type
+            else interfaces.ros2msg_schema(t))
         try:
-            bag.topics[topic] = _SERIES_BUILDERS[a.msg_type](payloads, log_time_ns, strict)
+            bag.topics[topic] = _SERIES_BUILDERS[a.msg_type](payloads, log_time_ns, strict,
+                                                             types)
         except ValueError as err:
             raise ValueError(f"{path}: topic {topic!r}: {err}") from err
     return bag
@@ -541,10 +517,12 @@ def _read_mcap(
             by_channel: dict[int, _Accumulator] = {}
 
             def channel_acc(channel: Channel, schema: Schema | None) -> _Accumulator:
-                msg_type = _normalise_type(schema.name) if schema is not None else ""
+                msg_type = normalise_type(schema.name) if schema is not None else ""
                 a = acc.get(channel.topic)
                 if a is None:
-                    a = acc[channel.topic] = _Accumulator(msg_type, channel.message_encoding)
+                    text = schema.data.decode("utf-8", "replace") if schema is not None else ""
+                    a = acc[channel.topic] = _Accumulator(msg_type, channel.message_encoding,
+                                                          text)
                 elif a.msg_type != msg_type:
                     raise ValueError(
                         f"{file}: topic {channel.topic!r} has type {msg_type!r} here, "
@@ -569,7 +547,7 @@ def _read_mcap(
             raise ValueError(f"{file}: unreadable MCAP ({err})") from err
 
 
-def _decode_all(decode: Callable[..., Any], payloads: list[bytes], strict: bool) -> list:
+def _decode_all(decode, payloads: list[bytes], strict: bool) -> list:
     """Decode every payload, naming the message index in errors."""
     out = []
     for i, payload in enumerate(payloads):
@@ -578,6 +556,16 @@ def _decode_all(decode: Callable[..., Any], payloads: list[bytes], strict: bool)
         except ValueError as err:
             raise ValueError(f"message {i}: {err}") from err
     return out
+
+
+def _first(payloads: list[bytes], msg_type: str, types: InstalledTypes, strict: bool):
+    """The first message as a library object (it sets the fast decoder's layout), or None."""
+    if not payloads:
+        return None
+    try:
+        return types.deserialize(payloads[0], msg_type, strict=strict)
+    except ValueError as err:
+        raise ValueError(f"message 0: {err}") from err
 
 
 def _same_frame(msgs: list, what: str) -> str:
@@ -596,12 +584,16 @@ def _stamps(msgs: list) -> np.ndarray:
     return np.fromiter((m.stamp_ns for m in msgs), dtype=np.int64, count=len(msgs))
 
 
-def _joint_state_series(
-    payloads: list[bytes], log_time_ns: np.ndarray, strict: bool
-) -> JointStateSeries:
-    msgs = _decode_all(cdr.decode_joint_state, payloads, strict)
-    names = msgs[0].names if msgs else ()
+def _joint_state_series(payloads: list[bytes], log_time_ns: np.ndarray, strict: bool,
+                        types: InstalledTypes) -> JointStateSeries:
+    first = _first(payloads, MsgType.JOINT_STATE, types, strict)
+    names: tuple[str, ...] = tuple(first.name) if first is not None else ()
     n = len(names)
+    frame_id = first.header.frame_id if first is not None else ""
+    present = ((True, True, True) if first is None
+               else tuple(len(a) > 0 for a in (first.position, first.velocity, first.effort)))
+    decoder = cdr.JointStateDecoder(names, frame_id, present, types=types)
+    msgs = _decode_all(decoder.decode, payloads, strict)
     out = np.full((3, len(msgs), n), np.nan)
     for i, m in enumerate(msgs):
         index = slice(None)
@@ -624,8 +616,12 @@ def _joint_state_series(
     )
 
 
-def _wrench_series(payloads: list[bytes], log_time_ns: np.ndarray, strict: bool) -> WrenchSeries:
-    msgs = _decode_all(cdr.decode_wrench_stamped, payloads, strict)
+def _wrench_series(payloads: list[bytes], log_time_ns: np.ndarray, strict: bool,
+                   types: InstalledTypes) -> WrenchSeries:
+    first = _first(payloads, MsgType.WRENCH_STAMPED, types, strict)
+    decoder = cdr.WrenchStampedDecoder(first.header.frame_id if first is not None else "",
+                                       types=types)
+    msgs = _decode_all(decoder.decode, payloads, strict)
     return WrenchSeries(
         stamp_ns=_stamps(msgs),
         log_time_ns=log_time_ns,
@@ -635,24 +631,44 @@ def _wrench_series(payloads: list[bytes], log_time_ns: np.ndarray, strict: bool)
     )
 
 
-def _pose_series(payloads: list[bytes], log_time_ns: np.ndarray, strict: bool) -> PoseSeries:
-    msgs = _decode_all(cdr.decode_pose_stamped, payloads, strict)
+def _pose_series(payloads: list[bytes], log_time_ns: np.ndarray, strict: bool,
+                 types: InstalledTypes) -> PoseSeries:
+    n = len(payloads)
+    stamp_ns = np.zeros(n, np.int64)
+    values = np.zeros((n, 7))
+    frame_id = ""
+    for i, payload in enumerate(payloads):
+        try:
+            m = types.deserialize(payload, MsgType.POSE_STAMPED, strict=strict)
+        except ValueError as err:
+            raise ValueError(f"message {i}: {err}") from err
+        if i == 0:
+            frame_id = m.header.frame_id
+        elif m.header.frame_id != frame_id:
+            raise ValueError(f"PoseStamped frame_id changes from {frame_id!r} to "
+                             f"{m.header.frame_id!r} at message {i}")
+        p, o = m.pose.position, m.pose.orientation
+        stamp_ns[i] = m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
+        values[i] = (p.x, p.y, p.z, o.x, o.y, o.z, o.w)
     return PoseSeries(
-        stamp_ns=_stamps(msgs),
+        stamp_ns=stamp_ns,
         log_time_ns=log_time_ns,
-        frame_id=_same_frame(msgs, "PoseStamped"),
-        position=np.array([m.position for m in msgs]).reshape(len(msgs), 3),
-        orientation_xyzw=np.array([m.orientation_xyzw for m in msgs]).reshape(len(msgs), 4),
+        frame_id=frame_id,
+        position=values[:, :3],
+        orientation_xyzw=values[:, 3:],
     )
 
 
-def _array_series(payloads: list[bytes], log_time_ns: np.ndarray, strict: bool) -> ArraySeries:
-    msgs = _decode_all(cdr.decode_float64_multi_array, payloads, strict)
-    k = len(msgs[0].data) if msgs else 0
-    for i, m in enumerate(msgs):
-        if len(m.data) != k:
-            raise ValueError(f"length changes from {k} to {len(m.data)} at message {i}")
-    data = np.array([m.data for m in msgs]).reshape(len(msgs), k)
+def _array_series(payloads: list[bytes], log_time_ns: np.ndarray, strict: bool,
+                  types: InstalledTypes) -> ArraySeries:
+    first = _first(payloads, MsgType.FLOAT64_MULTI_ARRAY, types, strict)
+    k = len(first.data) if first is not None else 0
+    decoder = cdr.Float64MultiArrayDecoder(k, types=types)
+    rows = _decode_all(decoder.decode, payloads, strict)
+    for i, row in enumerate(rows):
+        if len(row) != k:
+            raise ValueError(f"length changes from {k} to {len(row)} at message {i}")
+    data = np.array(rows).reshape(len(rows), k)
     return ArraySeries(log_time_ns=log_time_ns, data=data)
 
 
