@@ -119,7 +119,7 @@ def test_callbacks_never_wait_for_a_slow_disk_and_every_message_is_written(
     # write: the callbacks do not wait for writes, which run in the writer's thread only.
     assert gate.done == 0
     assert recorder.pending == 1 + BURSTS * BURST
-    assert gate.threads == {recorder._writer.ident} != {threading.get_ident()}
+    assert gate.threads == {recorder.writer.thread.ident} != {threading.get_ident()}
     gate.open()
     talker.publish(A, BURST)  # more while the disk is busy
     _spin_until_received(executor, recorder, talker)
@@ -211,3 +211,78 @@ def test_best_effort_streams_are_taken_in_batches_with_their_reception_times(
     assert series.data[:, 0].tolist() == [float(k) for k in range(n)]
     log_ns = series.log_time_ns
     assert t0 <= log_ns[0] and log_ns[-1] <= t1 and (np.diff(log_ns) >= 0).all()
+
+
+def test_any_installed_type_is_recorded_next_to_the_lockstep_streams(
+        ros_context, executor, nodes, tmp_path):
+    """sensor_msgs/Imu and std_msgs/String (no codec of this package) recorded with the 1 kHz
+    streams of the lockstep graph: the type comes from the graph, the schema and hash from the
+    installed interfaces; rosbags' Reader and its own Jazzy typestore read them back field by
+    field, and every 1 kHz message published is in the bag."""
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+    from sensor_msgs.msg import Imu
+    from std_msgs.msg import String
+
+    from sensorless_impedance.core.config_file import RECORDED_TOPICS
+    from sensorless_impedance.core.conventions import Topics
+    from sensorless_impedance.nodes.bringup import make_graph
+
+    imu_topic, chatter = "/test_recorder/imu", "/test_recorder/chatter"
+    talker = Node("test_recorder_any_talker", context=ros_context)
+    imu_pub = talker.create_publisher(Imu, imu_topic, PUB_QOS)
+    str_pub = talker.create_publisher(String, chatter, PUB_QOS)
+    graph = make_graph(context=ros_context, momentum=False, record=str(tmp_path / "bag"),
+                       overrides={"panda_sim": {"scenario": "none", "duration": 0.3},
+                                  "recorder": {"topics": [*RECORDED_TOPICS, imu_topic,
+                                                          chatter]}})
+    sim, *_, recorder = graph
+    nodes.add(talker, *graph)
+    assert spin_until(executor, lambda: {imu_topic, chatter} <= recorder.subscribed.keys()
+                      and imu_pub.get_subscription_count() and str_pub.get_subscription_count(),
+                      TIMEOUT_S)
+    assert recorder.subscribed[imu_topic] == "sensor_msgs/msg/Imu"
+    for k in range(5):
+        m = Imu()
+        m.header.stamp.sec, m.header.frame_id = k, "imu_link"
+        m.orientation.w = 1.0
+        m.angular_velocity.x = 0.25 * k
+        m.linear_acceleration.z = 9.81
+        m.angular_velocity_covariance[4] = 1e-3 * (k + 1)
+        imu_pub.publish(m)
+        str_pub.publish(String(data=f"message {k} ✓"))
+    assert spin_until(executor, lambda: sim.done and recorder.received.get(imu_topic) == 5
+                      and recorder.received.get(chatter) == 5, 60.0)
+    published = dict(sim.published)
+    assert spin_until(executor, lambda: all(recorder.counts.get(t) == c
+                                            for t, c in published.items()), TIMEOUT_S)
+    recorder.close()
+    assert recorder.failed == {} and published[Topics.JOINT_STATES] == 300
+
+    jazzy = get_typestore(Stores.ROS2_JAZZY)
+    got: dict[str, list] = {}
+    with Reader(tmp_path / "bag") as reader:
+        types = {c.topic: c.msgtype for c in reader.connections}
+        assert types[imu_topic] == "sensor_msgs/msg/Imu"
+        assert types[chatter] == "std_msgs/msg/String"
+        for c in reader.connections:
+            assert c.digest == jazzy.hash_rihs01(c.msgtype)
+        for connection, _, data in reader.messages():
+            got.setdefault(connection.topic, []).append(
+                jazzy.deserialize_cdr(data, connection.msgtype))  # strict: exact lengths
+    for topic, count in published.items():
+        assert len(got[topic]) == count, topic
+    assert [m.data for m in got[chatter]] == [f"message {k} ✓" for k in range(5)]
+    for k, m in enumerate(got[imu_topic]):
+        assert (m.header.stamp.sec, m.header.frame_id) == (k, "imu_link")
+        assert (m.orientation.x, m.orientation.y, m.orientation.z, m.orientation.w) == (
+            0.0, 0.0, 0.0, 1.0)
+        assert (m.angular_velocity.x, m.angular_velocity.y, m.angular_velocity.z) == (
+            0.25 * k, 0.0, 0.0)
+        assert m.linear_acceleration.z == 9.81
+        expected = np.zeros(9)
+        expected[4] = 1e-3 * (k + 1)
+        np.testing.assert_array_equal(m.angular_velocity_covariance, expected)
+    stamps = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
+              for m in got[Topics.JOINT_STATES]]
+    assert stamps == [k * 1_000_000 for k in range(300)]

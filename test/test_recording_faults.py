@@ -31,7 +31,13 @@ def test_bag_of_a_killed_writer_is_readable_up_to_the_last_chunk(tmp_path):
     from mcap.records import Message
     from mcap.stream_reader import StreamReader
 
-    from sensorless_impedance.formats.cdr import decode_clock
+    from rosbags.typesys import Stores, get_typestore
+
+    jazzy = get_typestore(Stores.ROS2_JAZZY)  # an independent decoder
+
+    def decode_clock(data: bytes) -> int:
+        clock = jazzy.deserialize_cdr(data, "rosgraph_msgs/msg/Clock").clock
+        return clock.sec * 1_000_000_000 + clock.nanosec
 
     bag = tmp_path / "bag"
     p = subprocess.Popen([sys.executable, "-c", _KILLED_WRITER, str(bag)],
@@ -68,8 +74,11 @@ def test_recorder_killed_leaves_a_bag_readable_up_to_the_last_chunk(ros_domain, 
     from mcap.records import Channel, Message
     from mcap.stream_reader import StreamReader
 
+    from rosbags.typesys import Stores, get_typestore
+
     from sensorless_impedance.core.resources import config_dir
-    from sensorless_impedance.formats.cdr import decode_joint_state
+
+    jazzy = get_typestore(Stores.ROS2_JAZZY)  # an independent decoder
 
     exe = Path(sys.executable).parent / "bringup"
     if not exe.is_file():
@@ -97,7 +106,9 @@ def test_recorder_killed_leaves_a_bag_readable_up_to_the_last_chunk(ros_domain, 
                     channels[record.id] = record.topic
                 elif isinstance(record, Message) and channels[record.channel_id] == \
                         Topics.JOINT_STATES:
-                    stamps.append(decode_joint_state(bytes(record.data)).stamp_ns)
+                    stamp = jazzy.deserialize_cdr(bytes(record.data),
+                                                  "sensor_msgs/msg/JointState").header.stamp
+                    stamps.append(stamp.sec * 1_000_000_000 + stamp.nanosec)
         except Exception as e:  # noqa: BLE001 (the file ends mid-record: where it was killed)
             assert type(e).__name__ == "EndOfFile", e
     assert len(stamps) > 100
@@ -127,3 +138,5 @@ def test_recorder_reports_messages_it_could_not_write(ros_context, executor, nod
     assert recorder.failed == {Topics.JOINT_STATES: 30}
     assert recorder.counts[Topics.JOINT_STATES] == 270
     recorder.close()
+    assert "30 not recorded" in recorder.summary()
+    assert "No space left on device" in recorder.writer.last_errors[Topics.JOINT_STATES]
