@@ -29,8 +29,9 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from ..formats.bag import CONFIG_KEY, CONFIG_RECORD, BagWriter, _mcap_files, _normalise_type, read_bag
-from ..formats.cdr import SCHEMAS, JointStateEncoder, MsgType, WrenchStampedEncoder
+from ..formats.bag import CONFIG_KEY, CONFIG_RECORD, BagWriter, mcap_files, normalise_type, read_bag
+from ..formats.cdr import JointStateEncoder, MsgType, WrenchStampedEncoder
+from ..formats.interfaces import is_installed
 from ..core.controller import wrench_from_joint_torques
 from ..core.conventions import BASE_FRAME, JOINT_NAMES, OBSERVER_PREFIX, Topics
 from ..core.ekf import PaperEKF
@@ -202,12 +203,12 @@ def _raw_messages(path: Path, topics):
     from mcap.reader import make_reader
 
     out = []
-    for file in _mcap_files(path):
+    for file in mcap_files(path):
         with open(file, "rb") as stream:
             reader = make_reader(stream)
             for schema, channel, message in reader.iter_messages(topics=list(topics),
                                                                  log_time_order=True):
-                msg_type = _normalise_type(schema.name) if schema is not None else ""
+                msg_type = normalise_type(schema.name) if schema is not None else ""
                 out.append((channel.topic, msg_type, message.log_time, message.publish_time,
                             message.data))
     out.sort(key=lambda m: m[2])
@@ -238,8 +239,8 @@ def observe_bag(bag_path: str | Path, observer: str, out: str | Path, *,
         types = {}
         for topic in present:
             msg_type = bag.types[topic]
-            if msg_type not in SCHEMAS:
-                notes.append(f"{topic} ({msg_type}) not copied: type not supported by the writer")
+            if not is_installed(msg_type):
+                notes.append(f"{topic} ({msg_type}) not copied: its definition is not installed")
                 continue
             writer.add_topic(topic, msg_type)
             types[topic] = msg_type
