@@ -36,6 +36,8 @@
        python3-mujoco is not a rosdep key on every platform, so it is not declared here. -->
   <!-- The MCAP recorder uses the Python packages `mcap` and `mcap-ros2-support`, also from pip
        (requirements.txt); the Python MCAP library has no rosdep key on every platform either. -->
+  <!-- rosbags (pip, requirements.txt) writes the rosbag2 metadata and reads messages of any
+       installed type; it has no rosdep key. -->
 
   <test_depend>python3-pytest</test_depend>
 
