@@ -1,10 +1,12 @@
-"""Speed of the 1 kHz loop, measured in one run: time per step of each component and the
-experiment's real-time factor with recording. Figures only; nothing here asserts a time."""
+"""Speed of the 1 kHz loop, measured in one run: time per step of each component, the
+experiment's real-time factor with recording, and the hand-written CDR codecs against rclpy's
+serializer. Figures only; nothing here asserts a time."""
 
 from __future__ import annotations
 
 import tempfile
 import time
+import timeit
 from pathlib import Path
 
 import numpy as np
@@ -39,6 +41,7 @@ def run_benchmark(seconds: float = 10.0, scenario: str = "paper") -> dict:
     names = ("controller", "ekf", "momentum", "plant", "ekf_commanded")
     stats = {name: _stats_us(tm[:, i]) for i, name in enumerate(names)}
     return {
+        "codecs": run_codec_benchmark(),
         "simulated_s": seconds,
         "ekf_step_us": stats["ekf"]["median"],
         "ekf_commanded_step_us": stats["ekf_commanded"]["median"],
@@ -53,6 +56,122 @@ def run_benchmark(seconds: float = 10.0, scenario: str = "paper") -> dict:
     }
 
 
+def _per_message_us(fn, number: int) -> float:
+    """Mean time of one call of ``fn`` [us], the best of three runs of ``number`` calls."""
+    return 1e6 * min(timeit.repeat(fn, number=number, repeat=3)) / number
+
+
+def run_codec_benchmark(number: int = 20_000) -> dict:
+    """Time per message [us] of what a node does to send or take each 1 kHz message: with
+    rclpy (build the message object and ``serialize_message``; ``deserialize_message`` and
+    read the fields into arrays) and with the hand-written codec of ``formats.cdr`` (``encode``;
+    ``decode``), measured back to back, and their ratio. Empty if rclpy is not installed.
+
+    Args:
+        number: messages per measurement.
+
+    Returns:
+        {type name: {"encode": {"rclpy_us", "codec_us", "ratio"}, "decode": {...}}}; a type
+        without a hand-written decoder (PoseStamped, Clock) has no "decode".
+    """
+    try:
+        from geometry_msgs.msg import PoseStamped, WrenchStamped
+        from rclpy.serialization import deserialize_message, serialize_message
+        from rosgraph_msgs.msg import Clock
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import Float64MultiArray
+    except ImportError:
+        return {}
+    from ..core.conventions import BASE_FRAME, JOINT_NAMES
+    from ..formats import cdr
+
+    rng = np.random.default_rng(0)
+    q, qd, tau = rng.standard_normal((3, len(JOINT_NAMES)))
+    h, pose = rng.standard_normal(6), rng.standard_normal(7)
+    stamp = 1_234_567_890_123
+    sec, nanosec = divmod(stamp, 1_000_000_000)
+    names = list(JOINT_NAMES)
+
+    def joint_state():
+        m = JointState()
+        m.header.stamp.sec, m.header.stamp.nanosec = sec, nanosec
+        m.name, m.position, m.velocity, m.effort = names, q.tolist(), qd.tolist(), tau.tolist()
+        return serialize_message(m)
+
+    def wrench():
+        m = WrenchStamped()
+        m.header.stamp.sec, m.header.stamp.nanosec = sec, nanosec
+        m.header.frame_id = BASE_FRAME
+        f, t = m.wrench.force, m.wrench.torque
+        f.x, f.y, f.z, t.x, t.y, t.z = h.tolist()
+        return serialize_message(m)
+
+    def array():
+        return serialize_message(Float64MultiArray(data=tau.tolist()))
+
+    def pose_stamped():
+        m = PoseStamped()
+        m.header.stamp.sec, m.header.stamp.nanosec = sec, nanosec
+        m.header.frame_id = BASE_FRAME
+        p, o = m.pose.position, m.pose.orientation
+        p.x, p.y, p.z, o.x, o.y, o.z, o.w = pose.tolist()
+        return serialize_message(m)
+
+    def clock():
+        m = Clock()
+        m.clock.sec, m.clock.nanosec = sec, nanosec
+        return serialize_message(m)
+
+    def read_joint_state(data):
+        m = deserialize_message(data, JointState)
+        return (m.header.stamp, tuple(m.name), np.asarray(m.position), np.asarray(m.velocity),
+                np.asarray(m.effort))
+
+    def read_wrench(data):
+        m = deserialize_message(data, WrenchStamped)
+        f, t = m.wrench.force, m.wrench.torque
+        return m.header.stamp, m.header.frame_id, np.array([f.x, f.y, f.z, t.x, t.y, t.z])
+
+    def read_array(data):
+        return np.asarray(deserialize_message(data, Float64MultiArray).data)
+
+    js_enc, w_enc = cdr.JointStateEncoder(JOINT_NAMES), cdr.WrenchStampedEncoder(BASE_FRAME)
+    a_enc, p_enc = cdr.Float64MultiArrayEncoder(len(tau)), cdr.PoseStampedEncoder(BASE_FRAME)
+    js_dec, w_dec = cdr.JointStateDecoder(JOINT_NAMES), cdr.WrenchStampedDecoder(BASE_FRAME)
+    a_dec = cdr.Float64MultiArrayDecoder(len(tau))
+    cases = {
+        "JointState": (joint_state, lambda: js_enc.encode(stamp, q, qd, tau),
+                       read_joint_state, js_dec.decode),
+        "WrenchStamped": (wrench, lambda: w_enc.encode(stamp, h[:3], h[3:]),
+                          read_wrench, w_dec.decode),
+        "Float64MultiArray": (array, lambda: a_enc.encode(tau), read_array, a_dec.decode),
+        "PoseStamped": (pose_stamped, lambda: p_enc.encode(stamp, pose[:3], pose[3:]),
+                        None, None),
+        "Clock": (clock, lambda: cdr.encode_clock(stamp), None, None),
+    }
+    out = {}
+    for name, (ros_encode, encode, ros_decode, decode) in cases.items():
+        theirs, ours = _per_message_us(ros_encode, number), _per_message_us(encode, number)
+        out[name] = {"encode": {"rclpy_us": theirs, "codec_us": ours, "ratio": theirs / ours}}
+        if decode is not None:
+            data = encode()
+            theirs = _per_message_us(lambda: ros_decode(data), number)
+            ours = _per_message_us(lambda: decode(data), number)
+            out[name]["decode"] = {"rclpy_us": theirs, "codec_us": ours, "ratio": theirs / ours}
+    return out
+
+
+def format_codec_benchmark(codecs: dict) -> str:
+    """The codec table: per type and direction, rclpy's and the codec's time and their ratio."""
+    lines = [f"{'message':18s} {'':6s} {'rclpy [us]':>10s} {'codec [us]':>10s} "
+             f"{'rclpy/codec':>11s}"]
+    for name, result in codecs.items():
+        for way, r in result.items():
+            lines.append(f"{name:18s} {way:6s} {r['rclpy_us']:10.2f} {r['codec_us']:10.2f} "
+                         f"{r['ratio']:11.1f}")
+    return "\n".join(lines)
+
+
 def format_benchmark(r: dict) -> str:
     lines = [f"{'component':12s} {'median [us]':>12s} {'p99 [us]':>10s} {'of 1 ms':>8s}"]
     for name, key in (("ekf", "ekf_step_us"), ("ekf_commanded", "ekf_commanded_step_us"),
@@ -64,4 +183,8 @@ def format_benchmark(r: dict) -> str:
     lines.append(f"real-time factor {r['realtime_factor_loop']:.2f} until the loop ends, "
                  f"{r['realtime_factor']:.2f} until the bag is closed ({r['simulated_s']:g} s "
                  f"simulated; the bag is written by a second process during the loop)")
+    if r.get("codecs"):
+        lines += ["", "1 kHz messages: rclpy (message object + serialize_message / "
+                  "deserialize_message + reading the fields) against the hand-written codec",
+                  format_codec_benchmark(r["codecs"])]
     return "\n".join(lines)

@@ -387,9 +387,10 @@ class JointStateDecoder:
                 pos += 8 * n
         checks.append((pos, segs[len(starts)]))
         self._length = pos + len(segs[len(starts)])
-        self._checks = tuple(checks)
-        self._pattern = pattern
-        self._starts = tuple(starts)
+        self._checks = tuple((i, i + len(seg), seg) for i, seg in checks)
+        it = iter(starts)
+        # Start of position, velocity, effort in the message; None: empty in this layout.
+        self._offsets = tuple(next(it) if present else None for present in pattern)
         self._empty = np.empty(0, _F64)
 
     def decode(self, data: bytes, *, strict: bool = False) -> JointStateMsg:
@@ -399,14 +400,19 @@ class JointStateDecoder:
             strict: reject bytes after the message (beyond the declared padding).
         """
         size = len(data)
-        if ((size == self._length or (size > self._length and not strict))
-                and data[:2] == ENCAPSULATION[:2]
-                and all(data[i:i + len(s)] == s for i, s in self._checks)):
-            n = self._n
-            it = iter(self._starts)
-            arrays = [np.frombuffer(data, _F64, n, next(it)) if present else self._empty
-                      for present in self._pattern]
-            return JointStateMsg(_stamp_ns_at_head(data), self.frame_id, self.names, *arrays)
+        if (size == self._length or (size > self._length and not strict)) \
+                and data[:2] == ENCAPSULATION[:2]:
+            for start, end, segment in self._checks:
+                if data[start:end] != segment:
+                    break
+            else:
+                n, empty = self._n, self._empty
+                p, v, e = self._offsets
+                return JointStateMsg(
+                    _stamp_ns_at_head(data), self.frame_id, self.names,
+                    empty if p is None else np.frombuffer(data, _F64, n, p),
+                    empty if v is None else np.frombuffer(data, _F64, n, v),
+                    empty if e is None else np.frombuffer(data, _F64, n, e))
         m = _library(self._types).deserialize(data, MsgType.JOINT_STATE, strict=strict)
         return JointStateMsg(_stamp_ns_of(m.header.stamp), m.header.frame_id, tuple(m.name),
                              _f64_array(m.position), _f64_array(m.velocity),
