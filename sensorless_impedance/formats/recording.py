@@ -2,8 +2,8 @@
 the ROS graph (see :class:`.conventions.Topics`). Every message computed from joint-state
 sample k carries that sample's stamp (simulated time), which is also its log time.
 
-:class:`BagStream` writes the bag in a second process while the loop runs (the machine has two
-cores; encoding and MCAP writing cost about as much as the loop itself), fed block by block.
+:class:`BagStream` writes the bag in a second process while the loop runs, fed block by block,
+so that encoding and writing use a second core instead of delaying the loop.
 """
 
 from __future__ import annotations

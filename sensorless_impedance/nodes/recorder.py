@@ -117,32 +117,17 @@ class Recorder(Node):
         self.log.info(f"recording {len(self.topics)} topics to {directory}")
         self._discover()
 
-    # -- state, from any thread ---------------------------------------------------------------
+    # -- state, from any thread (see QueuedBagWriter) -----------------------------------------
 
-    @property
-    def counts(self) -> dict[str, int]:
-        """Messages written per topic."""
-        return self.writer.counts
-
-    @property
-    def failed(self) -> dict[str, int]:
-        """Messages not written per topic (malformed, or the write failed)."""
-        return self.writer.failed
-
-    @property
-    def dropped(self) -> dict[str, int]:
-        """Messages not queued per topic because the queue was full."""
-        return self.writer.dropped
-
-    @property
-    def received(self) -> dict[str, int]:
-        """Messages received per topic (queued or dropped)."""
-        return self.writer.received
-
-    @property
-    def pending(self) -> int:
-        """Messages queued and not yet written."""
-        return self.writer.pending
+    counts = property(lambda self: self.writer.counts, doc="Messages written per topic.")
+    failed = property(lambda self: self.writer.failed,
+                      doc="Messages not written per topic (malformed, or the write failed).")
+    dropped = property(lambda self: self.writer.dropped,
+                       doc="Messages not queued per topic because the queue was full.")
+    received = property(lambda self: self.writer.received,
+                        doc="Messages received per topic (queued or dropped).")
+    pending = property(lambda self: self.writer.pending,
+                       doc="Messages queued and not yet written.")
 
     def flush(self, timeout: float | None = None) -> bool:
         """Wait until every message queued so far is written; False if ``timeout`` [s] passed
