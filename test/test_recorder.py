@@ -286,3 +286,17 @@ def test_any_installed_type_is_recorded_next_to_the_lockstep_streams(
     stamps = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
               for m in got[Topics.JOINT_STATES]]
     assert stamps == [k * 1_000_000 for k in range(300)]
+
+
+def test_message_class_is_imported_from_the_type_name_or_refused_by_name():
+    from sensor_msgs.msg import Imu
+
+    from sensorless_impedance.nodes.recorder import message_class
+
+    assert message_class("sensor_msgs/msg/Imu") is Imu
+    with pytest.raises(ValueError, match="no_such_pkg/msg/Thing"):
+        message_class("no_such_pkg/msg/Thing")
+    with pytest.raises(ValueError, match="sensor_msgs/msg/NoSuchMessage"):
+        message_class("sensor_msgs/msg/NoSuchMessage")
+    with pytest.raises(ValueError, match="pkg/msg/Name"):
+        message_class("sensor_msgs/srv/SetCameraInfo")
