@@ -155,16 +155,16 @@ def run_codec_benchmark(number: int = 20_000) -> dict:
         out[name] = {"encode": {"rclpy_us": theirs, "codec_us": ours, "ratio": theirs / ours}}
         if decode is not None:
             data = encode()
-            theirs = _per_message_us(lambda: ros_decode(data), number)
-            ours = _per_message_us(lambda: decode(data), number)
+            theirs = _per_message_us(lambda f=ros_decode, d=data: f(d), number)
+            ours = _per_message_us(lambda f=decode, d=data: f(d), number)
             out[name]["decode"] = {"rclpy_us": theirs, "codec_us": ours, "ratio": theirs / ours}
     return out
 
 
 def format_codec_benchmark(codecs: dict) -> str:
     """The codec table: per type and direction, rclpy's and the codec's time and their ratio."""
-    lines = [f"{'message':18s} {'':6s} {'rclpy [us]':>10s} {'codec [us]':>10s} "
-             f"{'rclpy/codec':>11s}"]
+    lines = [(f"{'message':18s} {'':6s} {'rclpy [us]':>10s} {'codec [us]':>10s} "
+              f"{'rclpy/codec':>11s}")]
     for name, result in codecs.items():
         for way, r in result.items():
             lines.append(f"{name:18s} {way:6s} {r['rclpy_us']:10.2f} {r['codec_us']:10.2f} "
@@ -184,7 +184,7 @@ def format_benchmark(r: dict) -> str:
                  f"{r['realtime_factor']:.2f} until the bag is closed ({r['simulated_s']:g} s "
                  f"simulated; the bag is written by a second process during the loop)")
     if r.get("codecs"):
-        lines += ["", "1 kHz messages: rclpy (message object + serialize_message / "
-                  "deserialize_message + reading the fields) against the hand-written codec",
+        lines += ["", ("1 kHz messages: rclpy (message object + serialize_message / "
+                       "deserialize_message + reading the fields) against the hand-written codec"),
                   format_codec_benchmark(r["codecs"])]
     return "\n".join(lines)

@@ -67,7 +67,7 @@ def share_prefixes() -> list[Path]:
     return [Path(p) for p in dict.fromkeys(prefixes)]
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _definition_file(package: str, name: str, suffix: str) -> Path | None:
     for prefix in share_prefixes():
         path = prefix / "share" / package / "msg" / f"{name}{suffix}"
@@ -124,7 +124,7 @@ def msg_dependencies(text: str, package: str) -> list[str]:
     return sorted(deps)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def ros2msg_schema(msg_type: str) -> str:
     """The ros2msg schema text of ``msg_type`` (see the module docstring).
 
@@ -147,7 +147,7 @@ def ros2msg_schema(msg_type: str) -> str:
     return append(f"{package}/{name}")
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def type_hash(msg_type: str) -> str:
     """The RIHS01 type-description hash of ``msg_type``, from its installed ``Name.json``.
 
@@ -200,7 +200,7 @@ class InstalledTypes:
             found = self.store.get_msgdef(full)
         except UnknownTypeError:
             raise
-        except Exception as err:  # noqa: BLE001 (rosbags' parser and code generator errors)
+        except Exception as err:  # rosbags' parser and code generator errors
             raise UnknownTypeError(f"cannot build a decoder of {full}: {err}") from err
         self._msgdefs[msg_type] = found
         return found
