@@ -594,3 +594,28 @@ def test_read_bag_errors_name_the_path(tmp_path):
     )
     with pytest.raises(ValueError, match="sqlite3"):
         read_bag(sqlite)
+
+
+def test_queued_writer_cuts_trailing_bytes_counts_malformed_messages_refuses_unknown_types(
+        tmp_path, rclpy_ser):
+    from sensor_msgs.msg import JointState
+
+    from sensorless_impedance.formats.bag_queue import QueuedBagWriter
+
+    writer = QueuedBagWriter(BagWriter(tmp_path / "q"), capacity=100)
+    with pytest.raises(ValueError, match="no_pkg/msg/Thing"):
+        writer.add_topic("/x", "no_pkg/msg/Thing")
+    writer.add_topic("/j", MsgType.JOINT_STATE)
+    data = rclpy_ser.serialize_message(JointState(name=["a"], position=[1.5]))
+    assert writer.put("/j", MsgType.JOINT_STATE, data, 5)  # Fast-CDR's trailing bytes
+    assert writer.put("/j", MsgType.JOINT_STATE, data[:20], 6)  # truncated
+    assert writer.put("/j", MsgType.JOINT_STATE, data, 7)
+    writer.close()
+    assert not writer.put("/j", MsgType.JOINT_STATE, data, 8)  # closed: refused
+    assert writer.counts == {"/j": 2} and writer.failed == {"/j": 1} and writer.pending == 0
+    assert writer.received == {"/j": 3} and writer.dropped == {"/j": 0}
+    assert "malformed" in writer.last_errors["/j"] and "truncated" in writer.last_errors["/j"]
+    assert "1 not recorded" in writer.summary()
+    back = read_bag(tmp_path / "q", strict=True)  # the trailing bytes were cut
+    assert np.array_equal(back.topics["/j"].position, [[1.5], [1.5]])
+    assert np.array_equal(back.topics["/j"].log_time_ns, [5, 7])

@@ -477,6 +477,7 @@ def read_bag(
             f"{path}: no topic {sorted(wanted - acc.keys())} in the bag; topics: {sorted(acc)}"
         )
     bag = Bag(metadata=metadata)
+    stores: dict[tuple[str, str], InstalledTypes] = {}  # one per (type, schema text)
     for topic, a in acc.items():
         bag.types[topic] = a.msg_type
         bag.counts[topic] = a.count
@@ -489,9 +490,12 @@ def read_bag(
         log_time_ns = log_times[order]
         payloads = [a.payloads[i] for i in order]
         # Layouts the fast decoders do not take are read with the bag's own definition.
-        types = InstalledTypes(
-            lambda t, a=a: a.schema if a.schema and t == a.msg_type
-            else interfaces.ros2msg_schema(t))
+        key = (a.msg_type, a.schema)
+        types = stores.get(key)
+        if types is None:
+            types = stores[key] = InstalledTypes(
+                lambda t, a=a: a.schema if a.schema and t == a.msg_type
+                else interfaces.ros2msg_schema(t))
         try:
             bag.topics[topic] = _SERIES_BUILDERS[a.msg_type](payloads, log_time_ns, strict,
                                                              types)

@@ -25,7 +25,7 @@ import threading
 import time
 
 from .bag import BagWriter, OfferedQos
-from .interfaces import installed_types
+from .interfaces import installed_types, type_hash
 
 #: Longest the writer sleeps with messages queued [s].
 WRITER_PERIOD_S = 0.01
@@ -78,9 +78,10 @@ class QueuedBagWriter:
         """Record ``topic``: its channel is added by the writer before its first message.
 
         Raises:
-            ValueError: no decoder of ``msg_type`` can be built (its definition is not
-                installed), so its messages could not be cut to their exact length.
+            ValueError: the definition or type hash of ``msg_type`` is not installed (then
+                neither its schema nor the exact length of its messages is known).
         """
+        type_hash(msg_type)
         self._types.msgdef(msg_type)
         self._new_topics.append((topic, msg_type, qos))
         self._received.setdefault(topic, 0)
