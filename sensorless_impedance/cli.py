@@ -154,8 +154,8 @@ def _cmd_mismatch_report(args) -> int:
 
 
 def _cmd_stability(args) -> int:
-    from .core.stability import OBSERVERS
     from .analysis.stability_report import format_stability, stability_report
+    from .core.stability import OBSERVERS
 
     observers = OBSERVERS if args.observer == "all" else (args.observer,)
     report = stability_report(q=_configuration(args.q), sample=args.sample, seed=args.seed,

@@ -49,7 +49,7 @@ def ros_domain(monkeypatch):
     folder = Path(tempfile.gettempdir()) / "sensorless_impedance_ros_domains"
     folder.mkdir(exist_ok=True)
     for domain in DOMAIN_IDS:
-        lock = open(folder / f"{domain}.lock", "w")  # noqa: SIM115 (held for the test)
+        lock = open(folder / f"{domain}.lock", "w")
         try:
             fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:

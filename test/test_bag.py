@@ -24,6 +24,13 @@ from mcap_ros2.decoder import DecoderFactory
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_typestore
 
+from sensorless_impedance.core.conventions import BASE_FRAME, JOINT_NAMES, Topics
+from sensorless_impedance.core.series import (
+    ArraySeries,
+    JointStateSeries,
+    PoseSeries,
+    WrenchSeries,
+)
 from sensorless_impedance.formats import cdr, interfaces
 from sensorless_impedance.formats.bag import (
     CONFIG_KEY,
@@ -35,13 +42,6 @@ from sensorless_impedance.formats.bag import (
     read_bag,
 )
 from sensorless_impedance.formats.cdr import MsgType
-from sensorless_impedance.core.conventions import BASE_FRAME, JOINT_NAMES, Topics
-from sensorless_impedance.core.series import (
-    ArraySeries,
-    JointStateSeries,
-    PoseSeries,
-    WrenchSeries,
-)
 
 STAMP_NS = 1_723_456_789_123_456_789  # a wall-clock-like stamp [ns]
 

@@ -31,7 +31,7 @@ from sensorless_impedance.core.config_file import (
 )
 from sensorless_impedance.core.conventions import BASE_FRAME, DT, JOINT_NAMES
 from sensorless_impedance.core.operator import load_scenario
-from sensorless_impedance.core.params import SPECS, make_config, to_dict
+from sensorless_impedance.core.params import make_config, to_dict
 from sensorless_impedance.core.resources import config_dir
 from sensorless_impedance.studies.experiment import build_settings, run_experiment
 

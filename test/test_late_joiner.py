@@ -31,24 +31,22 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import rclpy
+from geometry_msgs.msg import WrenchStamped
+from rclpy.executors import SingleThreadedExecutor
+from rosgraph_utils import spin_until
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64, String
 
-
-import rclpy  # noqa: E402
-from geometry_msgs.msg import WrenchStamped  # noqa: E402
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
-from rosgraph_utils import spin_until  # noqa: E402
-from sensor_msgs.msg import JointState  # noqa: E402
-from std_msgs.msg import Float64, String  # noqa: E402
-
-from sensorless_impedance.core.conventions import Topics  # noqa: E402
-from sensorless_impedance.core.resources import config_dir  # noqa: E402
-from sensorless_impedance.benchmarks.graph import (  # noqa: E402
+from sensorless_impedance.benchmarks.graph import (
     _process_options,
     cycle_on_time,
     loop_figures,
 )
-from sensorless_impedance.nodes import qos  # noqa: E402
-from sensorless_impedance.nodes.runtime import REALTIME_ENV  # noqa: E402
+from sensorless_impedance.core.conventions import Topics
+from sensorless_impedance.core.resources import config_dir
+from sensorless_impedance.nodes import qos
+from sensorless_impedance.nodes.runtime import REALTIME_ENV
 
 BIN = Path(sys.executable).parent
 JOINS = 10

@@ -8,8 +8,8 @@ import pytest
 
 from sensorless_impedance.core.config_file import load_params_file
 from sensorless_impedance.core.conventions import JOINT_NAMES
-from sensorless_impedance.core.resources import config_dir
 from sensorless_impedance.core.params import make_config
+from sensorless_impedance.core.resources import config_dir
 from sensorless_impedance.studies.mismatch import (
     README_BEGIN,
     README_END,

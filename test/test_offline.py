@@ -8,15 +8,15 @@ import pytest
 
 from sensorless_impedance.analysis.report import analyze_bag
 from sensorless_impedance.cli import main
-from sensorless_impedance.formats.bag import BagWriter, read_bag
 from sensorless_impedance.core.calibration import load_calibration
-from sensorless_impedance.formats.cdr import JointStateEncoder, MsgType
 from sensorless_impedance.core.conventions import JOINT_NAMES, Q_READY, Topics
 from sensorless_impedance.core.operator import ScriptedOperator, load_scenario
-from sensorless_impedance.formats.recording import config_yaml_text, write_run_bag
 from sensorless_impedance.core.reference import MultiSine
 from sensorless_impedance.core.robot_model import RobotModel, friction_torque
 from sensorless_impedance.core.runner import ClosedLoop
+from sensorless_impedance.formats.bag import BagWriter, read_bag
+from sensorless_impedance.formats.cdr import JointStateEncoder, MsgType
+from sensorless_impedance.formats.recording import config_yaml_text, write_run_bag
 from sensorless_impedance.studies.experiment import build_settings
 from sensorless_impedance.studies.replay import observe_bag
 

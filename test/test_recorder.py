@@ -11,17 +11,15 @@ import time
 
 import numpy as np
 import pytest
+from rcl_interfaces.msg import Log
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_utils import spin_until
+from std_msgs.msg import Float64MultiArray
 
-
-from rcl_interfaces.msg import Log  # noqa: E402
-from rclpy.node import Node  # noqa: E402
-from rclpy.parameter import Parameter  # noqa: E402
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
-from rosgraph_utils import spin_until  # noqa: E402
-from std_msgs.msg import Float64MultiArray  # noqa: E402
-
-from sensorless_impedance.formats.bag import read_bag  # noqa: E402
-from sensorless_impedance.nodes.recorder import Recorder  # noqa: E402
+from sensorless_impedance.formats.bag import read_bag
+from sensorless_impedance.nodes.recorder import Recorder
 
 A, B = "/test_recorder/a", "/test_recorder/b"
 BURSTS, BURST = 20, 10  # 1 kHz-like: 10 topics' worth of messages per tick

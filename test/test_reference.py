@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 import yaml
 
-from sensorless_impedance.core.conventions import Q_MAX, Q_MIN, QD_MAX, Q_READY
+from sensorless_impedance.core.conventions import Q_MAX, Q_MIN, Q_READY, QD_MAX
 from sensorless_impedance.core.operator import ScriptedOperator, load_scenario, parse_scenario
 from sensorless_impedance.core.reference import EquilibriumDriver, driver_for
 from sensorless_impedance.core.robot_model import RobotModel
-from sensorless_impedance.core.runner import ClosedLoop, RunSettings
+from sensorless_impedance.core.runner import ClosedLoop
 from sensorless_impedance.studies.experiment import build_settings
 
 BASE = {

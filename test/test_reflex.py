@@ -11,13 +11,14 @@ import pytest
 
 from sensorless_impedance import cli
 from sensorless_impedance.analysis.report import FIGURES
-from sensorless_impedance.formats.bag import REFLEX_RECORD, read_bag
 from sensorless_impedance.core.conventions import DT, Q_MAX, Q_MIN, Q_READY, QD_MAX, Topics
 from sensorless_impedance.core.params import make_config
 from sensorless_impedance.core.plant import PandaPlant
 from sensorless_impedance.core.reflex import Reflex
 from sensorless_impedance.core.runner import ClosedLoop, RunSettings
 from sensorless_impedance.core.safety import JointLimitMonitor, plant_fault
+from sensorless_impedance.formats.bag import REFLEX_RECORD, read_bag
+
 
 def _joint7(kp: float, kd: float, ki: float) -> dict:
     c = make_config("controller")

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from sensorless_impedance.core import render
 from sensorless_impedance.core.conventions import Q_READY
 from sensorless_impedance.core.params import make_config
 from sensorless_impedance.core.plant import PandaPlant
-from sensorless_impedance.core import render
 
 
 def test_viewer_without_display_returns_none_and_says_so(monkeypatch):

@@ -13,16 +13,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from rosgraph_utils import Probe, runner_log, spin_until
 
-
-from rosgraph_utils import Probe, runner_log, spin_until  # noqa: E402
-
-from sensorless_impedance.analysis.report import analyze_bag  # noqa: E402
-from sensorless_impedance.formats.bag import read_bag  # noqa: E402
-from sensorless_impedance.core.config_file import node_specs  # noqa: E402
-from sensorless_impedance.core.conventions import Topics  # noqa: E402
-from sensorless_impedance.formats.recording import config_yaml_text, write_run_bag  # noqa: E402
-from sensorless_impedance.core.resources import config_dir  # noqa: E402
+from sensorless_impedance.analysis.report import analyze_bag
+from sensorless_impedance.core.config_file import node_specs
+from sensorless_impedance.core.conventions import Topics
+from sensorless_impedance.core.resources import config_dir
+from sensorless_impedance.formats.bag import read_bag
+from sensorless_impedance.formats.recording import config_yaml_text, write_run_bag
 
 BIN = Path(sys.executable).parent
 SCENARIO = "push_hold"

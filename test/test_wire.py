@@ -241,7 +241,7 @@ def test_encoders_byte_exact_against_mcap_ros2_serializer(rng, encoders):
 
     h = rng.standard_normal(6)
     frame = {"stamp": time_dict(STAMP_NS), "frame_id": BASE_FRAME}
-    vec = lambda v: dict(zip("xyz", v.tolist()))  # noqa: E731
+    vec = lambda v: dict(zip("xyz", v.tolist()))
     wrench = {"header": frame, "wrench": {"force": vec(h[:3]), "torque": vec(h[3:])}}
     assert encoders["wrench"].encode(STAMP_NS, h[:3], h[3:]) == mcap_ros2_encode(
         MsgType.WRENCH_STAMPED, wrench

@@ -15,9 +15,9 @@ import math
 
 import numpy as np
 
-from .report import stiffness_from_metadata
 from ..core.conventions import JOINT_NAMES, Topics
 from ..core.series import JointStateSeries, WrenchSeries
+from .report import stiffness_from_metadata
 
 #: Truth |f_z| above which a sample counts as in contact [N].
 CONTACT_THRESHOLD_N = 1.0

@@ -28,9 +28,9 @@ import numpy as np
 import yaml
 
 from ..core import metrics
-from ..formats.bag import REFLEX_RECORD
 from ..core.conventions import JOINT_NAMES, Topics
 from ..core.series import Bag, JointStateSeries, WrenchSeries
+from ..formats.bag import REFLEX_RECORD
 
 #: Stiffness used when the bag's configuration has none: [N/m] x3, [Nm/rad] x3.
 DEFAULT_STIFFNESS = (2000.0, 2000.0, 2000.0, 100.0, 100.0, 100.0)

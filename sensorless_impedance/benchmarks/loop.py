@@ -19,8 +19,8 @@ def _stats_us(ns: np.ndarray) -> dict:
 
 def run_benchmark(seconds: float = 10.0, scenario: str = "paper") -> dict:
     from ..core.operator import ScriptedOperator, load_scenario
-    from ..formats.recording import BagStream, config_yaml_text
     from ..core.runner import ClosedLoop
+    from ..formats.recording import BagStream, config_yaml_text
     from ..studies.experiment import build_settings
 
     sc = load_scenario(scenario)

@@ -122,7 +122,7 @@ class Calibration:
     fit: dict = field(default_factory=dict, hash=False)
     source: str = "<memory>"
 
-    def friction_model(self) -> "FrictionModel":
+    def friction_model(self) -> FrictionModel:
         return FrictionModel(self.friction, self.offset)
 
     def to_dict(self) -> dict[str, Any]:

@@ -31,8 +31,8 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 
-from .conventions import N_JOINTS
 from . import kernels
+from .conventions import N_JOINTS
 from .params import EkfConfig
 from .robot_model import RobotModel
 

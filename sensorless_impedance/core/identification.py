@@ -51,7 +51,7 @@ from .calibration import (
     Payload,
     inertial_problems,
 )
-from .conventions import FRICTION_P1, FRICTION_P2, FRICTION_P3, JOINT_NAMES, N_JOINTS
+from .conventions import FRICTION_P2, FRICTION_P3, JOINT_NAMES, N_JOINTS
 from .robot_model import RobotModel, friction_torque
 
 LEVELS = ("friction", "payload", "inertial")
@@ -77,7 +77,7 @@ class FitData:
     tau: np.ndarray
     block: np.ndarray
 
-    def subset(self, mask: np.ndarray) -> "FitData":
+    def subset(self, mask: np.ndarray) -> FitData:
         return FitData(self.t[mask], self.q[mask], self.qd[mask], self.qdd[mask], self.tau[mask],
                        self.block[mask])
 
@@ -188,7 +188,7 @@ class _Problem:
         parameters (half its URDF value plus a floor) costs REGULARISATION_NM RMS on every
         residual."""
         M = data.q.shape[0]
-        rows = lambda j: np.arange(M) * N + j  # noqa: E731
+        rows = lambda j: np.arange(M) * N + j
         cols, low, high, names, reg = [], [], [], [], []
 
         def add(c, lo, hi, name, w=0.0):

@@ -30,8 +30,17 @@ import mujoco
 import numpy as np
 
 from . import kernels
-from .conventions import (DT, FRICTION_P1, FRICTION_P2, FRICTION_P3, JOINT_NAMES, N_JOINTS,
-                          TAU_MAX, TAU_RATE_MAX, TCP_FRAME)
+from .conventions import (
+    DT,
+    FRICTION_P1,
+    FRICTION_P2,
+    FRICTION_P3,
+    JOINT_NAMES,
+    N_JOINTS,
+    TAU_MAX,
+    TAU_RATE_MAX,
+    TCP_FRAME,
+)
 from .params import PlantConfig
 from .robot_model import FRICTION_OFFSET, panda_description_dir, panda_urdf_text
 

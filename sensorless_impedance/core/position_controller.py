@@ -27,8 +27,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .conventions import N_JOINTS, TAU_MAX, TAU_RATE_MAX
 from . import kernels
+from .conventions import N_JOINTS, TAU_MAX, TAU_RATE_MAX
 from .params import ControllerConfig
 from .robot_model import RobotModel
 

@@ -30,5 +30,5 @@ class Reflex(RuntimeError):
         return {"reason": self.reason, "sample": str(self.sample), "t": repr(self.t)}
 
     @classmethod
-    def from_record(cls, record) -> "Reflex":
+    def from_record(cls, record) -> Reflex:
         return cls(record["reason"], int(record["sample"]), float(record["t"]))

@@ -150,7 +150,7 @@ class _McapStorage:
     def __init__(self, path: Path, compression_mode: object, *, compression: CompressionType,
                  chunk_size: int) -> None:
         self.path = path / f"{path.resolve().name}_0.mcap"
-        self._stream = open(self.path, "xb")  # noqa: SIM115 (closed in close())
+        self._stream = open(self.path, "xb")
         self.mcap = McapWriter(self._stream, chunk_size=chunk_size, compression=compression)
         self.mcap.start(profile=PROFILE, library=LIBRARY)
         self._schema_ids: dict[str, int] = {}

@@ -227,7 +227,7 @@ class QueuedBagWriter:
         # the writer lives on: a dead writer would leave the queue to fill up unseen.
         try:
             self.bag.write(topic, data, t_ns)
-        except Exception as e:  # noqa: BLE001
+        except Exception as e:
             self._fail(topic, f"write failed: {e!r}")
 
     def _fail(self, topic: str, reason: str) -> None:

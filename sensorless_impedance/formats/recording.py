@@ -9,18 +9,18 @@ so that encoding and writing use a second core instead of delaying the loop.
 from __future__ import annotations
 
 import pickle
-from dataclasses import fields
-from types import SimpleNamespace
 import struct
 import subprocess
 import sys
+from dataclasses import fields
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
+from ..core.conventions import BASE_FRAME, JOINT_NAMES, Topics
 from .bag import CONFIG_KEY, CONFIG_RECORD, BagWriter
 from .cdr import Float64MultiArrayEncoder, JointStateEncoder, MsgType, WrenchStampedEncoder
-from ..core.conventions import BASE_FRAME, JOINT_NAMES, Topics
 
 _LEN = struct.Struct("<Q")
 

@@ -107,7 +107,7 @@ class ControllerGains:
         log = self.node.get_logger()
         try:
             values = future.result().values
-        except Exception as e:  # noqa: BLE001 (a failed service call: ask again)
+        except Exception as e:
             log.warning(f"reading the PID gains of {self.controller_node} failed: {e!r}; "
                         "retrying")
             self._request = None

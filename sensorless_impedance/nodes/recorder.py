@@ -226,7 +226,7 @@ class Recorder(Node):
             return
         try:
             self._take()  # what the best-effort readers still hold
-        except Exception as e:  # noqa: BLE001 (e.g. the context is already shut down)
+        except Exception as e:
             self.log.warning(f"the best-effort streams' last messages were not taken: {e!r}")
         for timer in (self._take_timer, self._timer, self._report_timer):
             timer.cancel()

@@ -16,16 +16,16 @@ from pathlib import Path
 
 import numpy as np
 
-from ..formats.bag import REFLEX_RECORD
 from ..core.config_file import load_params_file
 from ..core.operator import ScriptedOperator, load_scenario
 from ..core.params import make_config
-from ..formats.recording import BagStream, config_yaml_text
+from ..core.reference import driver_for
 from ..core.reflex import Reflex
 from ..core.resources import default_params_file
-from ..core.reference import driver_for
 from ..core.robot_model import RobotModel
 from ..core.runner import ClosedLoop, RunSettings
+from ..formats.bag import REFLEX_RECORD
+from ..formats.recording import BagStream, config_yaml_text
 
 
 def build_settings(params_file: str | Path | None = None, *, seed: int | None = None,

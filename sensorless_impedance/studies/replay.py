@@ -30,15 +30,15 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from ..formats.bag import CONFIG_KEY, CONFIG_RECORD, BagWriter, mcap_files, normalise_type, read_bag
-from ..formats.cdr import JointStateEncoder, MsgType, WrenchStampedEncoder
-from ..formats.interfaces import is_installed
 from ..core.conventions import BASE_FRAME, JOINT_NAMES, Topics
 from ..core.observer_pipeline import ObserverPipeline
 from ..core.observers import OBSERVERS as REGISTRY
 from ..core.observers import REFERENCE, make_observer, observer_entry
 from ..core.params import make_config
 from ..core.series import ArraySeries, JointStateSeries
+from ..formats.bag import CONFIG_KEY, CONFIG_RECORD, BagWriter, mcap_files, normalise_type, read_bag
+from ..formats.cdr import JointStateEncoder, MsgType, WrenchStampedEncoder
+from ..formats.interfaces import is_installed
 
 OBSERVERS = tuple(REGISTRY)
 #: Topics copied from the input bag when present (inputs and ground truth).
@@ -122,8 +122,8 @@ def estimate(bag, observer: str, *, calibration: str | None = None,
         ``{"prefix", "stamp_ns" (N,), "log_time_ns" (N,), "tau" (N, 7) [Nm], "wrench" (N, 6),
         "dt" [s], "notes": [str]}``.
     """
-    from ..core.resources import default_params_file
     from ..core.config_file import load_params_file
+    from ..core.resources import default_params_file
 
     entry = observer_entry(observer)  # ValueError naming the choices
     if isinstance(bag, (str, Path)):
