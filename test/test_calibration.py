@@ -107,7 +107,7 @@ def test_calibration_applies_friction_offset_armature_and_payload():
     cal = _example()
     model = RobotModel(calibration=cal)
     qd = np.linspace(-0.5, 0.5, 7)
-    expected = np.array([f.torque(v) for f, v in zip(cal.friction, qd)]) + cal.offset
+    expected = np.array([f.torque(v) for f, v in zip(cal.friction, qd, strict=True)]) + cal.offset
     assert np.allclose(model.friction(qd), expected)
     h = 1e-6
     numeric = (model.friction(qd + h) - model.friction(qd - h)) / (2 * h)

@@ -88,7 +88,7 @@ def test_same_seed_gives_identical_messages(seeded_bags):
     a, b = seeded_bags["a"], seeded_bags["b"]
     assert len(a) > 9 * 1500
     assert len(a) == len(b)
-    for ma, mb in zip(a, b):
+    for ma, mb in zip(a, b, strict=True):
         assert ma == mb
 
 
@@ -97,7 +97,7 @@ def test_different_seed_gives_different_measurements(seeded_bags):
     assert [m[:2] for m in a] == [m[:2] for m in c]  # same topics and stamps ...
     js_a = [m[4] for m in a if m[0] == "/joint_states"]
     js_c = [m[4] for m in c if m[0] == "/joint_states"]
-    differing = sum(x != y for x, y in zip(js_a, js_c))
+    differing = sum(x != y for x, y in zip(js_a, js_c, strict=True))
     assert differing >= 0.99 * len(js_a)  # ... but other noise on every sample
 
 

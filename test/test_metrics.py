@@ -141,7 +141,7 @@ def test_detect_holds_finds_flat_tops_and_ignores_short_ones():
     holds = metrics.detect_holds(t, wrench, min_duration=1.5)
 
     assert [h.kind for h in holds] == ["push", "twist"]
-    for hold, (onset, hold_s, w) in zip(holds, [PUSH, TWIST]):
+    for hold, (onset, hold_s, w) in zip(holds, [PUSH, TWIST], strict=True):
         assert abs(hold.t_start - (onset + 0.5)) < 0.1
         assert abs(hold.t_end - (onset + 0.5 + hold_s)) < 0.1
         assert hold.t_end - hold.t_start > hold_s - 0.2

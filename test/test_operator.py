@@ -380,7 +380,7 @@ def test_paper_scenario():
     # Events do not overlap: each flat top is one event's wrench, with rest between events.
     ends = [e.end for e in scenario.events]
     starts = [e.start for e in scenario.events]
-    assert all(b > a for a, b in zip(ends[:-1], starts[1:]))
+    assert all(b > a for a, b in zip(ends[:-1], starts[1:], strict=True))
     assert scenario.events[-1].end < scenario.duration
 
 

@@ -193,7 +193,7 @@ def test_best_effort_streams_are_taken_in_batches_with_their_reception_times(
     assert not list(recorder.subscriptions)  # no executor-dispatched subscription for it
     t0 = time.time_ns()
     n = 0
-    for burst in range(BURSTS):  # faster than the take period: several per take
+    for _burst in range(BURSTS):  # faster than the take period: several per take
         for _ in range(BURST):
             pub.publish(Float64MultiArray(data=[float(n)]))
             n += 1

@@ -58,7 +58,7 @@ def states():
     rng = np.random.default_rng(2024)
     q = rng.uniform(Q_MIN, Q_MAX, (N_CONFIGS, N_JOINTS))
     qd = rng.uniform(-QD_MAX, QD_MAX, (N_CONFIGS, N_JOINTS))
-    return list(zip(q, qd))
+    return list(zip(q, qd, strict=True))
 
 
 def _mujoco_state(m: mujoco.MjModel, q, qd=None) -> mujoco.MjData:

@@ -50,7 +50,7 @@ def test_joint_state_gate_maps_by_name_and_refuses_with_a_reason():
     np.testing.assert_array_equal(out[0], q)
     perm = [3, 0, 6, 1, 5, 2, 4]
     out = gate.check([names[i] for i in perm], q[perm], qd[perm], tau[perm], NS)
-    for got, want in zip(out, (q, qd, tau)):
+    for got, want in zip(out, (q, qd, tau), strict=True):
         np.testing.assert_array_equal(got, want)
     assert gate.check(names, q, qd, tau, NS) is None and "not after" in gate.last_reason
     assert gate.check(names, q[:6], qd, tau, 2 * NS) is None and "6 positions" in gate.last_reason

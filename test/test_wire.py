@@ -145,7 +145,7 @@ def rclpy_joint_state(data: bytes) -> cdr.JointStateMsg:
 
 def _same_joint_state(a: cdr.JointStateMsg, b: cdr.JointStateMsg) -> None:
     assert a.stamp_ns == b.stamp_ns and a.frame_id == b.frame_id and a.names == b.names
-    for x, y in zip(a[3:], b[3:]):
+    for x, y in zip(a[3:], b[3:], strict=True):
         np.testing.assert_array_equal(x, y)
 
 
@@ -241,13 +241,13 @@ def test_encoders_byte_exact_against_mcap_ros2_serializer(rng, encoders):
 
     h = rng.standard_normal(6)
     frame = {"stamp": time_dict(STAMP_NS), "frame_id": BASE_FRAME}
-    vec = lambda v: dict(zip("xyz", v.tolist()))
+    vec = lambda v: dict(zip("xyz", v.tolist(), strict=True))
     wrench = {"header": frame, "wrench": {"force": vec(h[:3]), "torque": vec(h[3:])}}
     assert encoders["wrench"].encode(STAMP_NS, h[:3], h[3:]) == mcap_ros2_encode(
         MsgType.WRENCH_STAMPED, wrench
     )
     pose = {"header": frame, "pose": {"position": vec(h[:3]),
-                                      "orientation": dict(zip("xyzw", [0.1, 0.2, 0.3, 0.9]))}}
+                                      "orientation": dict(zip("xyzw", [0.1, 0.2, 0.3, 0.9], strict=True))}}
     assert encoders["pose"].encode(STAMP_NS, h[:3], [0.1, 0.2, 0.3, 0.9]) == mcap_ros2_encode(
         MsgType.POSE_STAMPED, pose
     )

@@ -133,7 +133,7 @@ def interaction_metrics(bag, scenario, *, tip_below_tcp: float | None = None) ->
             c = np.abs(_aligned(truth_t.stamp_ns, truth_w.stamp_ns, truth_w.force)[:, 2]) > CONTACT_THRESHOLD_N
             if c.any():
                 rm = np.sqrt(np.nanmean((et[c] - tt[c]) ** 2, axis=0))
-                entry["tau_rmse"] = dict(zip(JOINT_NAMES, (float(v) for v in rm)))
+                entry["tau_rmse"] = dict(zip(JOINT_NAMES, (float(v) for v in rm), strict=True))
                 entry["tau_rmse_mean"] = float(np.mean(rm))
         out["observers"][prefix] = entry
     return out

@@ -166,7 +166,7 @@ def _wrench_errors(truth: WrenchSeries, est: WrenchSeries) -> dict | None:
     _, y, x = metrics.align_by_stamp(truth.stamp_ns, truth.wrench, est.stamp_ns, est.wrench)
     if x.shape[0] == 0:
         return None
-    return dict(zip(WRENCH_AXES, metrics.rmse(x, y)))
+    return dict(zip(WRENCH_AXES, metrics.rmse(x, y), strict=True))
 
 
 def _statistics(columns: np.ndarray, names) -> dict:
@@ -208,7 +208,7 @@ def _compliance(an: _Analysis, bag: Bag, fk, stiffness, settle_s, baseline_s, no
     t = t[index]
     an.compliance = metrics.compliance_during_holds(t, p, R, an.holds, stiffness, settle_s, baseline_s)
 
-    for h, c in zip(an.holds, an.compliance):
+    for h, c in zip(an.holds, an.compliance, strict=True):
         first = c["baseline_window"][0] if np.isfinite(c["baseline_window"][0]) else h.t_start
         last = (h.t_release if h.t_release is not None else h.t_end) + _TRACE_MARGIN_S
         window = np.flatnonzero((t >= first - _TRACE_MARGIN_S) & (t <= last))
@@ -366,7 +366,7 @@ def analyze_bag(
             "duration_s": (int(stamps.max()) - t0) * 1e-9,
             "samples": int(stamps.size),
             "observers": observers,
-            "holds": [_hold_entry(i + 1, h, c) for i, (h, c) in enumerate(zip(an.holds, an.compliance))],
+            "holds": [_hold_entry(i + 1, h, c) for i, (h, c) in enumerate(zip(an.holds, an.compliance, strict=True))],
             "stiffness": stiffness,
             "stiffness_source": stiffness_source,
             "notes": notes,
@@ -502,7 +502,7 @@ def _plot_compliance(an: _Analysis, path: Path) -> None:
             f"no ground-truth wrench ({Topics.TRUTH_WRENCH}): no holds"
         )
         _message_panel(axes[0], reason)
-    for k, (hold, comp) in enumerate(zip(an.holds, an.compliance)):
+    for k, (hold, comp) in enumerate(zip(an.holds, an.compliance, strict=True)):
         ax = axes[k]
         trace = an.traces[k] if k < len(an.traces) else None
         twist = hold.kind == "twist"
@@ -525,7 +525,9 @@ def _plot_compliance(an: _Analysis, path: Path) -> None:
         ax.grid(True, alpha=0.3)
     for ax in axes[max(1, n) :]:
         ax.set_axis_off()
-    drawn = [ax for ax, trace in zip(axes, an.traces) if trace is not None]
+    # The grid may have more axes than holds (the spare ones are switched off): pair only the
+    # axes that show a hold with its trace.
+    drawn = [ax for ax, trace in zip(axes, an.traces, strict=False) if trace is not None]
     if drawn:
         fig.legend(*drawn[0].get_legend_handles_labels(), loc="outside lower center", ncols=4, fontsize="small")
     fig.suptitle("Compliance during holds: measured TCP displacement vs the stiffness law")

@@ -349,7 +349,8 @@ def check_documents(root: str | Path = ".") -> list[str]:
         text, new, _ = _rewritten(path, root, cache)
         if new == text:
             continue
-        for (name, s0, e0), (_, s1, e1) in zip(_blocks_in(path, text), _blocks_in(path, new)):
+        for (name, s0, e0), (_, s1, e1) in zip(_blocks_in(path, text), _blocks_in(path, new),
+                                               strict=True):
             if text[s0:e0] != new[s1:e1]:
                 stale.append(f"{path.relative_to(root)}: block {name} differs from "
                              f"{BLOCKS[name].source}")

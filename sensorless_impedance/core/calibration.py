@@ -132,7 +132,7 @@ class Calibration:
             "version": VERSION,
             "joints": list(JOINT_NAMES),
             "friction": {n: {"model": f.model, **{k: float(v) for k, v in f.params.items()}}
-                         for n, f in zip(JOINT_NAMES, self.friction)},
+                         for n, f in zip(JOINT_NAMES, self.friction, strict=True)},
             "offset": [float(v) for v in self.offset],
             "armature": None if self.armature is None else [float(v) for v in self.armature],
             "payload": None if self.payload is None else {
@@ -140,7 +140,7 @@ class Calibration:
             "links": None if self.links is None else {
                 n: {"mass": float(l.mass), "com": [float(v) for v in l.com],
                     "inertia": [float(v) for v in l.inertia]}
-                for n, l in zip(JOINT_NAMES, self.links)},
+                for n, l in zip(JOINT_NAMES, self.links, strict=True)},
         }
         if self.fit:
             out["fit"] = _plain(self.fit)

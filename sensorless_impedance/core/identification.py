@@ -293,7 +293,7 @@ class _Problem:
 
     def unpack(self, shape: np.ndarray, beta_g: np.ndarray, beta_c: np.ndarray) -> dict:
         ng = len(self.gaz)
-        value = dict(zip(self.c_names, beta_c))
+        value = dict(zip(self.c_names, beta_c, strict=True))
         friction = []
         for j, kind in enumerate(self.friction):
             if kind == "gaz":
@@ -477,7 +477,7 @@ def calibrate(data: FitData, *, level: str = "auto", armature=0.0,
     # refitted as a scaled copy of its URDF parameters (physical for any positive scale).
     mode = ["full"] * N
     params = None
-    for attempt in range(N + 1):
+    for _attempt in range(N + 1):
         pb = _Problem(fit_set, Y["fit"], pi_nom, armature, level, friction, model, tuple(mode),
                       params)
         params = pb.fit()

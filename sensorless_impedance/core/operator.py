@@ -404,7 +404,8 @@ class ScriptedOperator:
         h = np.zeros(6)
         for k in np.flatnonzero(active.sum(axis=0) >= 2):
             self.wrench_into(float(t[k]), h)
-            for (what, unit, name, bound), part in zip(bounds.values(), (h[:3], h[3:])):
+            for (what, unit, name, bound), part in zip(bounds.values(), (h[:3], h[3:]),
+                                                       strict=True):
                 norm = math.hypot(*part)
                 if norm > bound:
                     on = np.flatnonzero(active[:, k])
@@ -462,7 +463,7 @@ class ScriptedOperator:
         events = self.scenario.events
         cuts = sorted({c for e in events for c in (e.start, *e.hold, e.end)})
         holds: list[HoldInterval] = []
-        for a, b in zip(cuts[:-1], cuts[1:]):
+        for a, b in zip(cuts[:-1], cuts[1:], strict=True):
             if b - a <= 1e-12:
                 continue
             ramping = any(

@@ -212,7 +212,7 @@ class JointStateEncoder:
                                    effort is not None))
         parts = [ENCAPSULATION, _pack_stamp(stamp_ns)]
         i = 0
-        for values, what in zip(arrays, ("position", "velocity", "effort")):
+        for values, what in zip(arrays, ("position", "velocity", "effort"), strict=True):
             if values is not None:
                 parts.append(segs[i])
                 parts.append(_f64_bytes(values, self.n, what))

@@ -112,8 +112,12 @@ class ControllerGains:
                         "retrying")
             self._request = None
             return
-        given = {n: parameter_value_to_python(v) for n, v in zip(CONTROLLER_NAMES, values)}
         try:
+            if len(values) != len(CONTROLLER_NAMES):
+                raise ValueError(f"{len(values)} values answered for the "
+                                 f"{len(CONTROLLER_NAMES)} parameters asked")
+            given = {n: parameter_value_to_python(v)
+                     for n, v in zip(CONTROLLER_NAMES, values, strict=True)}
             config = make_config("controller", given, where=self.controller_node)
         except ValueError as e:
             log.error(f"the parameters of {self.controller_node} are not usable: {e}")

@@ -142,7 +142,7 @@ def format_report(report: dict) -> str:
             row = t.get(cond, {}).get(prefix)
             if row is None:
                 continue
-            cells = [f"{_fmt(r)} / {_fmt(d, '.0f')}" for r, d in zip(row["rmse"], row["delay_ms"])]
+            cells = [f"{_fmt(r)} / {_fmt(d, '.0f')}" for r, d in zip(row["rmse"], row["delay_ms"], strict=True)]
             finite = [d for d in row["delay_ms"] if d is not None and math.isfinite(d)]
             worst = max(finite, key=abs) if finite else None
             lines.append(f"| {prefix} | {cond} | " + " | ".join(cells)
