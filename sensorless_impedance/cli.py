@@ -149,7 +149,8 @@ def _cmd_mismatch_report(args) -> int:
                              interaction=not args.no_interaction, figure=args.figure)
     print(format_report(report))
     print(report["calibration"]["table"])
-    print("wrote " + ", ".join(report["files"]) + (f" and updated {args.readme}" if args.readme else ""))
+    print("wrote " + ", ".join(report["files"])
+          + (f" and updated {args.readme}" if args.readme else ""))
     return 0
 
 
@@ -191,14 +192,16 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="command", required=True)
     e = sub.add_parser("experiment", help="run the simulated experiment and analyse it")
-    e.add_argument("--scenario", default="paper", help="scenario name (config/scenarios) or YAML file")
+    e.add_argument("--scenario", default="paper",
+                   help="scenario name (config/scenarios) or YAML file")
     e.add_argument("--duration", type=float, default=None, help="[s] (default: the scenario's)")
     e.add_argument("--seed", type=int, default=0, help="measurement-noise seed")
     e.add_argument("--q", default=None, metavar="Q",
                    help="start from these 7 joint positions [rad] instead of the scenario's, "
                         "e.g. with --scenario workspace")
     e.add_argument("--out", default="results", help="output folder (default: results)")
-    e.add_argument("--params-file", default=None, help="ROS params file (default: config/panda.yaml)")
+    e.add_argument("--params-file", default=None,
+                   help="ROS params file (default: config/panda.yaml)")
     e.add_argument("--wrench-source", default="ekf",
                    choices=["ekf", "ekf_commanded_torque", "momentum", "truth", "none"],
                    help="which wrench closes the impedance loop")
@@ -265,7 +268,8 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--calibration", default=None, help="calibration file (YAML) for its model")
     o.add_argument("--out", required=True, help="output bag directory (must not exist or be empty)")
     o.add_argument("--params-file", default=None,
-                   help="parameters where the bag has no run configuration (default config/panda.yaml)")
+                   help="parameters where the bag has no run configuration "
+                        "(default config/panda.yaml)")
     o.add_argument("--k-o", type=float, default=None, help="momentum observer gain [1/s]")
     o.set_defaults(func=_cmd_observe)
     c = sub.add_parser("calibrate", help="fit the observers' model on a free-motion bag")

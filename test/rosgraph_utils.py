@@ -132,7 +132,8 @@ class FaultyController(Node):
         self.commands = commands
         self.k = 0
         self.js = []
-        self._pub = self.create_publisher(Float64MultiArray, Topics.EFFORT_COMMAND, qos.LOCKSTEP_STREAM)
+        self._pub = self.create_publisher(Float64MultiArray, Topics.EFFORT_COMMAND,
+                                          qos.LOCKSTEP_STREAM)
         self.create_subscription(JointState, Topics.JOINT_STATES, self._on_js, qos.LOCKSTEP_STREAM)
 
     def _on_js(self, msg):

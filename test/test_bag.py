@@ -119,7 +119,8 @@ def recorded(tmp_path: Path, rng: np.random.Generator, encoders) -> dict:
                     publish_time_ns=ti + 7,
                 )
             bag.write(Topics.EFFORT_COMMAND, encoders["array"].encode(tau[k]), ti)
-            bag.write(Topics.CURRENT_POSE, encoders["pose"].encode(int(stamp[k]), p[k], quat[k]), ti)
+            bag.write(Topics.CURRENT_POSE, encoders["pose"].encode(int(stamp[k]), p[k], quat[k]),
+                      ti)
         counts = bag.counts
         types = bag.types
     return {

@@ -57,8 +57,10 @@ def _write(tmp_path, data) -> str:
     (lambda d: d.update(format="other"), "format: must be 'sensorless_impedance_calibration'"),
     (lambda d: d.update(version=2), "version: unsupported version 2"),
     (lambda d: d.update(joints=list(reversed(JOINT_NAMES))), "joints: must be"),
-    (lambda d: d["friction"]["panda_joint3"].update(p2=-1.0), "friction.panda_joint3.p2: must be > 0"),
-    (lambda d: d["friction"]["panda_joint3"].update(model="magic"), "friction.panda_joint3: needs 'model'"),
+    (lambda d: d["friction"]["panda_joint3"].update(p2=-1.0),
+     "friction.panda_joint3.p2: must be > 0"),
+    (lambda d: d["friction"]["panda_joint3"].update(model="magic"),
+     "friction.panda_joint3: needs 'model'"),
     (lambda d: d["friction"].pop("panda_joint5"), "friction: missing key 'panda_joint5'"),
     (lambda d: d.update(offset=[0.0] * 6), "offset: must be a list of 7 finite numbers"),
     (lambda d: d.update(armature=[-0.1] * 7), "armature: every value must be >= 0"),
@@ -66,7 +68,8 @@ def _write(tmp_path, data) -> str:
     (lambda d: d["payload"].update(com=[3.0, 0.0, 0.0]), "payload.com: is 3.000 m from the flange"),
     (lambda d: d["links"]["panda_joint2"].update(inertia=[0.01, 0.0, 0.01, 0.0, 0.0, 0.05]),
      "links.panda_joint2: not physically consistent: principal moments"),
-    (lambda d: d["links"]["panda_joint2"].update(mass=-1.0), "links.panda_joint2: not physically consistent: mass"),
+    (lambda d: d["links"]["panda_joint2"].update(mass=-1.0),
+     "links.panda_joint2: not physically consistent: mass"),
 ])
 def test_bad_file_gives_a_clear_error(tmp_path, edit, message):
     data = _example().to_dict()
@@ -120,7 +123,8 @@ def test_calibration_applies_friction_offset_armature_and_payload():
     frame = links_only.model.getFrameId("panda_link8")
     pin.framesForwardKinematics(links_only.model, links_only.data, q)
     oMf = links_only.data.oMf[frame]
-    J = pin.computeFrameJacobian(links_only.model, links_only.data, q, frame, pin.LOCAL_WORLD_ALIGNED)
+    J = pin.computeFrameJacobian(links_only.model, links_only.data, q, frame,
+                                 pin.LOCAL_WORLD_ALIGNED)
     r = oMf.rotation @ np.array(cal.payload.com)  # com offset from the flange, base axes
     J_point = J[:3] - pin.skew(r) @ J[3:]
     extra = J_point.T @ np.array([0.0, 0.0, 0.5 * 9.81])

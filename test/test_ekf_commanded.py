@@ -21,14 +21,16 @@ def _numeric_jacobian(ekf, x, u, eps=1e-6):
     for i in range(NX):
         d = np.zeros(NX)
         d[i] = eps
-        F[:, i] = (ekf.transition(x + d, u, False)[0] - ekf.transition(x - d, u, False)[0]) / (2 * eps)
+        F[:, i] = ((ekf.transition(x + d, u, False)[0] - ekf.transition(x - d, u, False)[0])
+                   / (2 * eps))
     return F
 
 
 def _calibrated_model():
     cal = nominal_calibration(1.3)
     friction = list(cal.friction)
-    friction[2] = JointFriction("coulomb_viscous", {"coulomb": 0.7, "viscous": 0.3, "smoothing": 0.05})
+    friction[2] = JointFriction("coulomb_viscous",
+                                {"coulomb": 0.7, "viscous": 0.3, "smoothing": 0.05})
     return RobotModel(calibration=type(cal)(tuple(friction), np.full(7, 0.2), np.full(7, 0.05)))
 
 
@@ -53,7 +55,8 @@ def test_transition_is_semi_implicit_euler_of_the_dynamics():
     model = RobotModel()
     ekf = CommandedTorqueEKF(model, make_config("ekf_commanded"), DT)
     rng = np.random.default_rng(1)
-    qd, q, tau_ext, u = rng.normal(0, 0.3, 7), Q_READY.copy(), rng.normal(0, 1, 7), rng.normal(0, 5, 7)
+    qd, q, tau_ext, u = (rng.normal(0, 0.3, 7), Q_READY.copy(), rng.normal(0, 1, 7),
+                         rng.normal(0, 5, 7))
     xn, _ = ekf.transition(np.concatenate([qd, q, tau_ext]), u)
     B = model.mass_matrix(q)
     qdd = np.linalg.solve(B, u - model.nonlinear_effects(q, qd) - model.friction(qd) + tau_ext)

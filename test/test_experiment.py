@@ -200,7 +200,8 @@ def test_metadata_yaml_counts_match_the_mcap_file(cli_run):
     with open(_mcap_file(out / "bag"), "rb") as f:
         summary = make_reader(f).get_summary()
     mcap_types = {ch.topic: summary.schemas[ch.schema_id].name for ch in summary.channels.values()}
-    info = yaml.safe_load((out / "bag" / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    info = yaml.safe_load((out / "bag" / "metadata.yaml").read_text())[
+        "rosbag2_bagfile_information"]
     listed = {e["topic_metadata"]["name"]: e for e in info["topics_with_message_count"]}
     assert set(listed) == set(counts)
     for topic, entry in listed.items():
@@ -301,7 +302,8 @@ def test_cli_experiment_starts_from_the_given_configuration(tmp_path, capsys):
     assert run["initial_configuration"] == q and run["regular_workspace"] is True
     assert "outside the regular workspace" not in capsys.readouterr().out
     stretched = [0.0, 0.0, 0.0, -0.08, 0.0, 0.1, 0.0]  # elbow straight: singular, near a limit
-    assert cli.main(args + ["--out", str(tmp_path / "s"), "--q", ",".join(map(str, stretched))]) == 0
+    assert cli.main(args + ["--out", str(tmp_path / "s"),
+                            "--q", ",".join(map(str, stretched))]) == 0
     assert "outside the regular workspace" in capsys.readouterr().out
     bad = [0.0, 0.0, 0.0, 0.5, 0.0, 1.0, 0.0]  # joint 4 above its -0.0698 rad limit
     assert cli.main(args + ["--out", str(tmp_path / "b"), "--q", " ".join(map(str, bad))]) == 2
@@ -354,7 +356,8 @@ def test_cli_wrong_length_gain_vector_exits_2(tmp_path, capsys):
     "group, name, value, expected",
     [
         ("controller", "kp", BAD_KP, "controller: kp: expected 7 values, got 6"),
-        ("controller", "stiffness", [2000.0] * 5, "controller: stiffness: expected 6 values, got 5"),
+        ("controller", "stiffness", [2000.0] * 5,
+         "controller: stiffness: expected 6 values, got 5"),
         ("controller", "kd", 30.0, "controller: kd: expected a list of 7 numbers"),
         ("ekf", "process_noise_tau_ext", [1e-3] * 8,
          "ekf: process_noise_tau_ext: expected 7 values, got 8"),

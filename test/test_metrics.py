@@ -1,4 +1,5 @@
-"""Tests of core.metrics and of analysis.analyze_bag on synthetic recordings (no bag file, no ROS)."""
+"""Tests of core.metrics and of analysis.analyze_bag on synthetic recordings (no bag file, no
+ROS)."""
 
 from __future__ import annotations
 
@@ -33,7 +34,9 @@ def _rotvec_to_R(v) -> np.ndarray:
 def _smooth_random(rng, n: int, k: int = 1) -> np.ndarray:
     """(n, k) band-limited noise: white noise through a 60-sample Hann window, unit std."""
     window = np.hanning(60)
-    x = np.column_stack([np.convolve(rng.standard_normal(n + 200), window, mode="same")[100:-100] for _ in range(k)])
+    x = np.column_stack(
+        [np.convolve(rng.standard_normal(n + 200), window, mode="same")[100:-100] for _ in range(k)]
+    )
     return x / x.std(axis=0)
 
 
@@ -62,7 +65,9 @@ BLIP = (0.3, 0.6, [5.0, 0, 0, 0, 0, 0])  # flat top shorter than min_duration
 # --------------------------------------------------------------------------------------------------
 def test_rmse_nrmse_peak_on_known_signals():
     t = np.arange(0, 10, DT)
-    truth = np.column_stack([np.sin(2 * np.pi * t), 3 * np.sin(2 * np.pi * 0.5 * t), np.full(t.size, 2.0)])
+    truth = np.column_stack(
+        [np.sin(2 * np.pi * t), 3 * np.sin(2 * np.pi * 0.5 * t), np.full(t.size, 2.0)]
+    )
     alternating = np.where(np.arange(t.size) % 2 == 0, 0.3, -0.3)
     est = truth + np.column_stack([np.full(t.size, 0.1), alternating, np.full(t.size, 0.2)])
 
@@ -196,14 +201,18 @@ def test_compliance_baseline_is_taken_before_the_ramp():
     stiffness = np.full(6, 1000.0)
     p, R = _pose_trace(t, wrench, stiffness, 1.0, np.random.default_rng(4))
     holds = metrics.detect_holds(t, wrench)
-    late = [metrics.Hold(h.t_start, h.t_end, h.wrench, h.kind, h.t_start, h.t_release) for h in holds]
+    late = [
+        metrics.Hold(h.t_start, h.t_end, h.wrench, h.kind, h.t_start, h.t_release) for h in holds
+    ]
     assert abs(metrics.compliance_during_holds(t, p, R, holds, stiffness)[0]["ratio"] - 1) < 0.01
     assert metrics.compliance_during_holds(t, p, R, late, stiffness)[0]["ratio"] < 0.8
 
 
 def test_so3_log_inverts_the_exponential():
     rng = np.random.default_rng(5)
-    for v in [np.zeros(3), [1e-9, 0, 0], [0, 0, 0.3], *rng.normal(size=(5, 3)), [0, np.pi - 1e-6, 0]]:
+    for v in [
+        np.zeros(3), [1e-9, 0, 0], [0, 0, 0.3], *rng.normal(size=(5, 3)), [0, np.pi - 1e-6, 0]
+    ]:
         v = np.asarray(v, dtype=float)
         if np.linalg.norm(v) > np.pi:
             v = v / np.linalg.norm(v) * 2.5
@@ -222,13 +231,33 @@ def test_so3_log_inverts_the_exponential():
         (lambda: metrics.delay_ms(np.zeros(10), np.zeros(11), DT), "est"),
         (lambda: metrics.delay_ms(np.zeros(10), np.zeros(10), 0.0), "dt"),
         (lambda: metrics.align_by_stamp(np.arange(3), np.zeros(4), np.arange(3), np.zeros(3)), "a"),
-        (lambda: metrics.align_by_stamp(np.arange(3), np.zeros(3), np.zeros((3, 1)), np.zeros(3)), "stamp_b"),
+        (
+            lambda: metrics.align_by_stamp(
+                np.arange(3), np.zeros(3), np.zeros((3, 1)), np.zeros(3)
+            ),
+            "stamp_b",
+        ),
         (lambda: metrics.detect_holds(np.arange(10.0), np.zeros((10, 5))), "wrench"),
         (lambda: metrics.detect_holds(np.zeros((10, 1)), np.zeros((10, 6))), "t"),
         (lambda: metrics.estimate_statistics(np.zeros((0, 3))), "est"),
-        (lambda: metrics.compliance_during_holds(np.arange(4.0), np.zeros((4, 3)), np.zeros((4, 3)), [], np.ones(6)), "tcp_R"),
-        (lambda: metrics.compliance_during_holds(np.arange(4.0), np.zeros((3, 3)), np.zeros((4, 3, 3)), [], np.ones(6)), "tcp_p"),
-        (lambda: metrics.compliance_during_holds(np.arange(4.0), np.zeros((4, 3)), np.zeros((4, 3, 3)), [], np.ones(3)), "stiffness6"),
+        (
+            lambda: metrics.compliance_during_holds(
+                np.arange(4.0), np.zeros((4, 3)), np.zeros((4, 3)), [], np.ones(6)
+            ),
+            "tcp_R",
+        ),
+        (
+            lambda: metrics.compliance_during_holds(
+                np.arange(4.0), np.zeros((3, 3)), np.zeros((4, 3, 3)), [], np.ones(6)
+            ),
+            "tcp_p",
+        ),
+        (
+            lambda: metrics.compliance_during_holds(
+                np.arange(4.0), np.zeros((4, 3)), np.zeros((4, 3, 3)), [], np.ones(3)
+            ),
+            "stiffness6",
+        ),
     ],
 )
 def test_shape_errors_name_the_argument(call, name):
@@ -240,16 +269,22 @@ def test_shape_errors_name_the_argument(call, name):
 # analyze_bag on synthetic recordings
 # --------------------------------------------------------------------------------------------------
 STIFFNESS = np.array([1000.0, 1000.0, 1000.0, 50.0, 50.0, 50.0])
-CONFIG_YAML = "controller:\n  stiffness: [1000.0, 1000.0, 1000.0, 50.0, 50.0, 50.0]\n  damping_ratio: 0.7\n"
+CONFIG_YAML = (
+    "controller:\n  stiffness: [1000.0, 1000.0, 1000.0, 50.0, 50.0, 50.0]\n  damping_ratio: 0.7\n"
+)
 
 
 def _joint_series(stamp, names, effort, position=None) -> JointStateSeries:
     zeros = np.zeros((stamp.size, len(names)))
-    return JointStateSeries(stamp, stamp.copy(), tuple(names), zeros if position is None else position, zeros, effort)
+    return JointStateSeries(
+        stamp, stamp.copy(), tuple(names), zeros if position is None else position, zeros, effort
+    )
 
 
 def _wrench_series(stamp, wrench) -> WrenchSeries:
-    return WrenchSeries(stamp, stamp.copy(), "panda_link0", wrench[:, :3].copy(), wrench[:, 3:].copy())
+    return WrenchSeries(
+        stamp, stamp.copy(), "panda_link0", wrench[:, :3].copy(), wrench[:, 3:].copy()
+    )
 
 
 def _fk(q):
@@ -259,7 +294,9 @@ def _fk(q):
 
 def _truth_torques(t):
     j = np.arange(7)[None, :]
-    return (1 + 0.5 * j) * np.sin(2 * np.pi * (0.3 + 0.1 * j) * t[:, None] + j) + 0.5 * np.sin(2 * np.pi * 1.7 * t[:, None] + 2 * j)
+    return (1 + 0.5 * j) * np.sin(2 * np.pi * (0.3 + 0.1 * j) * t[:, None] + j) + 0.5 * np.sin(
+        2 * np.pi * 1.7 * t[:, None] + 2 * j
+    )
 
 
 def _synthetic_bag(seed=0, truth=True, config=True, reorder_ekf=False) -> Bag:
@@ -276,18 +313,26 @@ def _synthetic_bag(seed=0, truth=True, config=True, reorder_ekf=False) -> Bag:
         order = [3, 6, 0, 5, 1, 4, 2]
         ekf, ekf_names = ekf[:, order], [names[i] for i in order]
 
-    # Measured joint positions whose stand-in FK yields exactly K^-1 wrench from a fixed pose (+ noise),
-    # published in reversed name order to exercise the name mapping of /joint_states too.
+    # Measured joint positions whose stand-in FK yields exactly K^-1 wrench from a fixed pose
+    # (+ noise), published in reversed name order to exercise the name mapping of /joint_states too.
     q = np.zeros((t.size, 7))
-    q[:, :3] = np.array([0.4, 0.0, 0.5]) + wrench[:, :3] / STIFFNESS[:3] + 1e-5 * rng.standard_normal((t.size, 3))
+    q[:, :3] = (
+        np.array([0.4, 0.0, 0.5])
+        + wrench[:, :3] / STIFFNESS[:3]
+        + 1e-5 * rng.standard_normal((t.size, 3))
+    )
     q[:, 3:6] = wrench[:, 3:] / STIFFNESS[3:]
 
     topics = {
         Topics.JOINT_STATES: _joint_series(stamp, names[::-1], np.zeros((t.size, 7)), q[:, ::-1]),
         Topics.estimate_torques("ekf_observer"): _joint_series(stamp, ekf_names, ekf),
         Topics.estimate_torques("momentum_observer"): _joint_series(stamp, names, momentum),
-        Topics.estimate_wrench("ekf_observer"): _wrench_series(stamp, wrench + 0.05 * rng.standard_normal(wrench.shape)),
-        Topics.estimate_wrench("momentum_observer"): _wrench_series(stamp, wrench + 0.5 * rng.standard_normal(wrench.shape)),
+        Topics.estimate_wrench("ekf_observer"): _wrench_series(
+            stamp, wrench + 0.05 * rng.standard_normal(wrench.shape)
+        ),
+        Topics.estimate_wrench("momentum_observer"): _wrench_series(
+            stamp, wrench + 0.5 * rng.standard_normal(wrench.shape)
+        ),
     }
     if truth:
         topics[Topics.TRUTH_TORQUES] = _joint_series(stamp, names, _truth_torques(t))
@@ -371,6 +416,9 @@ def test_analyze_bag_writes_metrics_and_figures(tmp_path, truth):
 
 def test_format_table_lists_observers_joints_and_holds(result):
     table = analysis.format_table(result)
-    for text in ("ekf_observer", "momentum_observer", "panda_joint7", "wrench RMSE", "holds: 2", "push", "twist"):
+    for text in (
+        "ekf_observer", "momentum_observer", "panda_joint7", "wrench RMSE", "holds: 2", "push",
+        "twist",
+    ):
         assert text in table
     assert "nan" not in table.lower()

@@ -63,7 +63,8 @@ def _metrics(scale: float) -> dict:
 def report():
     runs = {"matched": _metrics(1.0), "mismatched": _metrics(20.0), "calibrated": _metrics(2.5)}
     cal = {"level": "inertial", "friction_choice": ["gaz"] * 7,
-           "held_out_rmse_before": [1.0] * 7, "held_out_rmse_after": [0.4, 0.6, 0.4, 0.5, 0.4, 0.4, 0.4]}
+           "held_out_rmse_before": [1.0] * 7,
+           "held_out_rmse_after": [0.4, 0.6, 0.4, 0.5, 0.4, 0.4, 0.4]}
     return build_report(runs, cal, None, {"payload_mass": 2.0})
 
 

@@ -58,8 +58,9 @@ def test_replay_reproduces_the_online_estimates(run, tmp_path, observer, prefix)
     result = observe_bag(bag, observer, out)
     assert result["prefix"] == prefix and result["samples"] == N_STEPS
     back = read_bag(out)
-    for topic in (Topics.JOINT_STATES, Topics.EFFORT_COMMAND, Topics.REFERENCE, Topics.TRUTH_TORQUES,
-                  Topics.TRUTH_WRENCH, Topics.estimate_torques(prefix), Topics.estimate_wrench(prefix)):
+    for topic in (Topics.JOINT_STATES, Topics.EFFORT_COMMAND, Topics.REFERENCE,
+                  Topics.TRUTH_TORQUES, Topics.TRUTH_WRENCH, Topics.estimate_torques(prefix),
+                  Topics.estimate_wrench(prefix)):
         assert back.counts[topic] == N_STEPS, topic
     assert not any(t.startswith("/momentum_observer_ko") for t in back.types)  # inputs only
     est = back.topics[Topics.estimate_torques(prefix)]

@@ -34,7 +34,8 @@ def _with(path, value):
 
 @pytest.mark.parametrize("path, value, message", [
     (("joint_trajectory", "kind"), "chirp", "joint_trajectory.kind: unknown kind 'chirp'"),
-    (("joint_trajectory", "amplitude"), [0.3] * 6, "joint_trajectory.amplitude: must be a list of 7"),
+    (("joint_trajectory", "amplitude"), [0.3] * 6,
+     "joint_trajectory.amplitude: must be a list of 7"),
     (("joint_trajectory", "amplitude"), [0.3, 1.2, 0.3, 0.3, 0.3, 0.3, 0.3],
      "joint 2 would reach"),
     (("joint_trajectory", "frequencies"), [3.0], "above 0.5 x its velocity limit"),
@@ -52,7 +53,8 @@ def test_bad_reference_gives_a_clear_error(path, value, message):
 
 
 @pytest.mark.parametrize("moves, message", [
-    ([{"translation": [0, 0, -0.01], "start": 1.0}], "equilibrium_moves[0]: missing field 'duration'"),
+    ([{"translation": [0, 0, -0.01], "start": 1.0}],
+     "equilibrium_moves[0]: missing field 'duration'"),
     ([{"translation": [0, 0, -0.5], "start": 1.0, "duration": 1.0}], "more than the 0.3 m"),
     ([{"translation": [0, 0, -0.01], "start": 1.0, "duration": 2.0},
       {"translation": [0, 0, 0.0], "start": 2.0, "duration": 1.0}], "before the previous one ends"),

@@ -24,8 +24,8 @@ def test_frames_of_a_run(tmp_path):
         render.gl_context(64, 48)[0].free()
     except render.RenderUnavailable as e:
         # What the user sees then: the reason, and nothing written.
-        out = render.render_run(make_config("plant"), np.array([0, 10**9]), np.tile(Q_READY, (2, 1)),
-                                tmp_path / "frames")
+        out = render.render_run(make_config("plant"), np.array([0, 10**9]),
+                                np.tile(Q_READY, (2, 1)), tmp_path / "frames")
         assert out["frames"] == [] and "no OpenGL context" in out["message"]
         pytest.skip(f"no offscreen OpenGL here: {e}")
     from PIL import Image

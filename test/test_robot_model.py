@@ -257,8 +257,8 @@ def test_armature_adds_to_the_diagonal_of_b(model, mj_model, states):
         B = _mujoco_mass(mj_model, _mujoco_state(mj_model, q))
         np.testing.assert_allclose(_mujoco_mass(plant_arm, _mujoco_state(plant_arm, q)),
                                    B + np.diag(armature), rtol=0, atol=1e-12)
-        np.testing.assert_allclose(model_arm.mass_matrix(q), model.mass_matrix(q) + np.diag(armature),
-                                   rtol=0, atol=1e-12)
+        np.testing.assert_allclose(model_arm.mass_matrix(q),
+                                   model.mass_matrix(q) + np.diag(armature), rtol=0, atol=1e-12)
 
 
 def test_payload_adds_a_point_mass_at_the_tcp(model, mj_model, states):

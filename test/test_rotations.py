@@ -1,4 +1,5 @@
-"""Tests of core.rotations: XYZ Euler angles, S_omega and its derivative, SO(3) log/exp, quaternions.
+"""Tests of core.rotations: XYZ Euler angles, S_omega and its derivative, SO(3) log/exp,
+quaternions.
 
 Oracles independent of the module: Rodrigues' formula written here, central finite differences
 of the module's own maps (omega from R_dot R^T), and the closed-form quaternion of an axis-angle.

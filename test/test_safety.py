@@ -215,7 +215,8 @@ def test_pid_stability_check_passes_the_defaults_and_names_an_unstable_joint():
     bad_kd = kd.copy()
     bad_kd[6] = PAPER_KD7
     check_pid_stability(kp, bad_kd, ki, DT, required_lag=0)
-    with pytest.raises(ValueError, match=r"joint 7 \(panda_joint7\): kp 22000, kd 1496.1.* 1 sample late"):
+    with pytest.raises(ValueError,
+                       match=r"joint 7 \(panda_joint7\): kp 22000, kd 1496.1.* 1 sample late"):
         check_pid_stability(kp, bad_kd, ki, DT)
     # Past dt kd = 2 the loop fails even on time.
     bad_kd[6] = 2.5 / DT

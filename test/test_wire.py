@@ -103,7 +103,9 @@ def assert_equal_but_padding(ours: bytes, theirs: bytes, msg_type: str) -> None:
 
 def mcap_ros2_encode(msg_type: str, message: dict) -> bytes:
     """Encode with mcap_ros2's dynamic serializer, built from our schema text."""
-    return bytes(serialize_dynamic(msg_type, interfaces.ros2msg_schema(msg_type))[msg_type](message))
+    return bytes(
+        serialize_dynamic(msg_type, interfaces.ros2msg_schema(msg_type))[msg_type](message)
+    )
 
 
 def time_dict(stamp_ns: int) -> dict:
@@ -229,7 +231,9 @@ def test_encoders_byte_exact_against_mcap_ros2_serializer(rng, encoders):
     header = {"stamp": time_dict(STAMP_NS), "frame_id": ""}
     full = {"header": header, "name": list(JOINT_NAMES), "position": q.tolist(),
             "velocity": qd.tolist(), "effort": tau.tolist()}
-    assert encoders["js"].encode(STAMP_NS, q, qd, tau) == mcap_ros2_encode(MsgType.JOINT_STATE, full)
+    assert encoders["js"].encode(STAMP_NS, q, qd, tau) == mcap_ros2_encode(
+        MsgType.JOINT_STATE, full
+    )
     partial = {**full, "velocity": [], "effort": tau.tolist()}
     assert encoders["js"].encode(STAMP_NS, q, None, tau) == mcap_ros2_encode(
         MsgType.JOINT_STATE, partial
@@ -247,7 +251,8 @@ def test_encoders_byte_exact_against_mcap_ros2_serializer(rng, encoders):
         MsgType.WRENCH_STAMPED, wrench
     )
     pose = {"header": frame, "pose": {"position": vec(h[:3]),
-                                      "orientation": dict(zip("xyzw", [0.1, 0.2, 0.3, 0.9], strict=True))}}
+                                      "orientation": dict(zip("xyzw", [0.1, 0.2, 0.3, 0.9],
+                                                              strict=True))}}
     assert encoders["pose"].encode(STAMP_NS, h[:3], [0.1, 0.2, 0.3, 0.9]) == mcap_ros2_encode(
         MsgType.POSE_STAMPED, pose
     )

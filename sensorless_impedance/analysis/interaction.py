@@ -121,7 +121,8 @@ def interaction_metrics(bag, scenario, *, tip_below_tcp: float | None = None) ->
         entry = {
             "fz_error_mean_n": float(np.nanmean(err[settled, 2])) if settled.any() else math.nan,
             "wrench_rmse": {a: float(np.sqrt(np.nanmean(err[contact, i] ** 2))) if contact.any()
-                            else math.nan for i, a in enumerate(("fx", "fy", "fz", "tx", "ty", "tz"))},
+                            else math.nan
+                            for i, a in enumerate(("fx", "fy", "fz", "tx", "ty", "tz"))},
         }
         tau_topic = Topics.estimate_torques(prefix)
         if isinstance(truth_t, JointStateSeries) and tau_topic in bag.topics:
@@ -130,7 +131,8 @@ def interaction_metrics(bag, scenario, *, tip_below_tcp: float | None = None) ->
             idx_e = [list(est_t.names).index(n) for n in JOINT_NAMES]
             et = _aligned(truth_t.stamp_ns, est_t.stamp_ns, np.asarray(est_t.effort)[:, idx_e])
             tt = np.asarray(truth_t.effort)[:, idx_t]
-            c = np.abs(_aligned(truth_t.stamp_ns, truth_w.stamp_ns, truth_w.force)[:, 2]) > CONTACT_THRESHOLD_N
+            c = (np.abs(_aligned(truth_t.stamp_ns, truth_w.stamp_ns, truth_w.force)[:, 2])
+                 > CONTACT_THRESHOLD_N)
             if c.any():
                 rm = np.sqrt(np.nanmean((et[c] - tt[c]) ** 2, axis=0))
                 entry["tau_rmse"] = dict(zip(JOINT_NAMES, (float(v) for v in rm), strict=True))
@@ -141,14 +143,16 @@ def interaction_metrics(bag, scenario, *, tip_below_tcp: float | None = None) ->
 
 def format_interaction(m: dict) -> str:
     lines = [
-        f"interaction: table top {m['table_height']:.4f} m, TCP at touch {m['tcp_at_touch_z']:.4f} m, "
+        f"interaction: table top {m['table_height']:.4f} m, "
+        f"TCP at touch {m['tcp_at_touch_z']:.4f} m, "
         f"equilibrium {m['equilibrium_z']:.4f} m -> commanded penetration "
         f"{m['commanded_penetration_mm']:.1f} mm",
         f"  contact force: expected K_z p = {m['stiffness_z']:g} N/m x "
         f"{m['commanded_penetration_mm'] / 1e3:.4f} m = {m['expected_force_n']:.2f} N; achieved "
         f"(truth fz, {m['settled_window'][0]:.1f}-{m['settled_window'][1]:.1f} s) "
         f"{m['achieved_force_n']:.2f} +- {m['achieved_force_std_n']:.2f} N (ratio "
-        f"{m['force_ratio']:.3f}); impedance spring K_z (z_tcp - z_eq) = {m['spring_force_n']:.2f} N",
+        f"{m['force_ratio']:.3f}); impedance spring K_z (z_tcp - z_eq) = "
+        f"{m['spring_force_n']:.2f} N",
         f"  {'observer':<34}{'fz bias [N]':>12}{'fz RMSE [N]':>12}{'fx,fy RMSE [N]':>16}"
         f"{'tau RMSE [Nm]':>15}   (during {m['contact_s']:.1f} s of contact)",
     ]

@@ -6,8 +6,9 @@ figures named in :data:`FIGURES`; :func:`format_table` renders the dict as plain
 
 Observers are found by their topics ``/<prefix>/external_joint_torques`` (any prefix but
 ``panda_sim``, which is the simulator's ground truth). Signs follow
-:mod:`sensorless_impedance.core.conventions`: every torque is ``tau_ext``, the torque the environment
-applies to the joints, and every wrench the one the environment applies at the TCP, base frame.
+:mod:`sensorless_impedance.core.conventions`: every torque is ``tau_ext``, the torque the
+environment applies to the joints, and every wrench the one the environment applies at the TCP,
+base frame.
 Times in the result are seconds from the first sample of the reference series (``t0_ns``): the
 ground-truth torques when present, else ``/joint_states``, else the first observer. ``null`` in the
 JSON marks an undefined value (e.g. the nRMSE of a joint whose true torque is constant).
@@ -61,9 +62,9 @@ def discover_observers(topics) -> list[str]:
 def stiffness_from_metadata(metadata: dict) -> tuple[np.ndarray, str]:
     """The impedance stiffness (6,) of a run and where it came from.
 
-    Reads ``controller.stiffness`` of the YAML text ``metadata["sensorless_impedance"]["config_yaml"]``;
-    falls back to :data:`DEFAULT_STIFFNESS` when it is absent or not 6 positive numbers, and says why
-    in the returned source string.
+    Reads ``controller.stiffness`` of the YAML text
+    ``metadata["sensorless_impedance"]["config_yaml"]``; falls back to :data:`DEFAULT_STIFFNESS`
+    when it is absent or not 6 positive numbers, and says why in the returned source string.
     """
     config = (metadata or {}).get(_METADATA_NAME, {}).get("config_yaml")
     if config is None:
@@ -71,7 +72,9 @@ def stiffness_from_metadata(metadata: dict) -> tuple[np.ndarray, str]:
     try:
         config = yaml.safe_load(config) if isinstance(config, str) else config
     except yaml.YAMLError as exc:
-        return np.array(DEFAULT_STIFFNESS), f"default (config_yaml does not parse: {exc.__class__.__name__})"
+        return np.array(DEFAULT_STIFFNESS), (
+            f"default (config_yaml does not parse: {exc.__class__.__name__})"
+        )
     value = config.get("controller", {}).get("stiffness") if isinstance(config, dict) else None
     if not isinstance(value, dict) and value is not None:
         try:
@@ -80,7 +83,9 @@ def stiffness_from_metadata(metadata: dict) -> tuple[np.ndarray, str]:
             stiffness = np.empty(0)
         if stiffness.shape == (6,) and np.all(np.isfinite(stiffness)) and np.all(stiffness > 0):
             return stiffness, "config: controller.stiffness"
-        return np.array(DEFAULT_STIFFNESS), f"default (controller.stiffness is not 6 positive numbers: {value!r})"
+        return np.array(DEFAULT_STIFFNESS), (
+            f"default (controller.stiffness is not 6 positive numbers: {value!r})"
+        )
     return np.array(DEFAULT_STIFFNESS), "default (config has no controller.stiffness)"
 
 
@@ -100,12 +105,16 @@ def _seconds(stamp_ns, t0_ns: int) -> np.ndarray:
 
 
 def _uniform(stamp_ns: np.ndarray, *signals: np.ndarray) -> tuple[float, list[np.ndarray], bool]:
-    """Period [s] and the signals on a uniform grid (resampled linearly only where stamps have gaps)."""
+    """Period [s] and the signals on a uniform grid (resampled linearly only where stamps have
+    gaps)."""
     period_ns = int(np.median(np.diff(stamp_ns)))
     if np.all(np.diff(stamp_ns) == period_ns):
         return period_ns * 1e-9, list(signals), False
     grid = np.arange(stamp_ns[0], stamp_ns[-1] + 1, period_ns)
-    resampled = [np.column_stack([np.interp(grid, stamp_ns, s[:, j]) for j in range(s.shape[1])]) for s in signals]
+    resampled = [
+        np.column_stack([np.interp(grid, stamp_ns, s[:, j]) for j in range(s.shape[1])])
+        for s in signals
+    ]
     return period_ns * 1e-9, resampled, True
 
 
@@ -124,7 +133,8 @@ class _Analysis:
     joints: list
     holds: list = field(default_factory=list)
     compliance: list = field(default_factory=list)
-    traces: list = field(default_factory=list)  # per hold: (t [s], displacement along u [mm or mrad]) or None
+    # per hold: (t [s], displacement along u [mm or mrad]) or None
+    traces: list = field(default_factory=list)
     result: dict = field(default_factory=dict)
 
 
@@ -139,7 +149,9 @@ def _errors(truth: JointStateSeries, est: JointStateSeries, max_lag_s: float) ->
     stamp, y, x = _align_efforts(truth, est, joints)
     out["aligned_samples"] = int(stamp.size)
     if stamp.size < 3 or not joints:
-        out["error"] = "fewer than 3 header stamps (or no joint names) in common with the ground truth"
+        out["error"] = (
+            "fewer than 3 header stamps (or no joint names) in common with the ground truth"
+        )
         return out
     dt, (xu, yu), resampled = _uniform(stamp, x, y)
     if resampled:
@@ -147,7 +159,8 @@ def _errors(truth: JointStateSeries, est: JointStateSeries, max_lag_s: float) ->
     err, nerr, peak = metrics.rmse(x, y), metrics.nrmse(x, y), metrics.peak_error(x, y)
     delay = metrics.delay_ms(xu, yu, dt, max_lag_s)
     out["joints"] = {
-        n: {"rmse": err[j], "nrmse": nerr[j], "delay_ms": delay[j], "peak": peak[j]} for j, n in enumerate(joints)
+        n: {"rmse": err[j], "nrmse": nerr[j], "delay_ms": delay[j], "peak": peak[j]}
+        for j, n in enumerate(joints)
     }
     out["mean_rmse"] = float(np.mean(err))
     out["max_nrmse"] = float(np.nanmax(nerr)) if np.any(np.isfinite(nerr)) else math.nan
@@ -156,9 +169,13 @@ def _errors(truth: JointStateSeries, est: JointStateSeries, max_lag_s: float) ->
 
 
 def _align_efforts(truth: JointStateSeries, est: JointStateSeries, joints) -> tuple:
-    """``(stamp_ns, truth_effort, est_effort)`` of the common header stamps, columns ordered as ``joints``."""
+    """``(stamp_ns, truth_effort, est_effort)`` of the common header stamps, columns ordered as
+    ``joints``."""
     return metrics.align_by_stamp(
-        truth.stamp_ns, _columns(truth, joints, "effort"), est.stamp_ns, _columns(est, joints, "effort")
+        truth.stamp_ns,
+        _columns(truth, joints, "effort"),
+        est.stamp_ns,
+        _columns(est, joints, "effort"),
     )
 
 
@@ -206,7 +223,9 @@ def _compliance(an: _Analysis, bag: Bag, fk, stiffness, settle_s, baseline_s, no
     for k, qk in enumerate(q):
         p[k], R[k] = fk(qk)
     t = t[index]
-    an.compliance = metrics.compliance_during_holds(t, p, R, an.holds, stiffness, settle_s, baseline_s)
+    an.compliance = metrics.compliance_during_holds(
+        t, p, R, an.holds, stiffness, settle_s, baseline_s
+    )
 
     for h, c in zip(an.holds, an.compliance, strict=True):
         first = c["baseline_window"][0] if np.isfinite(c["baseline_window"][0]) else h.t_start
@@ -227,9 +246,10 @@ def _compliance(an: _Analysis, bag: Bag, fk, stiffness, settle_s, baseline_s, no
 def _hold_entry(index: int, hold: metrics.Hold, comp: dict) -> dict:
     entry = {"index": index, "kind": hold.kind, "t_release": hold.t_release}
     for key in (
-        "t_start", "t_end", "t_onset", "wrench", "expected", "actual", "direction", "expected_along",
-        "actual_along", "ratio", "error_pct", "ratio_translation", "ratio_rotation", "baseline_window",
-        "settled_window", "samples_baseline", "samples_settled", "note",
+        "t_start", "t_end", "t_onset", "wrench", "expected", "actual", "direction",
+        "expected_along", "actual_along", "ratio", "error_pct", "ratio_translation",
+        "ratio_rotation", "baseline_window", "settled_window", "samples_baseline",
+        "samples_settled", "note",
     ):  # fmt: skip
         entry[key] = comp[key]
     return entry
@@ -266,16 +286,19 @@ def analyze_bag(
     Args:
         bag: a :class:`~sensorless_impedance.core.series.Bag`, or a path read with
             :func:`sensorless_impedance.formats.bag.read_bag`.
-        out_dir: if given, folder (created) for ``metrics.json`` and the PNG figures of :data:`FIGURES`.
+        out_dir: if given, folder (created) for ``metrics.json`` and the PNG figures of
+            :data:`FIGURES`.
         fk: ``fk(q (7,) [rad]) -> (p (3,) [m], R (3, 3))``, the TCP pose in the base frame; default
             ``RobotModel().forward_kinematics`` (built only if a hold needs it).
         settle_s, baseline_s: windows of :func:`metrics.compliance_during_holds` [s].
         max_lag_s: lag range of :func:`metrics.delay_ms` [s].
-        min_hold_s, hold_tol: of :func:`metrics.detect_holds` (``hold_tol`` = (force [N], torque [Nm])).
+        min_hold_s, hold_tol: of :func:`metrics.detect_holds` (``hold_tol`` = (force [N],
+            torque [Nm])).
 
     Returns:
         ``{"ground_truth": bool, "t0_ns", "duration_s", "samples", "observers": {prefix: ...},
-        "holds": [...], "stiffness": [6], "stiffness_source": str, "notes": [str], "files": [...]}``.
+        "holds": [...], "stiffness": [6], "stiffness_source": str, "notes": [str],
+        "files": [...]}``.
         With ground truth each observer has ``"joints": {name: {"rmse" [Nm], "nrmse", "delay_ms",
         "peak" [Nm]}}``, ``"mean_rmse"`` [Nm] (over joints), ``"max_nrmse"`` (over joints with a
         defined nRMSE), ``"max_delay_ms"`` (the delay of largest magnitude, signed),
@@ -302,7 +325,11 @@ def analyze_bag(
     truth = topics.get(Topics.TRUTH_TORQUES)
     truth = truth if isinstance(truth, JointStateSeries) and len(truth.stamp_ns) else None
     truth_wrench = topics.get(Topics.TRUTH_WRENCH)
-    truth_wrench = truth_wrench if isinstance(truth_wrench, WrenchSeries) and len(truth_wrench.stamp_ns) else None
+    truth_wrench = (
+        truth_wrench
+        if isinstance(truth_wrench, WrenchSeries) and len(truth_wrench.stamp_ns)
+        else None
+    )
     prefixes = discover_observers(topics)
     estimates = {p: topics[Topics.estimate_torques(p)] for p in prefixes}
     estimate_wrenches = {
@@ -313,9 +340,13 @@ def analyze_bag(
 
     joint_states = topics.get(Topics.JOINT_STATES)
     candidates = [truth, joint_states, *estimates.values()]
-    reference = next((s for s in candidates if isinstance(s, JointStateSeries) and len(s.stamp_ns)), None)
+    reference = next(
+        (s for s in candidates if isinstance(s, JointStateSeries) and len(s.stamp_ns)), None
+    )
     if reference is None:
-        raise ValueError("bag: no ground-truth torques, joint states or observer estimates to analyse")
+        raise ValueError(
+            "bag: no ground-truth torques, joint states or observer estimates to analyse"
+        )
     stamps = np.asarray(reference.stamp_ns, dtype=np.int64)
     t0 = int(stamps.min())
     notes: list[str] = []
@@ -327,7 +358,9 @@ def analyze_bag(
     if truth is not None:
         joints = _urdf_order(truth.names)
     else:
-        joints = _urdf_order(list(dict.fromkeys(n for est in estimates.values() for n in est.names)))
+        joints = _urdf_order(
+            list(dict.fromkeys(n for est in estimates.values() for n in est.names))
+        )
     an = _Analysis(t0, truth, truth_wrench, estimates, estimate_wrenches, joints)
 
     observers = {}
@@ -343,16 +376,24 @@ def analyze_bag(
             )
         else:
             names = _urdf_order(est.names)
-            entry = {"samples": len(est.stamp_ns), "joints": _statistics(_columns(est, names, "effort"), names)}
+            entry = {
+                "samples": len(est.stamp_ns),
+                "joints": _statistics(_columns(est, names, "effort"), names),
+            }
             if prefix in estimate_wrenches:
                 w_stats = metrics.estimate_statistics(estimate_wrenches[prefix].wrench)
-                entry["wrench"] = {a: {k: w_stats[k][i] for k in w_stats} for i, a in enumerate(WRENCH_AXES)}
+                entry["wrench"] = {
+                    a: {k: w_stats[k][i] for k in w_stats} for i, a in enumerate(WRENCH_AXES)
+                }
         observers[prefix] = entry
 
     stiffness, stiffness_source = stiffness_from_metadata(bag.metadata)
     if truth_wrench is not None:
         an.holds = metrics.detect_holds(
-            _seconds(truth_wrench.stamp_ns, t0), truth_wrench.wrench, min_duration=min_hold_s, tol=hold_tol
+            _seconds(truth_wrench.stamp_ns, t0),
+            truth_wrench.wrench,
+            min_duration=min_hold_s,
+            tol=hold_tol,
         )
         if an.holds:
             _compliance(an, bag, fk, stiffness, settle_s, baseline_s, notes)
@@ -366,7 +407,10 @@ def analyze_bag(
             "duration_s": (int(stamps.max()) - t0) * 1e-9,
             "samples": int(stamps.size),
             "observers": observers,
-            "holds": [_hold_entry(i + 1, h, c) for i, (h, c) in enumerate(zip(an.holds, an.compliance, strict=True))],
+            "holds": [
+                _hold_entry(i + 1, h, c)
+                for i, (h, c) in enumerate(zip(an.holds, an.compliance, strict=True))
+            ],
             "stiffness": stiffness,
             "stiffness_source": stiffness_source,
             "notes": notes,
@@ -387,14 +431,19 @@ def analyze_bag(
 # Figures (object-oriented matplotlib on the Agg canvas: no pyplot state, no display)
 # --------------------------------------------------------------------------------------------------
 def _wrench_label(wrench, kind: str) -> str:
-    """The loaded axes of a hold's wrench, e.g. ``fz=-10 N``: the force (push), the torque (twist) or
-    both (mixed), components above 1 % of that part's largest."""
+    """The loaded axes of a hold's wrench, e.g. ``fz=-10 N``: the force (push), the torque (twist)
+    or both (mixed), components above 1 % of that part's largest."""
     w = np.asarray(wrench, dtype=float)
     parts = []
-    for part, unit, shown in ((range(0, 3), "N", kind != "twist"), (range(3, 6), "Nm", kind != "push")):
+    for part, unit, shown in (
+        (range(0, 3), "N", kind != "twist"),
+        (range(3, 6), "Nm", kind != "push"),
+    ):
         largest = max(abs(w[i]) for i in part)
         if shown:
-            parts += [f"{WRENCH_AXES[i]}={w[i]:+.3g} {unit}" for i in part if abs(w[i]) > 0.01 * largest]
+            parts += [
+                f"{WRENCH_AXES[i]}={w[i]:+.3g} {unit}" for i in part if abs(w[i]) > 0.01 * largest
+            ]
     return " ".join(parts)
 
 
@@ -415,7 +464,8 @@ def _decimated(t: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _observer_styles(an: _Analysis) -> dict:
-    """A colour per observer (in name order) and a drawing order putting the most accurate on top."""
+    """A colour per observer (in name order) and a drawing order putting the most accurate on
+    top."""
     observers = an.result.get("observers", {})
     rank = sorted(an.estimates, key=lambda p: -(observers.get(p, {}).get("mean_rmse") or 0.0))
     return {p: {"color": f"C{i % 10}", "lw": 0.9, "alpha": 0.85, "zorder": 2 + rank.index(p)}
@@ -429,7 +479,8 @@ def _plotted(an: _Analysis) -> list[str]:
     return main or list(an.estimates)
 
 
-_TRUTH_STYLE = {"color": "black", "lw": 2.4, "alpha": 0.55, "label": "ground truth", "zorder": 1}  # under the estimates
+# zorder 1: under the estimates
+_TRUTH_STYLE = {"color": "black", "lw": 2.4, "alpha": 0.55, "label": "ground truth", "zorder": 1}
 
 
 def _message_panel(ax, text: str) -> None:
@@ -446,11 +497,19 @@ def _plot_joint_torques(an: _Analysis, path: Path) -> None:
     for j, name in enumerate(an.joints):
         ax = axes[j]
         if an.truth is not None:
-            ax.plot(*_decimated(_seconds(an.truth.stamp_ns, an.t0_ns), _columns(an.truth, [name], "effort")[:, 0]), **_TRUTH_STYLE)
+            ax.plot(
+                *_decimated(
+                    _seconds(an.truth.stamp_ns, an.t0_ns),
+                    _columns(an.truth, [name], "effort")[:, 0],
+                ),
+                **_TRUTH_STYLE,
+            )
         for prefix in _plotted(an):
             est = an.estimates[prefix]
             if name in est.names:
-                t, x = _decimated(_seconds(est.stamp_ns, an.t0_ns), _columns(est, [name], "effort")[:, 0])
+                t, x = _decimated(
+                    _seconds(est.stamp_ns, an.t0_ns), _columns(est, [name], "effort")[:, 0]
+                )
                 ax.plot(t, x, label=prefix, **styles[prefix])
         ax.set_title(name)
         ax.set_ylabel(r"$\tau_{ext}$ [Nm]")
@@ -463,7 +522,9 @@ def _plot_joint_torques(an: _Analysis, path: Path) -> None:
     if an.joints:
         handles, labels = axes[0].get_legend_handles_labels()
         axes[len(an.joints)].legend(handles, labels, loc="center", fontsize="large", title="signal")
-    fig.suptitle("External joint torques: ground truth vs estimates (torque the environment applies)")
+    fig.suptitle(
+        "External joint torques: ground truth vs estimates (torque the environment applies)"
+    )
     fig.savefig(path)
 
 
@@ -475,9 +536,18 @@ def _plot_wrench(an: _Analysis, path: Path) -> None:
     for i, axis_name in enumerate(WRENCH_AXES):
         ax = axes[i % 3, i // 3]
         if an.truth_wrench is not None:
-            ax.plot(*_decimated(_seconds(an.truth_wrench.stamp_ns, an.t0_ns), an.truth_wrench.wrench[:, i]), **_TRUTH_STYLE)
+            ax.plot(
+                *_decimated(
+                    _seconds(an.truth_wrench.stamp_ns, an.t0_ns), an.truth_wrench.wrench[:, i]
+                ),
+                **_TRUTH_STYLE,
+            )
         for prefix, est in an.estimate_wrenches.items():
-            ax.plot(*_decimated(_seconds(est.stamp_ns, an.t0_ns), est.wrench[:, i]), label=prefix, **styles[prefix])
+            ax.plot(
+                *_decimated(_seconds(est.stamp_ns, an.t0_ns), est.wrench[:, i]),
+                label=prefix,
+                **styles[prefix],
+            )
         ax.set_title(axis_name)
         ax.set_ylabel(f"{axis_name} [{units[i]}]")
         ax.grid(True, alpha=0.3)
@@ -498,8 +568,10 @@ def _plot_compliance(an: _Analysis, path: Path) -> None:
     fig = new_figure((max(8.0, 4.5 * cols), 3.2 * rows + 0.6))
     axes = fig.subplots(rows, cols, squeeze=False).ravel()
     if n == 0:
-        reason = "no holds detected in the ground-truth wrench" if an.truth_wrench is not None else (
-            f"no ground-truth wrench ({Topics.TRUTH_WRENCH}): no holds"
+        reason = (
+            "no holds detected in the ground-truth wrench"
+            if an.truth_wrench is not None
+            else f"no ground-truth wrench ({Topics.TRUTH_WRENCH}): no holds"
         )
         _message_panel(axes[0], reason)
     for k, (hold, comp) in enumerate(zip(an.holds, an.compliance, strict=True)):
@@ -509,19 +581,29 @@ def _plot_compliance(an: _Analysis, path: Path) -> None:
         unit = "mrad" if twist else "mm"
         ratio = comp["ratio"]
         ratio_text = f"ratio {ratio:.3f}" if np.isfinite(ratio) else "ratio n/a"
-        ax.set_title(f"hold {k + 1}: {hold.kind} {_wrench_label(hold.wrench, hold.kind)}\n{ratio_text}", fontsize="medium")
+        ax.set_title(
+            f"hold {k + 1}: {hold.kind} {_wrench_label(hold.wrench, hold.kind)}\n{ratio_text}",
+            fontsize="medium",
+        )
         if trace is None:
             _message_panel(ax, comp["note"] or "no pose samples")
             continue
-        ax.plot(trace[0], trace[1], color="C0", lw=1.2, label="TCP displacement (measured q, FK)")
+        ax.plot(
+            trace[0], trace[1], color="C0", lw=1.2, label="TCP displacement (measured q, FK)"
+        )
         expected = 1e3 * comp["expected_along"] if np.isfinite(comp["expected_along"]) else None
         if expected is not None:
-            ax.axhline(expected, color="C3", ls="--", lw=1.2, label="expected: F/K (push), tau/K (twist)")
+            ax.axhline(
+                expected, color="C3", ls="--", lw=1.2, label="expected: F/K (push), tau/K (twist)"
+            )
         ax.axvspan(*comp["settled_window"], color="C2", alpha=0.15, label="settled window")
         if np.all(np.isfinite(comp["baseline_window"])):
             ax.axvspan(*comp["baseline_window"], color="0.5", alpha=0.2, label="baseline window")
         ax.set_xlabel("time [s]")
-        ax.set_ylabel(f"{'rotation' if twist else 'displacement'} along the {'torque' if twist else 'force'} [{unit}]")
+        ax.set_ylabel(
+            f"{'rotation' if twist else 'displacement'} along the "
+            f"{'torque' if twist else 'force'} [{unit}]"
+        )
         ax.grid(True, alpha=0.3)
     for ax in axes[max(1, n) :]:
         ax.set_axis_off()
@@ -529,7 +611,12 @@ def _plot_compliance(an: _Analysis, path: Path) -> None:
     # axes that show a hold with its trace.
     drawn = [ax for ax, trace in zip(axes, an.traces, strict=False) if trace is not None]
     if drawn:
-        fig.legend(*drawn[0].get_legend_handles_labels(), loc="outside lower center", ncols=4, fontsize="small")
+        fig.legend(
+            *drawn[0].get_legend_handles_labels(),
+            loc="outside lower center",
+            ncols=4,
+            fontsize="small",
+        )
     fig.suptitle("Compliance during holds: measured TCP displacement vs the stiffness law")
     fig.savefig(path)
 
@@ -539,19 +626,37 @@ def _plot_errors(an: _Analysis, path: Path) -> None:
     prefixes = [p for p in observers if "joints" in observers[p]]
     truth = an.result["ground_truth"]
     fig = new_figure((13, 4.2) if truth else (8, 4.2))
-    axes = fig.subplots(1, 3 if truth else 1, squeeze=False, width_ratios=[2.2, 1, 1] if truth else None)[0]
+    axes = fig.subplots(
+        1, 3 if truth else 1, squeeze=False, width_ratios=[2.2, 1, 1] if truth else None
+    )[0]
     width = 0.8 / max(1, len(prefixes))
     key = "rmse" if truth else "rms"
     panels = [(axes[0], an.joints, lambda p, n: observers[p]["joints"].get(n, {}).get(key), "[Nm]")]
     if truth:
-        panels.append((axes[1], list(WRENCH_AXES[:3]), lambda p, a: (observers[p].get("wrench_rmse") or {}).get(a), "[N]"))
-        panels.append((axes[2], list(WRENCH_AXES[3:]), lambda p, a: (observers[p].get("wrench_rmse") or {}).get(a), "[Nm]"))
+        panels.append((
+            axes[1],
+            list(WRENCH_AXES[:3]),
+            lambda p, a: (observers[p].get("wrench_rmse") or {}).get(a),
+            "[N]",
+        ))
+        panels.append((
+            axes[2],
+            list(WRENCH_AXES[3:]),
+            lambda p, a: (observers[p].get("wrench_rmse") or {}).get(a),
+            "[Nm]",
+        ))
     for ax, labels, value, unit in panels:
         x = np.arange(len(labels))
         for i, prefix in enumerate(prefixes):
             heights = [value(prefix, label) for label in labels]
             heights = [np.nan if h is None else h for h in heights]
-            ax.bar(x + (i - (len(prefixes) - 1) / 2) * width, heights, width, label=prefix, color=f"C{i % 10}")
+            ax.bar(
+                x + (i - (len(prefixes) - 1) / 2) * width,
+                heights,
+                width,
+                label=prefix,
+                color=f"C{i % 10}",
+            )
         ax.set_xticks(x, [label.replace("panda_", "") for label in labels])
         ax.set_ylabel(f"{'RMSE' if truth else 'RMS of the estimate'} {unit}")
         ax.grid(True, axis="y", alpha=0.3)
@@ -582,7 +687,8 @@ def _num(value, fmt: str, width: int) -> str:
 def format_table(result: dict) -> str:
     """Plain-text tables of a result of :func:`analyze_bag`: per observer, then the holds."""
     lines = [
-        f"recording: {_num(result.get('duration_s'), '.2f', 0)} s, {result.get('samples')} samples, "
+        f"recording: {_num(result.get('duration_s'), '.2f', 0)} s, "
+        f"{result.get('samples')} samples, "
         f"ground truth: {'yes' if result.get('ground_truth') else 'no'}"
     ]
     for prefix, obs in result.get("observers", {}).items():
@@ -591,22 +697,30 @@ def format_table(result: dict) -> str:
             lines.append(f"{prefix}: {obs['error']}")
             continue
         if result.get("ground_truth"):
-            lines.append(f"{prefix}  ({obs.get('aligned_samples')} samples aligned with the ground truth)")
-            lines.append(f"  {'joint':<14}{'RMSE [Nm]':>11}{'nRMSE':>9}{'delay [ms]':>12}{'peak [Nm]':>11}")
+            lines.append(
+                f"{prefix}  ({obs.get('aligned_samples')} samples aligned with the ground truth)"
+            )
+            lines.append(
+                f"  {'joint':<14}{'RMSE [Nm]':>11}{'nRMSE':>9}{'delay [ms]':>12}{'peak [Nm]':>11}"
+            )
             for name, m in obs["joints"].items():
                 lines.append(
                     f"  {name:<14}{_num(m['rmse'], '.4f', 11)}{_num(m['nrmse'], '.3f', 9)}"
                     f"{_num(m['delay_ms'], '.1f', 12)}{_num(m['peak'], '.3f', 11)}"
                 )
             lines.append(
-                f"  mean RMSE {_num(obs.get('mean_rmse'), '.4f', 0)} Nm, max nRMSE {_num(obs.get('max_nrmse'), '.3f', 0)}, "
+                f"  mean RMSE {_num(obs.get('mean_rmse'), '.4f', 0)} Nm, "
+                f"max nRMSE {_num(obs.get('max_nrmse'), '.3f', 0)}, "
                 f"max delay {_num(obs.get('max_delay_ms'), '.1f', 0)} ms"
             )
             if obs.get("missing_joints"):
                 lines.append(f"  joints without an estimate: {', '.join(obs['missing_joints'])}")
             wrench = obs.get("wrench_rmse")
             if wrench:
-                parts = [f"{a} {_num(wrench.get(a), '.3f', 0)} {'N' if a.startswith('f') else 'Nm'}" for a in WRENCH_AXES]
+                parts = [
+                    f"{a} {_num(wrench.get(a), '.3f', 0)} {'N' if a.startswith('f') else 'Nm'}"
+                    for a in WRENCH_AXES
+                ]
                 lines.append("  wrench RMSE: " + ", ".join(parts))
             else:
                 lines.append("  wrench RMSE: - (no wrench estimate or no ground-truth wrench)")
@@ -614,15 +728,20 @@ def format_table(result: dict) -> str:
             lines.append(f"{prefix}  (no ground truth: statistics of the estimate)")
             lines.append(f"  {'joint':<14}{'RMS [Nm]':>11}{'mean [Nm]':>11}{'peak [Nm]':>11}")
             for name, m in obs["joints"].items():
-                lines.append(f"  {name:<14}{_num(m['rms'], '.4f', 11)}{_num(m['mean'], '.4f', 11)}{_num(m['peak'], '.3f', 11)}")
+                lines.append(
+                    f"  {name:<14}{_num(m['rms'], '.4f', 11)}{_num(m['mean'], '.4f', 11)}"
+                    f"{_num(m['peak'], '.3f', 11)}"
+                )
     holds = result.get("holds", [])
     lines.append("")
     stiffness = ", ".join(f"{k:g}" for k in result.get("stiffness", []))
-    lines.append(f"holds: {len(holds)}   stiffness [{stiffness}] ({result.get('stiffness_source')})")
+    lines.append(
+        f"holds: {len(holds)}   stiffness [{stiffness}] ({result.get('stiffness_source')})"
+    )
     if holds:
         lines.append(
-            f"  {'#':>2} {'kind':<6}{'start [s]':>10}{'end [s]':>9}  {'wrench':<26}{'expected':>13}{'actual':>13}"
-            f"{'ratio':>8}{'error [%]':>11}"
+            f"  {'#':>2} {'kind':<6}{'start [s]':>10}{'end [s]':>9}  {'wrench':<26}"
+            f"{'expected':>13}{'actual':>13}{'ratio':>8}{'error [%]':>11}"
         )
         for h in holds:
             twist = h["kind"] == "twist"
@@ -630,9 +749,11 @@ def format_table(result: dict) -> str:
             exp = None if h["expected_along"] is None else h["expected_along"] * scale
             act = None if h["actual_along"] is None else h["actual_along"] * scale
             lines.append(
-                f"  {h['index']:>2} {h['kind']:<6}{h['t_start']:>10.2f}{h['t_end']:>9.2f}  {_wrench_label(h['wrench'], h['kind']):<26}"
-                f"{_num(exp, '.3f', 8)} {unit:<4}{_num(act, '.3f', 8)} {unit:<4}{_num(h['ratio'], '.3f', 8)}"
-                f"{_num(h['error_pct'], '+.1f', 11)}" + (f"   ({h['note']})" if h.get("note") else "")
+                f"  {h['index']:>2} {h['kind']:<6}{h['t_start']:>10.2f}{h['t_end']:>9.2f}  "
+                f"{_wrench_label(h['wrench'], h['kind']):<26}"
+                f"{_num(exp, '.3f', 8)} {unit:<4}{_num(act, '.3f', 8)} {unit:<4}"
+                f"{_num(h['ratio'], '.3f', 8)}{_num(h['error_pct'], '+.1f', 11)}"
+                + (f"   ({h['note']})" if h.get("note") else "")
             )
             if h["kind"] == "mixed":
                 lines.append(

@@ -161,8 +161,8 @@ def render_experiment_ekf_joints(metrics: dict) -> str:
     lines += ["", "Targets:", "",
               f"- nRMSE <= {TARGET_NRMSE:g} on every joint: {_f(nrmse[worst_n], '.3f')} at worst "
               f"({worst_n}), {_met(nrmse[worst_n] <= TARGET_NRMSE)};",
-              f"- delay <= {TARGET_DELAY_MS:g} ms on every joint: {_f(delay[worst_d], '.1f')} ms at "
-              f"worst ({worst_d}), {_met(abs(delay[worst_d]) <= TARGET_DELAY_MS)};"]
+              f"- delay <= {TARGET_DELAY_MS:g} ms on every joint: {_f(delay[worst_d], '.1f')} "
+              f"ms at worst ({worst_d}), {_met(abs(delay[worst_d]) <= TARGET_DELAY_MS)};"]
     if best_momentum is not None:
         lines.append(f"- mean RMSE below the best momentum observer's: "
                      f"{_f(ekf['mean_rmse'], '.4f')} against {_f(best_momentum, '.4f')} Nm, "
@@ -299,7 +299,8 @@ def render_block(name: str, root: str | Path, _cache: dict | None = None) -> str
         try:
             data = json.loads(path.read_text(encoding="utf-8"))
         except json.JSONDecodeError as e:
-            raise ValueError(f"block {name!r}: {path}:{e.lineno}: not valid JSON: {e.msg}") from None
+            raise ValueError(f"block {name!r}: {path}:{e.lineno}: not valid JSON: "
+                             f"{e.msg}") from None
         if _cache is not None:
             _cache[block.source] = data
     try:

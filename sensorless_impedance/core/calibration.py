@@ -14,7 +14,8 @@ YAML file::
     offset: [7 values]          # [Nm] constant torque the motors add (sensor / gravity bias)
     armature: [7 values] | null # [kg m^2] rotor inertia on B's diagonal (replaces the configured)
     payload: null | {mass: 0.5, com: [0.0, 0.0, 0.05]}   # [kg], [m] in the flange frame panda_link8
-    links: null | {panda_joint1: {mass: ..., com: [3], inertia: [ixx, ixy, iyy, ixz, iyz, izz]}, ...}
+    links: null | {panda_joint1: {mass: ..., com: [3],
+                                  inertia: [ixx, ixy, iyy, ixz, iyz, izz]}, ...}
     fit: {...}                  # information only (source bag, held-out RMSE), not used
 
 Friction models (``qd`` [rad/s]; both are 0 at rest, the constant part is ``offset``):
@@ -174,7 +175,8 @@ class FrictionModel:
     def derivative(self, qd: np.ndarray) -> np.ndarray:
         e = np.exp(-self.p2 * (qd + self.p3))
         th = np.tanh(qd / self.eps)
-        return self.p1 * self.p2 * e / (1.0 + e) ** 2 + self.fc * (1.0 - th * th) / self.eps + self.fv
+        return (self.p1 * self.p2 * e / (1.0 + e) ** 2 + self.fc * (1.0 - th * th) / self.eps
+                + self.fv)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -284,7 +286,8 @@ def _parse_links(raw: Any, check: _Check) -> tuple[LinkInertial, ...]:
     out = []
     for name in JOINT_NAMES:
         where = f"links.{name}"
-        entry = check.mapping(raw[name], where, ("mass", "com", "inertia"), ("mass", "com", "inertia"))
+        entry = check.mapping(raw[name], where, ("mass", "com", "inertia"),
+                              ("mass", "com", "inertia"))
         mass = check.number(entry["mass"], f"{where}.mass")
         com = check.vector(entry["com"], 3, f"{where}.com")
         inertia = check.vector(entry["inertia"], 6, f"{where}.inertia")
@@ -373,7 +376,8 @@ def nominal_calibration(friction_scale: float = 1.0) -> Calibration:
     from .conventions import FRICTION_P1, FRICTION_P2, FRICTION_P3
 
     friction = tuple(JointFriction("gaz", {"p1": float(friction_scale * FRICTION_P1[j]),
-                                           "p2": float(FRICTION_P2[j]), "p3": float(FRICTION_P3[j])})
+                                           "p2": float(FRICTION_P2[j]),
+                                           "p3": float(FRICTION_P3[j])})
                      for j in range(N_JOINTS))
     return Calibration(friction, np.zeros(N_JOINTS))
 

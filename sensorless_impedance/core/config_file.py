@@ -304,7 +304,8 @@ def params_file_text() -> str:
     lines = [
         "# Parameters of every node of sensorless_impedance, in ROS 2 params-file format:",
         "#   ros2 run sensorless_impedance NODE --ros-args --params-file config/panda.yaml",
-        "# The values equal the code's defaults (sensorless_impedance/core/params.py; a test checks",
+        "# The values equal the code's defaults (sensorless_impedance/core/params.py; "
+        "a test checks",
         "# it). Regenerate with: sensorless-impedance params-file > config/panda.yaml",
         "",
     ]

@@ -68,12 +68,14 @@ class Topics:
 
     @staticmethod
     def estimate_torques(prefix: str) -> str:
-        """Joint-torque estimate topic of an observer, e.g. ``/ekf_observer/external_joint_torques``."""
+        """Joint-torque estimate topic of an observer, e.g.
+        ``/ekf_observer/external_joint_torques``."""
         return f"/{prefix}/external_joint_torques"
 
     @staticmethod
     def estimate_wrench(prefix: str) -> str:
-        """Wrench estimate topic of an observer, e.g. ``/ekf_observer/external_wrench_in_base_frame``."""
+        """Wrench estimate topic of an observer, e.g.
+        ``/ekf_observer/external_wrench_in_base_frame``."""
         return f"/{prefix}/external_wrench_in_base_frame"
 
     @staticmethod

@@ -310,7 +310,8 @@ class _Problem:
         if self.level == "inertial":
             for i, mode in enumerate(self.link_mode):
                 if mode == "scale":
-                    out["dpi"][10 * i:10 * i + 10] = value[f"scale_{i}"] * self.pi_nom[10 * i:10 * i + 10]
+                    out["dpi"][10 * i:10 * i + 10] = (value[f"scale_{i}"]
+                                                      * self.pi_nom[10 * i:10 * i + 10])
                 else:
                     out["dpi"][10 * i:10 * i + 10] = [value[f"dpi_{10 * i + k}"] for k in range(10)]
             out["armature"] = np.array([value[f"armature_{j}"] for j in range(N)])
@@ -398,7 +399,8 @@ class CalibrationResult:
                  f"({self.samples.get('test', 0)} test samples)",
                  f"  {'joint':<14}{'friction':>17}{'before':>10}{'after':>10}{'ratio':>8}"]
         for j, n in enumerate(JOINT_NAMES):
-            ratio = self.rmse_after[j] / self.rmse_before[j] if self.rmse_before[j] > 0 else math.nan
+            ratio = (self.rmse_after[j] / self.rmse_before[j] if self.rmse_before[j] > 0
+                     else math.nan)
             lines.append(f"  {n:<14}{self.friction_choice[j]:>17}{self.rmse_before[j]:>10.4f}"
                          f"{self.rmse_after[j]:>10.4f}{ratio:>8.3f}")
         lines.append(f"  mean{'':27}{np.mean(self.rmse_before):>10.4f}"

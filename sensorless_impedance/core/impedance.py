@@ -27,7 +27,8 @@ class ImpedanceLaw:
     """State of the compliant frame; ``step(h, dt)`` advances it one sample.
 
     Args:
-        mass, stiffness, damping: (6,) diagonal M, K, D [kg | kg m^2, N/m | Nm/rad, N s/m | Nm s/rad].
+        mass, stiffness, damping: (6,) diagonal M, K, D
+            [kg | kg m^2, N/m | Nm/rad, N s/m | Nm s/rad].
         p_d, R_d: equilibrium pose (3,) [m], (3, 3).
     """
 

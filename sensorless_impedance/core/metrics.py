@@ -28,7 +28,8 @@ _FLAT_HALF_WINDOW_S = 0.05
 # Validation
 # --------------------------------------------------------------------------------------------------
 def _as_signals(name: str, x) -> np.ndarray:
-    """``x`` as a float array of shape (N,) or (N, k) with N >= 1, else ValueError naming ``name``."""
+    """``x`` as a float array of shape (N,) or (N, k) with N >= 1, else ValueError naming
+    ``name``."""
     x = np.asarray(x, dtype=float)
     if x.ndim not in (1, 2) or x.shape[0] == 0:
         raise ValueError(f"{name}: expected shape (N,) or (N, k) with N >= 1, got {x.shape}")
@@ -73,8 +74,8 @@ def align_by_stamp(stamp_a, a, stamp_b, b) -> tuple[np.ndarray, np.ndarray, np.n
 
     Returns:
         ``(stamp, a_rows, b_rows)``: the common stamps sorted ascending (M,), and the rows of ``a``
-        and ``b`` at those stamps, (M, ...) each. A stamp repeated in one input is taken once, at its
-        first occurrence.
+        and ``b`` at those stamps, (M, ...) each. A stamp repeated in one input is taken once, at
+        its first occurrence.
     """
     stamp_a = np.asarray(stamp_a)
     stamp_b = np.asarray(stamp_b)
@@ -85,9 +86,11 @@ def align_by_stamp(stamp_a, a, stamp_b, b) -> tuple[np.ndarray, np.ndarray, np.n
     if stamp_b.ndim != 1:
         raise ValueError(f"stamp_b: expected shape (N,), got {stamp_b.shape}")
     if a.ndim == 0 or a.shape[0] != stamp_a.shape[0]:
-        raise ValueError(f"a: expected {stamp_a.shape[0]} rows (one per stamp_a), got shape {a.shape}")
+        raise ValueError(f"a: expected {stamp_a.shape[0]} rows (one per stamp_a), "
+                         f"got shape {a.shape}")
     if b.ndim == 0 or b.shape[0] != stamp_b.shape[0]:
-        raise ValueError(f"b: expected {stamp_b.shape[0]} rows (one per stamp_b), got shape {b.shape}")
+        raise ValueError(f"b: expected {stamp_b.shape[0]} rows (one per stamp_b), "
+                         f"got shape {b.shape}")
     common, ia, ib = np.intersect1d(stamp_a, stamp_b, assume_unique=False, return_indices=True)
     return common, a[ia], b[ib]
 
@@ -165,7 +168,8 @@ def delay_ms(est, truth, dt: float, max_lag_s: float = 0.2, subsample: bool = Tr
     y = y - y.mean(axis=0)
 
     n_fft = 1 << int(np.ceil(np.log2(n + max_lag + 1)))  # no circular wrap within +-max_lag
-    corr = np.fft.irfft(np.fft.rfft(x, n_fft, axis=0) * np.conj(np.fft.rfft(y, n_fft, axis=0)), n_fft, axis=0)
+    corr = np.fft.irfft(np.fft.rfft(x, n_fft, axis=0) * np.conj(np.fft.rfft(y, n_fft, axis=0)),
+                        n_fft, axis=0)
     lags = np.arange(-max_lag, max_lag + 1)
     corr = corr[lags % n_fft]  # corr[i] = sum_t x[t + lags[i]] y[t]
 
@@ -290,7 +294,8 @@ def detect_holds(t, wrench, min_duration: float = 1.5, tol=HOLD_TOL) -> list[Hol
         return []
 
     # Load in units of the tolerance: > 1 is "nonzero".
-    load = np.maximum(np.linalg.norm(wrench[:, :3], axis=1) / tol6[0], np.linalg.norm(wrench[:, 3:], axis=1) / tol6[3])
+    load = np.maximum(np.linalg.norm(wrench[:, :3], axis=1) / tol6[0],
+                      np.linalg.norm(wrench[:, 3:], axis=1) / tol6[3])
     nonzero = load > 1.0
     step_ok = np.all(np.abs(wrench[h:] - wrench[:-h]) <= tol6, axis=1)  # sample i vs i + h
     flat = np.zeros(n, dtype=bool)
@@ -337,13 +342,15 @@ def detect_holds(t, wrench, min_duration: float = 1.5, tol=HOLD_TOL) -> list[Hol
 
 
 def so3_log(R) -> np.ndarray:
-    """Rotation vector (3,) [rad] of a rotation matrix (3, 3): axis times angle, angle in [0, pi]."""
+    """Rotation vector (3,) [rad] of a rotation matrix (3, 3): axis times angle, angle in
+    [0, pi]."""
     R = np.asarray(R, dtype=float)
     if R.shape != (3, 3):
         raise ValueError(f"R: expected shape (3, 3), got {R.shape}")
     cos = np.clip(0.5 * (np.trace(R) - 1.0), -1.0, 1.0)
     angle = float(np.arccos(cos))
-    vee = 0.5 * np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])  # sin(angle) axis
+    # sin(angle) times the rotation axis
+    vee = 0.5 * np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
     if angle < 1e-7:
         return vee
     if angle < np.pi - 1e-4:
@@ -414,7 +421,8 @@ def compliance_during_holds(
     if K.shape != (6,) or np.any(~np.isfinite(K)) or np.any(K <= 0):
         raise ValueError(f"stiffness6: expected 6 positive values, got {stiffness6!r}")
     if settle_s < 0 or baseline_s <= 0:
-        raise ValueError(f"settle_s, baseline_s: expected >= 0 and > 0, got {settle_s}, {baseline_s}")
+        raise ValueError("settle_s, baseline_s: expected >= 0 and > 0, "
+                         f"got {settle_s}, {baseline_s}")
 
     results = []
     for hold in holds:
@@ -422,7 +430,8 @@ def compliance_during_holds(
         if w.shape != (6,):
             raise ValueError(f"holds: wrench of a hold must have shape (6,), got {w.shape}")
         expected = w / K
-        parts = {"push": ("translation",), "twist": ("rotation",)}.get(hold.kind, ("translation", "rotation"))
+        parts = {"push": ("translation",), "twist": ("rotation",)}.get(
+            hold.kind, ("translation", "rotation"))
         u = np.zeros(6)
         for name in parts:
             part = _PARTS[name]

@@ -184,7 +184,8 @@ class PandaPlant:
                                     self.config.friction_scale)
 
     def limit_command(self, tau_cmd: np.ndarray) -> np.ndarray:
-        """Franka's limits, rate then magnitude; ValueError for a non-finite or wrong-length command."""
+        """Franka's limits, rate then magnitude; ValueError for a non-finite or wrong-length
+        command."""
         tau = np.asarray(tau_cmd, dtype=float)
         if tau.shape != (N_JOINTS,) or not math.isfinite(float(tau @ tau)):
             raise ValueError(f"torque command must be 7 finite values [Nm], got {tau_cmd!r}")
@@ -313,4 +314,5 @@ class PandaPlant:
     def tcp_pose(self):
         """True TCP pose (position (3,), rotation (3, 3)) of the current state."""
         mujoco.mj_kinematics(self.model, self.data)
-        return self.data.xpos[self.tcp_body].copy(), self.data.xmat[self.tcp_body].reshape(3, 3).copy()
+        return (self.data.xpos[self.tcp_body].copy(),
+                self.data.xmat[self.tcp_body].reshape(3, 3).copy())

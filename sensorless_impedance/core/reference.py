@@ -11,7 +11,8 @@ the CLIK, and the EKF's input would no longer be produced by the controller it m
 
 Scenario keys (:mod:`.operator`)::
 
-    joint_trajectory:            # q_ref(t) = q_0 + w(t) sum_i A/n sin(2 pi f_i (t - start) + phi_ij)
+    joint_trajectory:
+      # q_ref(t) = q_0 + w(t) sum_i A/n sin(2 pi f_i (t - start) + phi_ij)
       kind: multisine
       amplitude: [7 values]      # [rad] bound of |q_ref - q_0| per joint
       frequencies: [0.1, 0.23]   # [Hz] n harmonics, shared by the joints (Schroeder phases)
@@ -125,8 +126,8 @@ class EquilibriumMoves:
 def parse_joint_trajectory(raw, check, scenario_duration: float, q0) -> MultiSine:
     where = ("joint_trajectory",)
     if not isinstance(raw, dict):
-        raise check.error(where, f"must be a mapping with keys {', '.join(JOINT_TRAJECTORY_FIELDS)}, "
-                                 f"got {raw!r}")
+        raise check.error(where, "must be a mapping with keys "
+                                 f"{', '.join(JOINT_TRAJECTORY_FIELDS)}, got {raw!r}")
     for key in raw:
         if key not in JOINT_TRAJECTORY_FIELDS:
             raise check.error(where + (key,), f"unknown field {key!r} (allowed: "
@@ -141,8 +142,8 @@ def parse_joint_trajectory(raw, check, scenario_duration: float, q0) -> MultiSin
         raise check.error(where + ("amplitude",), f"must be >= 0 [rad], got {list(amplitude)}")
     freqs = raw["frequencies"]
     if not isinstance(freqs, list) or not freqs:
-        raise check.error(where + ("frequencies",), f"must be a non-empty list of frequencies [Hz], "
-                                                    f"got {freqs!r}")
+        raise check.error(where + ("frequencies",),
+                          f"must be a non-empty list of frequencies [Hz], got {freqs!r}")
     freqs = tuple(check.number(f, where + ("frequencies", i)) for i, f in enumerate(freqs))
     if any(f <= 0.0 for f in freqs):
         raise check.error(where + ("frequencies",), f"must be > 0 [Hz], got {list(freqs)}")
@@ -160,8 +161,8 @@ def parse_joint_trajectory(raw, check, scenario_duration: float, q0) -> MultiSin
     if bad.size:
         j = int(bad[0])
         raise check.error(where + ("amplitude",),
-                          f"joint {j + 1} would reach [{low[j]:.3f}, {high[j]:.3f}] rad, beyond its "
-                          f"limits [{Q_MIN[j]}, {Q_MAX[j]}] less a {LIMIT_MARGIN} rad margin")
+                          f"joint {j + 1} would reach [{low[j]:.3f}, {high[j]:.3f}] rad, beyond "
+                          f"its limits [{Q_MIN[j]}, {Q_MAX[j]}] less a {LIMIT_MARGIN} rad margin")
     vmax = traj.velocity_bound()
     bad = np.flatnonzero(vmax > VELOCITY_FRACTION * QD_MAX)
     if bad.size:

@@ -171,5 +171,6 @@ def open_viewer(plant, *, show_ui: bool = False):
         handle = mujoco.viewer.launch_passive(plant.model, plant.data, show_left_ui=show_ui,
                                               show_right_ui=show_ui)
     except Exception as e:  # no GL for GLFW, display refused, ...
-        return None, f"viewer: could not open MuJoCo's viewer ({type(e).__name__}: {e}): running headless"
+        return None, (f"viewer: could not open MuJoCo's viewer ({type(e).__name__}: {e}): "
+                      "running headless")
     return handle, "viewer: MuJoCo passive viewer open (Ctrl + right drag pushes the robot)"

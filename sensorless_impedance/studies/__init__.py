@@ -1,1 +1,2 @@
-"""Studies built on the core: the paper experiment, replay of a bag through an observer, model mismatch."""
+"""Studies built on the core: the paper experiment, replay of a bag through an observer, model
+mismatch."""

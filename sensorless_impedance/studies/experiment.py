@@ -141,8 +141,8 @@ def run_experiment(scenario: str = "paper", *, duration: float | None = None, se
     operator = ScriptedOperator(sc, settings.plant.max_applied_force,
                                 settings.plant.max_applied_torque)
     reference = driver_for(sc, RobotModel(armature=settings.controller.armature))
-    loop = ClosedLoop(settings, lambda t: operator.wrench(t).copy(), np.array(sc.initial_configuration),
-                      reference=reference)
+    loop = ClosedLoop(settings, lambda t: operator.wrench(t).copy(),
+                      np.array(sc.initial_configuration), reference=reference)
     bar = None
     if progress:
         from tqdm import tqdm
