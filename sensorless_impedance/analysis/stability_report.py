@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core.conventions import Q_READY
+from ..core.observers import OBSERVERS as REGISTRY
 from ..core.stability import (
     MAX_LAG,
     OBSERVERS,
@@ -24,10 +25,11 @@ from ..studies.experiment import build_settings
 
 
 def loop_gains(params_file=None, observer: str = "ekf") -> LoopGains:
-    """The gains of a params file (default config/panda.yaml) for the loop closed by ``observer``."""
+    """The gains of a params file (default config/panda.yaml) for the loop closed by ``observer``:
+    the controller's and every observer's configuration group."""
     s = build_settings(params_file)
-    return LoopGains(controller=s.controller, ekf=s.ekf, ekf_commanded=s.ekf_commanded,
-                     momentum=s.momentum, observer=observer)
+    return LoopGains(controller=s.controller, observer=observer,
+                     **{e.group: getattr(s, e.group) for e in REGISTRY.values()})
 
 
 def stability_report(q=None, sample: int | None = None, seed: int = 0, params_file=None,

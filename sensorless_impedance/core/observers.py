@@ -41,6 +41,8 @@ from .conventions import DT, N_JOINTS, OBSERVER_PREFIX
 from .ekf import JointTorqueEKF, PaperEKF
 from .ekf_commanded import CommandedTorqueEKF
 from .momentum_observer import MomentumObserver, momentum_terms
+from .observer_linearisation import (CommandedEkfLinearisation, MomentumLinearisation,
+                                     ObserverLinearisation, PaperEkfLinearisation)
 from .params import ControllerConfig, make_config
 from .robot_model import RobotModel
 
@@ -297,12 +299,16 @@ class ObserverEntry:
             :class:`.runner.RunSettings` and the section of a bag's run configuration).
         input: the u its step takes (:data:`REFERENCE` or :data:`APPLIED_TORQUE`).
         factory: ``(model, config, dt, controller, controller_model, sweep) -> Observer``.
+        linearisation: the observer linearised at rest as a block of the loop analysed by
+            :mod:`.stability`, ``(config, controller, model, dt) -> ObserverLinearisation``
+            (:mod:`.observer_linearisation`).
     """
 
     name: str
     group: str
     input: str
     factory: Callable[..., Observer]
+    linearisation: Callable[..., ObserverLinearisation]
 
     @property
     def prefix(self) -> str:
@@ -325,9 +331,10 @@ def _momentum(model, config, dt, controller, controller_model, sweep):
 
 #: Observer name -> its entry; the one place that knows which class each name is.
 OBSERVERS: dict[str, ObserverEntry] = {e.name: e for e in (
-    ObserverEntry("ekf", "ekf", REFERENCE, _paper_ekf),
-    ObserverEntry("ekf_commanded_torque", "ekf_commanded", APPLIED_TORQUE, _commanded_ekf),
-    ObserverEntry("momentum", "momentum", APPLIED_TORQUE, _momentum),
+    ObserverEntry("ekf", "ekf", REFERENCE, _paper_ekf, PaperEkfLinearisation),
+    ObserverEntry("ekf_commanded_torque", "ekf_commanded", APPLIED_TORQUE, _commanded_ekf,
+                  CommandedEkfLinearisation),
+    ObserverEntry("momentum", "momentum", APPLIED_TORQUE, _momentum, MomentumLinearisation),
 )}
 assert set(OBSERVERS) == set(OBSERVER_PREFIX), "every observer name has a topic prefix"
 

@@ -11,7 +11,7 @@ map ``s_{k+1} = A s_k`` per 1 ms sample, in the runner's order:
    CLIK on the measured pose (eq. 4), the inertia-shaped PID ``B(q0) (Kp e + Kd e_dot + Ki int e)``
    (eq. 5) and compensation ``dg/dq dq + tau_f' dqd``;
 3. the observer's step (paper EKF with its steady-state Kalman gain, commanded-torque EKF or
-   momentum observer);
+   momentum observer), or none (:data:`NO_OBSERVER`: the loop without the wrench);
 4. the plant: ``B(q0) qdd = tau_applied - dg/dq dq - tau_f'(0) qd`` integrated by semi-implicit
    Euler, as MuJoCo does, where ``tau_applied`` is the command of ``lag`` samples before (zero-order
    hold: the plant keeps applying an older command while the newer ones are late).
@@ -31,6 +31,13 @@ the executor does, and the second covers a run of two and the inertia and fricti
 does not know. Beside it, ``rho_fast`` is the largest root magnitude outside the slow band
 (``|1 - z| < dt * SLOW_BAND``), the loop's own speed of convergence; its time constant
 ``-dt / ln(rho_fast)`` [s] is reported.
+
+Observers. This module knows no observer kind: each observer's part of the map (its states, its
+step, its steady Kalman gain) is its :class:`.observer_linearisation.ObserverLinearisation`,
+found by the observer's name through the registry (:data:`.observers.OBSERVERS`, field
+``linearisation``). The linearisations live in :mod:`.observer_linearisation`, which imports
+neither this module nor the registry, so that the registry names them without importing this
+module. :data:`NO_OBSERVER` is the analysis' own choice of no observer.
 """
 
 from __future__ import annotations
@@ -43,8 +50,9 @@ import pinocchio as pin
 
 from .controller import WrenchConditioner, jacobian_transpose_pinv, wrench_conditioning
 from .conventions import DT, N_JOINTS, Q_MAX, Q_MIN
-from .ekf import PaperEKF
-from .ekf_commanded import CommandedTorqueEKF
+from .observer_linearisation import LoopSignals, ObserverLinearisation, joint_labels
+from .observers import OBSERVERS as REGISTRY
+from .observers import observer_entry
 from .params import (ControllerConfig, EkfCommandedConfig, EkfConfig, MomentumConfig,
                      make_config)
 from .robot_model import RobotModel
@@ -63,7 +71,10 @@ UNSTABLE_TOL = 1e-6
 WORKSPACE_LIMIT_MARGIN = 0.1
 #: ... and a TCP Jacobian whose smallest singular value is at least this [m or rad per rad].
 WORKSPACE_SIGMA_MIN = 0.03
-OBSERVERS = ("ekf", "ekf_commanded_torque", "momentum", "none")
+#: The loop without an observer: the impedance yields to no wrench (stiff position hold).
+NO_OBSERVER = "none"
+#: The observers a loop can be closed by: the registry's, then :data:`NO_OBSERVER`.
+OBSERVERS = (*REGISTRY, NO_OBSERVER)
 
 _AXES = ("x", "y", "z", "rx", "ry", "rz")
 
@@ -94,6 +105,10 @@ class LoopGains:
     def __post_init__(self):
         if self.observer not in OBSERVERS:
             raise ValueError(f"observer: {self.observer!r} is not one of {list(OBSERVERS)}")
+
+
+assert {e.group for e in REGISTRY.values()} <= {f.name for f in dataclasses.fields(LoopGains)}, \
+    "LoopGains has the configuration group of every observer of the registry"
 
 
 @dataclass
@@ -186,8 +201,30 @@ class _Layout:
         return s
 
 
-def _joints(prefix=""):
-    return [f"{prefix}{i + 1}" for i in range(N)]
+class _NoObserver:
+    """The loop of :data:`NO_OBSERVER`: no states, no estimate (the impedance yields to no
+    wrench)."""
+
+    sensitivity = ()
+
+    def states(self):
+        return []
+
+    def estimate(self, x, n):
+        return np.zeros((N, n))
+
+    def step(self, x, loop):
+        return {}
+
+
+def observer_linearisation(gains: LoopGains, model: RobotModel,
+                           dt: float = DT) -> ObserverLinearisation:
+    """The linearisation of the observer that closes the loop of ``gains``: its registry entry's
+    ``linearisation`` built from its configuration group of ``gains`` (or no observer)."""
+    if gains.observer == NO_OBSERVER:
+        return _NoObserver()
+    entry = observer_entry(gains.observer)
+    return entry.linearisation(getattr(gains, entry.group), gains.controller, model, dt)
 
 
 class LoopModel:
@@ -206,18 +243,8 @@ class LoopModel:
         self.gains = gains or LoopGains()
         self.model = model or RobotModel(armature=self.gains.controller.armature)
         self.dt = float(dt)
-        self._observer_cache: dict = {}
-
-    def _observer_terms(self, q0, Binv, Gq):
-        """(F, dF/du, steady Kalman gain) of the closing EKF at q0, computed once per q0."""
-        key = (self.gains.observer, q0.tobytes())
-        if key not in self._observer_cache:
-            if len(self._observer_cache) > 16:
-                self._observer_cache.clear()
-            self._observer_cache[key] = (self._paper_ekf(q0, Binv)
-                                         if self.gains.observer == "ekf"
-                                         else self._commanded_ekf(q0, Binv, Gq))
-        return self._observer_cache[key]
+        #: The closing observer's part of the map (:func:`observer_linearisation`).
+        self.observer = observer_linearisation(self.gains, self.model, self.dt)
 
     # --- the pieces at q0 ------------------------------------------------------------------
     def _terms(self, q0):
@@ -238,39 +265,25 @@ class LoopModel:
         q0 = np.asarray(q0, dtype=float)
         B, Binv, Gq, fslope, J, R0 = self._terms(q0)
         L = _Layout()
-        sv = L.add("plant_qd", N, _joints())
-        sq = L.add("plant_q", N, _joints())
-        sqd_ = L.add("ref_q", N, _joints())
-        siqd = L.add("ref_iq", N, _joints())
-        siq = L.add("meas_iq", N, _joints())
+        sv = L.add("plant_qd", N, joint_labels())
+        sq = L.add("plant_q", N, joint_labels())
+        sqd_ = L.add("ref_q", N, joint_labels())
+        siqd = L.add("ref_iq", N, joint_labels())
+        siq = L.add("meas_iq", N, joint_labels())
         sxi = L.add("impedance_pose", 6, _AXES)
         sxid = L.add("impedance_rate", 6, _AXES)
-        hist = [L.add(f"command_{j + 1}_old", N, _joints()) for j in range(lag + 1)]
-        obs = g.observer
-        if obs == "ekf":
-            se = L.add("ekf", 4 * N, _joints("qd") + _joints("q") + _joints("iq") + _joints("tau"))
-            su = L.add("ekf_input", 3 * N, _joints("qd_d") + _joints("q_d") + _joints("iq_d"))
-        elif obs == "ekf_commanded_torque":
-            se = L.add("ekf_commanded", 3 * N, _joints("qd") + _joints("q") + _joints("tau"))
-        elif obs == "momentum":
-            sI = L.add("momentum_integral", N, _joints())
-            sb = L.add("momentum_beta", N, _joints())
-            sr = L.add("momentum_r", N, _joints())
+        hist = [L.add(f"command_{j + 1}_old", N, joint_labels()) for j in range(lag + 1)]
+        obs = self.observer
+        so = {name: L.add(name, size, labels) for name, size, labels in obs.states()}
         n = L.n
         eye = np.eye(n)
         X = lambda s: eye[s]  # noqa: E731 (rows selecting a block of the state)
+        x_obs = {name: X(s) for name, s in so.items()}
         y_q, y_v = X(sq), X(sv)
         effort = X(hist[lag])  # tau_{k-1-lag}: the torque applied over [k-1, k]
         # Wrench the impedance yields to (the estimate of the previous sample).
         W = wrench_conditioning(J, c.wrench_sigma_threshold) @ jacobian_transpose_pinv(J)
-        if obs == "ekf":
-            tau_hat = X(se)[3 * N:]
-        elif obs == "ekf_commanded_torque":
-            tau_hat = X(se)[2 * N:]
-        elif obs == "momentum":
-            tau_hat = X(sr)
-        else:
-            tau_hat = np.zeros((N, n))
+        tau_hat = obs.estimate(x_obs, n)
         h = W @ tau_hat
         Wimp = np.zeros((6, 6))
         Wimp[:3, :3] = np.eye(3)
@@ -304,23 +317,10 @@ class LoopModel:
         for j in range(1, lag + 1):
             A[hist[j]] = X(hist[j - 1])
         # Observer of sample k.
-        if obs == "ekf":
-            Fe, Bu, Ke = self._observer_terms(q0, Binv, Gq)
-            x_pred = Fe @ X(se) + Bu @ X(su)
-            z = np.vstack([y_v, y_q])
-            A[se] = x_pred + Ke @ (z - x_pred[:2 * N])
-            A[su] = np.vstack([qd_d, q_d, iq_d])
-        elif obs == "ekf_commanded_torque":
-            Fe, Bu, Ke = self._observer_terms(q0, Binv, Gq)
-            x_pred = Fe @ X(se) + Bu @ effort
-            z = np.vstack([y_v, y_q])
-            A[se] = x_pred + Ke @ (z - x_pred[:2 * N])
-        elif obs == "momentum":
-            k_o = np.asarray(g.momentum.k_o, dtype=float)
-            integral = X(sI) + dt * (effort + X(sb) + X(sr))
-            A[sI] = integral
-            A[sr] = k_o[:, None] * (B @ y_v - integral)
-            A[sb] = -Gq @ y_q - fslope[:, None] * y_v
+        signals = LoopSignals(q0=q0, qd=y_v, q=y_q, effort=effort, qd_d=qd_d, q_d=q_d,
+                              iq_d=iq_d, B=B, Binv=Binv, Gq=Gq, fslope=fslope)
+        for name, rows in obs.step(x_obs, signals).items():
+            A[so[name]] = rows
         # Plant (matched to the controller's model), zero-order hold of the late command.
         applied = tau if lag == 0 else X(hist[lag - 1])
         qfrc = applied - Gq @ y_q - fslope[:, None] * y_v if c.compensate_gravity else \
@@ -329,32 +329,6 @@ class LoopModel:
         A[sv] = v_new
         A[sq] = y_q + dt * v_new
         return LinearLoop(A, L.labels, lag)
-
-    def _paper_ekf(self, q0, Binv):
-        """(F (28, 28), dF/du (28, 21), steady Kalman gain (28, 14)) of the paper EKF at rest."""
-        g, dt = self.gains, self.dt
-        c = g.controller
-        ekf = PaperEKF(self.model, g.ekf, (c.kp, c.kd, c.ki), dt)
-        ekf.reset(np.zeros(N), q0)
-        u = np.concatenate([np.zeros(N), q0, ekf.x[2 * N:3 * N]])
-        _, F = ekf.transition(ekf.x, u)
-        Bu = np.zeros((4 * N, 3 * N))  # the PID's acceleration B^-1 B e = e (matched models)
-        Bu[:N] = dt * np.hstack([np.diag(c.kd), np.diag(c.kp), np.diag(c.ki)])
-        Bu[N:2 * N] = dt * Bu[:N]
-        Bu[2 * N:3 * N] = dt * Bu[N:2 * N]
-        K = ekf.steady_gain(F)
-        return F, Bu, K
-
-    def _commanded_ekf(self, q0, Binv, Gq):
-        g, dt = self.gains, self.dt
-        ekf = CommandedTorqueEKF(self.model, g.ekf_commanded, dt)
-        ekf.reset(np.zeros(N), q0)
-        _, F = ekf.transition(ekf.x, self.model.gravity(q0))
-        Bu = np.zeros((3 * N, N))
-        Bu[:N] = dt * Binv
-        Bu[N:2 * N] = dt * Bu[:N]
-        K = ekf.steady_gain(F)
-        return F, Bu, K
 
     # --- analysis --------------------------------------------------------------------------
     def modes(self, loop: LinearLoop) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -398,12 +372,12 @@ class LoopModel:
         return self._mode(loop, z, vr, vl, int(np.argmax(mag)))
 
 
-#: Gain groups whose sensitivity :func:`limiting_gain` reports: (section, parameter).
-GAIN_GROUPS = (("controller", "kp"), ("controller", "kd"), ("controller", "ki"),
-               ("controller", "k_pc"), ("controller", "k_null"), ("controller", "mass"),
-               ("controller", "stiffness"), ("controller", "damping_ratio"),
-               ("ekf", "process_noise_tau_ext"), ("ekf_commanded", "process_noise_tau_ext"),
-               ("momentum", "k_o"))
+#: Gain groups whose sensitivity :func:`limiting_gain` reports: (section, parameter), the
+#: controller's and then each observer's (its linearisation's ``sensitivity``).
+GAIN_GROUPS = (tuple(("controller", name) for name in ("kp", "kd", "ki", "k_pc", "k_null", "mass",
+                                                       "stiffness", "damping_ratio"))
+               + tuple((e.group, name) for e in REGISTRY.values()
+                       for name in e.linearisation.sensitivity))
 
 
 def _scaled(gains: LoopGains, section: str, name: str, factor: float) -> LoopGains | None:
@@ -428,8 +402,8 @@ def limiting_gain(result: Stability, gains: LoopGains, model: RobotModel | None 
     base = result.rho_fast[lag]
     model = model or RobotModel(armature=gains.controller.armature)
     out = []
-    observer_section = {"ekf": "ekf", "ekf_commanded_torque": "ekf_commanded",
-                        "momentum": "momentum"}.get(gains.observer)
+    observer_section = (None if gains.observer == NO_OBSERVER
+                        else observer_entry(gains.observer).group)
     for section, name in GAIN_GROUPS:
         if section != "controller" and section != observer_section:
             continue
@@ -496,15 +470,15 @@ class WorkspaceSampler:
 
 # --- checks at run time ----------------------------------------------------------------------
 #: Observer that closes the loop for a controller subscribed to each wrench topic's prefix.
-OBSERVER_OF_PREFIX = {"ekf_observer": "ekf", "ekf_commanded_torque_observer":
-                      "ekf_commanded_torque", "momentum_observer": "momentum"}
+OBSERVER_OF_PREFIX = {e.prefix: name for name, e in REGISTRY.items()}
 
 
 def observer_for_wrench_topic(topic: str) -> str:
-    """The observer whose wrench a controller subscribed to ``topic`` yields to ('none' for no
-    topic; the paper EKF for a topic of no known observer, the most demanding case)."""
+    """The observer whose wrench a controller subscribed to ``topic`` yields to
+    (:data:`NO_OBSERVER` for no topic; the paper EKF for a topic of no known observer, the most
+    demanding case)."""
     if not topic:
-        return "none"
+        return NO_OBSERVER
     prefix = topic.strip("/").split("/")[0]
     return OBSERVER_OF_PREFIX.get(prefix, "ekf")
 
