@@ -12,7 +12,9 @@ applies to the joints (:mod:`.conventions`), one sample at a time from the measu
 
 :data:`OBSERVERS` maps each observer name (the ``observer`` choice of the nodes, the CLI and the
 runner; their topic prefixes are :data:`.conventions.OBSERVER_PREFIX`) to its entry, and
-:func:`make_observer` builds one from its configuration. The per-sample pipeline around an
+:func:`make_observer` builds one from its configuration; each entry also names the observer's
+linearisation at rest, its part of the loop that :mod:`.stability` analyses
+(:mod:`.observer_linearisation`). The per-sample pipeline around an
 observer (joint-state gate, health monitor, restart after a gap, wrench) is
 :class:`.observer_pipeline.ObserverPipeline`.
 

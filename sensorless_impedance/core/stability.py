@@ -32,12 +32,13 @@ does not know. Beside it, ``rho_fast`` is the largest root magnitude outside the
 (``|1 - z| < dt * SLOW_BAND``), the loop's own speed of convergence; its time constant
 ``-dt / ln(rho_fast)`` [s] is reported.
 
-Observers. This module knows no observer kind: each observer's part of the map (its states, its
+Observers. The map does not branch on the observer: each observer's part of it (its states, its
 step, its steady Kalman gain) is its :class:`.observer_linearisation.ObserverLinearisation`,
 found by the observer's name through the registry (:data:`.observers.OBSERVERS`, field
-``linearisation``). The linearisations live in :mod:`.observer_linearisation`, which imports
-neither this module nor the registry, so that the registry names them without importing this
-module. :data:`NO_OBSERVER` is the analysis' own choice of no observer.
+``linearisation``), and its configuration is the field of :class:`LoopGains` named by its
+entry's group. The linearisations live in :mod:`.observer_linearisation`, which imports neither
+this module nor the registry, so that the registry names them without importing this module
+(which imports the registry). :data:`NO_OBSERVER` is the analysis' own choice of no observer.
 """
 
 from __future__ import annotations
