@@ -26,7 +26,11 @@ import argparse
 import json
 import sys
 
+from .core.conventions import OBSERVER_PREFIX
 from .core.reflex import Reflex
+
+#: The observer names (registry: core/observers.py; their topic prefixes: core/conventions.py).
+OBSERVERS = tuple(OBSERVER_PREFIX)
 
 #: Exit code of a run stopped by a reflex (and of ``analyze`` of its bag).
 EXIT_REFLEX = 3
@@ -156,9 +160,9 @@ def _cmd_mismatch_report(args) -> int:
 
 def _cmd_stability(args) -> int:
     from .analysis.stability_report import format_stability, stability_report
-    from .core.stability import OBSERVERS
+    from .core.stability import OBSERVERS as ANALYSED
 
-    observers = OBSERVERS if args.observer == "all" else (args.observer,)
+    observers = ANALYSED if args.observer == "all" else (args.observer,)
     report = stability_report(q=_configuration(args.q), sample=args.sample, seed=args.seed,
                               params_file=args.params_file, observers=observers,
                               figure=args.figure, progress=not args.no_progress and not args.json)
@@ -203,7 +207,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--params-file", default=None,
                    help="ROS params file (default: config/panda.yaml)")
     e.add_argument("--wrench-source", default="ekf",
-                   choices=["ekf", "ekf_commanded_torque", "momentum", "truth", "none"],
+                   choices=[*OBSERVERS, "truth", "none"],
                    help="which wrench closes the impedance loop")
     e.add_argument("--calibration", default=None,
                    help="calibration file (YAML) for every observer's model")
@@ -249,8 +253,7 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--sample", type=int, default=None, metavar="N",
                     help="analyse N configurations of the regular workspace instead")
     st.add_argument("--seed", type=int, default=0, help="seed of the sample")
-    st.add_argument("--observer", default="ekf", choices=["ekf", "ekf_commanded_torque",
-                                                          "momentum", "none", "all"],
+    st.add_argument("--observer", default="ekf", choices=[*OBSERVERS, "none", "all"],
                     help="the observer whose wrench closes the impedance loop ('none': stiff "
                          "position hold)")
     st.add_argument("--params-file", default=None, help="gains (default config/panda.yaml)")
@@ -263,7 +266,7 @@ def build_parser() -> argparse.ArgumentParser:
     o = sub.add_parser("observe", help="replay a bag's /joint_states through an observer")
     o.add_argument("bag", help="bag directory or .mcap file")
     o.add_argument("--observer", required=True,
-                   choices=["ekf_commanded_torque", "momentum", "ekf"],
+                   choices=list(OBSERVERS),
                    help="ekf (the paper's) needs /impedance_controller/reference in the bag")
     o.add_argument("--calibration", default=None, help="calibration file (YAML) for its model")
     o.add_argument("--out", required=True, help="output bag directory (must not exist or be empty)")
