@@ -33,7 +33,8 @@ from typing import Callable
 
 import numpy as np
 
-from .controller import ImpedanceController, wrench_from_joint_torques
+from .controller import wrench_from_joint_torques
+from .controller_pipeline import ControllerPipeline, SafetyOptions
 from .conventions import DT, N_JOINTS
 from .ekf import PaperEKF
 from .ekf_commanded import PREFIX as EKF_COMMANDED_PREFIX
@@ -52,6 +53,7 @@ from .plant import PandaPlant
 from .robot_model import RobotModel
 from .reflex import Reflex
 from .safety import JointLimitMonitor, command_fault, plant_fault
+from .stability import LoopGains
 
 WRENCH_SOURCES = ("ekf", "ekf_commanded_torque", "momentum", "truth", "none")
 
@@ -72,6 +74,9 @@ class RunSettings:
     #: Samples by which every command reaches the plant late (the plant holds the previous one
     #: meanwhile, as a robot or panda_sim in realtime mode does when the loop runs behind).
     command_lag: int = 0
+    #: The controller's safety layer (wrench gate and limits, equilibrium limiter): the
+    #: impedance_controller node's parameters of the same names.
+    safety: SafetyOptions = field(default_factory=SafetyOptions.defaults)
 
     def __post_init__(self):
         if self.wrench_source not in WRENCH_SOURCES:
@@ -120,6 +125,17 @@ class RunLog:
         return self.rows(0, self.n)
 
 
+#: wrench_source -> the observer the loop's checks analyse (core.stability.LoopGains); the
+#: truth of a scripted operator is exogenous: no observer in the loop.
+LOOP_OBSERVER = {"ekf": "ekf", "ekf_commanded_torque": "ekf_commanded_torque",
+                 "momentum": "momentum", "truth": "none", "none": "none"}
+
+
+def _stamp_ns(k: int, dt: float) -> int:
+    """The stamp [ns] of sample k (t_k = k dt), as panda_sim stamps it."""
+    return int(round(k * dt * 1e9))
+
+
 def momentum_prefix(k_o: float) -> str:
     return f"momentum_observer_ko{k_o:g}"
 
@@ -139,7 +155,12 @@ class ClosedLoop:
         self.model = RobotModel(armature=c.armature)
         self.plant = PandaPlant(settings.plant, dt)
         self.plant.reset(np.asarray(q0, dtype=float))
-        self.controller = ImpedanceController(self.model, c, dt)
+        #: The controller's per-sample pipeline (safety layer + ImpedanceController), the
+        #: node's; ``controller`` is its ImpedanceController.
+        self.pipeline = ControllerPipeline(self.model, c, settings.safety, LoopGains(
+            controller=c, ekf=settings.ekf, ekf_commanded=settings.ekf_commanded,
+            momentum=settings.momentum, observer=LOOP_OBSERVER[settings.wrench_source]), dt)
+        self.controller = self.pipeline.controller
         ekf_model = observer_model(settings.ekf.armature, settings.ekf.calibration)
         self.ekf = PaperEKF(ekf_model, settings.ekf, (c.kp, c.kd, c.ki), dt,
                             pid_model=self.model)
@@ -185,11 +206,12 @@ class ClosedLoop:
         timings = self.timings
         q, qd, effort = plant.measure()
         if k == 0:
-            self.controller.reset(q)
-        if self.reference is not None:
+            self.pipeline.reset(q)
+        if self.reference is not None:  # a scripted equilibrium: not bounded by the limiter
             self.reference.apply(self.controller, k * dt)
         t0 = perf_counter_ns()
-        tau = self.controller.step(q, qd, self.h_est)
+        # The estimate of sample k-1 stamped t_{k-1}, through the node's gate and limits.
+        tau = self.pipeline.step(_stamp_ns(k, dt), q, qd, self.h_est, _stamp_ns(k - 1, dt))
         t1 = perf_counter_ns()
         fault = command_fault(tau)
         if fault is not None:
@@ -269,9 +291,17 @@ class ClosedLoop:
         self.k += 1
 
     def set_controller_config(self, config: ControllerConfig) -> None:
-        """New controller gains from the next sample on; the EKF's model follows them exactly
-        from the first prediction that spans a command computed with them (one sample later)."""
-        self.controller.set_config(config)
+        """New controller gains from the next sample on, checked as the node checks them
+        (:meth:`.controller_pipeline.ControllerPipeline.check_config`, at the last measured q);
+        the EKF's model follows them exactly from the first prediction that spans a command
+        computed with them (one sample later).
+
+        Raises:
+            ValueError: the gains are refused (with the reason); the ones in force stay.
+        """
+        reason = self.pipeline.configure(config)
+        if reason is not None:
+            raise ValueError(f"controller gains refused: {reason}")
         self._pending_ekf_gains = (config.kp, config.kd, config.ki)
 
     def run(self, n_steps: int, progress: Callable[[int], None] | None = None,
