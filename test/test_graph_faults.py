@@ -137,7 +137,7 @@ def test_bad_joint_states_are_refused_and_reordered_names_mapped(ros_context, ex
                       and dict(observer.gate.rejected) == expected
                       and len(plant.commands) == 2, timeout_s=10.0), \
         (controller.gate.rejected, observer.gate.rejected)
-    assert controller.cycles == 2 and observer.cycles == 2
+    assert controller.pipeline.cycles == 2 and observer.cycles == 2
     # The reordered sample gives the command of the same state in URDF order.
     core = ImpedanceController(RobotModel(), make_config("controller"), DT)
     core.reset(q0)
@@ -209,7 +209,7 @@ def test_invalid_wrench_estimate_holds_position_and_ramps_back(ros_context, exec
     nodes.add(sim, controller, fake)
     assert spin_until(executor, lambda: sim.done and len(cmds) == n and len(poses) == n,
                       timeout_s=60.0), sim.k
-    gate = controller.wrench_gate
+    gate = controller.pipeline.wrench_gate
     assert gate.fallbacks == 1 and not gate.fallback and gate.reason == ""
     z = np.array(poses)
     k_z = make_config("controller").stiffness[2]
@@ -364,8 +364,10 @@ def test_far_equilibrium_is_refused_or_approached_at_bounded_speed(policy, ros_c
     degenerate.pose.orientation.w = degenerate.pose.orientation.x = 0.0
     degenerate.pose.orientation.y = degenerate.pose.orientation.z = 0.0
     pub.publish(degenerate)
-    assert spin_until(executor, lambda: controller.refused_poses == 1, timeout_s=10.0)
-    assert "not a unit quaternion" in controller.last_refusal
+    faults = controller.pipeline.faults
+    assert spin_until(executor, lambda: faults.counts["equilibrium_refused"] == 1,
+                      timeout_s=10.0)
+    assert "not a unit quaternion" in controller.pipeline.faults.last["equilibrium_refused"]
     pub.publish(_pose_msg(p0 + [0.0, 0.0, 0.05], R0))  # 5 cm up: within the step
     assert spin_until(executor, lambda: imp.p_d[2] > p0[2] + 0.049, timeout_s=10.0)
     p1 = imp.p_d.copy()
@@ -377,10 +379,11 @@ def test_far_equilibrium_is_refused_or_approached_at_bounded_speed(policy, ros_c
     pub.publish(_pose_msg(p1 - [0.0, 0.0, 0.15], R0))  # 15 cm down: beyond the 0.1 m step
     assert spin_until(executor, lambda: sim.done, timeout_s=60.0)
     if policy == "refuse":
-        assert controller.refused_poses == 2 and "0.15 m" in controller.last_refusal
+        assert faults.counts["equilibrium_refused"] == 2
+        assert "0.15 m" in faults.last["equilibrium_refused"]
         np.testing.assert_array_equal(controller.controller.impedance.p_d, p1)
     else:
-        assert controller.refused_poses == 1
+        assert controller.pipeline.faults.counts["equilibrium_refused"] == 1
         # The equilibrium descends at 0.1 m/s (0.1 mm per sample) and the TCP follows it.
         z_d = np.array([p[2] for p in moves])
         np.testing.assert_allclose(np.diff(z_d), -0.1 * DT, rtol=1e-9)
@@ -401,8 +404,9 @@ def test_estimated_force_above_the_limit_stops_yielding(ros_context, executor, n
                                    lambda m: poses.append(m.pose.position.z), STREAM)
     nodes.add(sim, controller, fake)
     assert spin_until(executor, lambda: sim.done and len(poses) == n, timeout_s=60.0)
-    assert controller.wrench_limited == pytest.approx(n - 400, abs=3)
-    assert "above the limit 150 N" in controller.wrench_limit_reason
+    limited = controller.pipeline.faults.counts["wrench_force_limited"]
+    assert limited == pytest.approx(n - 400, abs=3)
+    assert "above the limit 150 N" in controller.pipeline.wrench_limit_reason
     k_z = make_config("controller").stiffness[2]
     z = np.array(poses)
     # The compliant frame yields 150 N / K, not 400 N / K (the limit is crossed at sample 400).
@@ -471,7 +475,7 @@ def test_a_gain_change_without_margin_is_refused_by_the_node(ros_context, execut
     assert spin_until(executor, client.services_are_ready, timeout_s=10.0)
     assert spin_until(executor, lambda: pub.get_subscription_count() > 0, timeout_s=10.0)
     _publish_joint_state(probe, pub, Q_READY)
-    assert spin_until(executor, lambda: controller.q_now is not None, timeout_s=10.0)
+    assert spin_until(executor, lambda: controller.pipeline.q_now is not None, timeout_s=10.0)
     kd = [float(v) for v in DEFAULT_PID[1]]
     future = client.set_parameters([Parameter("kd", value=[900.0] * 7)])
     assert spin_until(executor, future.done, timeout_s=30.0)
@@ -510,16 +514,16 @@ def test_the_controller_node_reports_reduced_compliance(ros_context, executor, n
     _publish_joint_state(probe, pub, q, k=1)
     assert spin_until(executor, lambda: statuses, timeout_s=10.0)
     s = statuses[-1]
-    assert s.level == DiagnosticStatus.WARN and controller.compliance_reduced
+    assert s.level == DiagnosticStatus.WARN and controller.pipeline.compliance_reduced
     assert "compliance reduced near a singularity" in s.message
     sigma = float(next(kv.value for kv in s.values if kv.key == "sigma_min"))
     assert sigma == pytest.approx(sampler.sigma(q), rel=1e-4)  # printed to 6 digits
     controller.controller.reset(Q_READY)  # the arm elsewhere: its reference restarts there
-    controller._prev_stamp_ns = None
+    controller.pipeline.restart()
     _publish_joint_state(probe, pub, Q_READY, k=2)
     assert spin_until(executor, lambda: statuses[-1].level == DiagnosticStatus.OK,
                       timeout_s=10.0)
-    assert not controller.compliance_reduced and statuses[-1].message == "full compliance"
+    assert not controller.pipeline.compliance_reduced and statuses[-1].message == "full compliance"
 
 
 class LimitPusher(Node):
@@ -739,7 +743,7 @@ def test_wrench_step_is_followed_at_a_bounded_rate(bounded, ros_context, executo
     used, z = np.array(used), np.array(z)
     # The push (k <= k_step uses the estimate of k - 1 < k_step): unchanged.
     np.testing.assert_array_equal(used[1:k_step + 1], [wrench(k) for k in range(k_step)])
-    rate = controller.wrench_rate_limiter
+    rate = controller.pipeline.wrench_rate_limiter
     k_z = make_config("controller").stiffness[2]
     yielded = z[k_step - 100:k_step].mean() - z[k_step:].min()  # [m] from the 25 N push on
     if bounded:

@@ -31,7 +31,8 @@ from sensorless_impedance.benchmarks.graph import (  # noqa: E402
 from sensorless_impedance.nodes import qos  # noqa: E402
 from sensorless_impedance.nodes.impedance_controller import ImpedanceControllerNode  # noqa: E402
 from sensorless_impedance.nodes.panda_sim import PandaSim  # noqa: E402
-from sensorless_impedance.nodes.runtime import TimingLog, make_executor  # noqa: E402
+from sensorless_impedance.nodes.runtime import make_executor  # noqa: E402
+from sensorless_impedance.nodes.timing import TimingLog  # noqa: E402
 
 MAX_MISSED = 5  # [cycles]
 
@@ -86,7 +87,7 @@ def test_the_reflex_brakes_ignores_commands_and_needs_recovery(loop, executor):
     sim._rt_timer.cancel()  # the test ticks the plant itself (the timer never fires unspun)
     for _ in range(50):  # the closed loop, every cycle fresh
         assert _cycle(sim, executor, ctrl_executor)
-    assert sim.reflex is None and sim.consecutive_missed == 0 and ctrl.cycles >= 50
+    assert sim.reflex is None and sim.consecutive_missed == 0 and ctrl.pipeline.cycles >= 50
 
     # Pause the controller: no command any more. The reflex comes at the MAX_MISSED-th miss.
     for i in range(MAX_MISSED):

@@ -210,7 +210,7 @@ def test_invalid_parameters_are_refused_and_the_loop_goes_on(ros_context, execut
     pub.publish(pose)
     assert spin_until(executor, lambda: any("not a unit quaternion" in m.msg for m in log),
                       timeout_s=10.0)
-    assert controller.refused_poses == 1
+    assert controller.pipeline.faults.counts["equilibrium_refused"] == 1
     k = sim.k
     assert spin_until(executor, lambda: sim.k >= k + 100, timeout_s=30.0)
 
@@ -376,5 +376,5 @@ def test_realtime_mode_holds_the_command_and_reports_the_success_rate(ros_contex
     assert spin_until(executor, lambda: sim.done and len(rates) >= 4, timeout_s=30.0)
     assert sim.k == 500
     assert all(0.0 <= r <= 1.0 for r in rates)
-    assert controller.cycles > 0 and ekf.cycles > 0
+    assert controller.pipeline.cycles > 0 and ekf.cycles > 0
     assert sim.missing_commands <= sim.k

@@ -21,7 +21,7 @@ follow the plant's /clock):
 
 Every figure comes from the processes' own timestamps (``time.monotonic_ns``, one clock for all
 the processes of the machine), written at shutdown to ``stats_file`` (.npz, see
-:class:`~sensorless_impedance.nodes.runtime.TimingLog`):
+:class:`~sensorless_impedance.nodes.timing.TimingLog`):
 
 - plant cycle period: the differences of the 1 kHz timer's callback times;
 - state-to-command latency of sample k: the plant's receipt of the command the controller

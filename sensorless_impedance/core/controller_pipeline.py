@@ -128,6 +128,41 @@ class FaultCounter:
         return lines
 
 
+class WrenchBuffer:
+    """The last ``size`` wrench estimates received (stamp [ns], h (6,) [N, Nm]), preallocated:
+    the estimate of the previous sample may arrive after the observer has already sent the
+    next one, so the controller looks one up by stamp.
+
+    Attributes:
+        newest_stamp_ns: stamp of the estimate received last (None before one).
+    """
+
+    def __init__(self, size: int = 16):
+        self._h = np.zeros((size, 6))
+        self._stamps = np.zeros(size, dtype=np.int64)
+        self._n = 0  # estimates received
+        self.newest_stamp_ns: int | None = None
+
+    def add(self, stamp_ns: int, force: np.ndarray, torque: np.ndarray) -> None:
+        """Keep the estimate [force (3,) [N]; torque (3,) [Nm]] stamped ``stamp_ns``."""
+        i = self._n % len(self._stamps)
+        self._h[i, :3] = force
+        self._h[i, 3:] = torque
+        self._stamps[i] = stamp_ns
+        self._n += 1
+        self.newest_stamp_ns = stamp_ns
+
+    def newest_at(self, stamp_ns: int) -> tuple[np.ndarray | None, int | None]:
+        """The newest estimate received stamped at or before ``stamp_ns`` and its stamp
+        ((None, None) if there is none); the array is a row of the buffer."""
+        size = len(self._stamps)
+        for j in range(self._n - 1, max(self._n - size, 0) - 1, -1):
+            s = int(self._stamps[j % size])
+            if s <= stamp_ns:
+                return self._h[j % size], s
+        return None, None
+
+
 class ControllerPipeline:
     """The controller's safety layer and ImpedanceController, one call per sample.
 
@@ -140,11 +175,15 @@ class ControllerPipeline:
             ('none': no wrench, stiff position control), for the checks of a new configuration
             or equilibrium (its ``controller`` field is replaced by the gains checked).
         dt: sample period [s].
+        workspace: the regular workspace's checks for equilibrium moves (its collision model
+            takes a while to load: a node passes one built at start-up; None: loaded at the
+            first request).
 
     Attributes:
         controller: the ImpedanceController (its ``impedance`` holds the equilibrium x^d).
         wrench_gate, wrench_rate_limiter, limiter: the safety layer's parts (core.safety).
-        faults: the faults counted (:data:`FAULT_KINDS`).
+        faults: the faults counted (:data:`FAULT_KINDS`; a caller may count its own kinds there,
+            e.g. inputs that did not decode).
         wrench_limit_reason: why the last sample's wrench was scaled down (None: it was not).
         prev_stamp_ns: stamp of the sample stepped last (None before one, or after a restart).
         q_now: the last measured q (7,) [rad] stepped with (None before one): where a new
@@ -155,7 +194,8 @@ class ControllerPipeline:
     """
 
     def __init__(self, model: RobotModel, config: ControllerConfig, options: SafetyOptions,
-                 loop_gains: LoopGains, dt: float = DT):
+                 loop_gains: LoopGains, dt: float = DT,
+                 workspace: WorkspaceSampler | None = None):
         self.model = model
         self.dt = dt
         self.options = options
@@ -180,7 +220,7 @@ class ControllerPipeline:
         self.cycles = 0
         self._reset_pending = True
         self._requested: tuple[np.ndarray, np.ndarray] | None = None
-        self._workspace: WorkspaceSampler | None = None  # collision model, loaded at first use
+        self._workspace = workspace
         self._zero = np.zeros(6)
         self._quat = np.zeros(4)
 

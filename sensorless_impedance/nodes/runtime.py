@@ -24,7 +24,6 @@ import textwrap
 import time
 from collections.abc import Callable, Sequence
 
-import numpy as np
 import rclpy
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -138,35 +137,6 @@ class Throttle:
             return False
         self._next = now + self.period_s
         return True
-
-
-class TimingLog:
-    """Per-event times for the graph benchmark: named series of (key, value) int64 rows,
-    preallocated (no allocation per event), saved as a numpy .npz at shutdown.
-
-    ``add(series, key)`` stores (key, time.monotonic_ns()) — the monotonic clock is the same in
-    every process of the machine, so the files of several processes can be joined —, and
-    ``add(series, key, value)`` stores (key, value). Rows beyond ``capacity`` are dropped.
-    """
-
-    def __init__(self, path: str, series: Sequence[str], capacity: int | None = None):
-        self.path = path
-        capacity = 600_000 if capacity is None else capacity  # 10 min at 1 kHz
-        # np.zeros: pages are touched only as rows are written.
-        self._rows = {s: np.zeros((capacity, 2), dtype=np.int64) for s in series}
-        self._n = dict.fromkeys(series, 0)
-        self._now = time.monotonic_ns
-
-    def add(self, series: str, key: int, value: int | None = None) -> None:
-        i = self._n[series]
-        rows = self._rows[series]
-        if i < len(rows):
-            rows[i, 0] = key
-            rows[i, 1] = self._now() if value is None else value
-            self._n[series] = i + 1
-
-    def save(self) -> None:
-        np.savez(self.path, **{s: r[:self._n[s]] for s, r in self._rows.items()})
 
 
 def parameters_help(node: str) -> str:

@@ -1,0 +1,50 @@
+"""Fault reports of a node at a low rate: the 1 kHz callbacks only count (core
+:class:`~sensorless_impedance.core.controller_pipeline.FaultCounter`, attributes of the core
+objects), and a wall-clock timer logs what changed since its last turn through the node's rclpy
+logger (its /rosout included)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+
+#: Period of the report [s] (at most one report a second).
+REPORT_PERIOD_S = 1.0
+
+#: What a watched state's change says: (level 'info', 'warning' or 'error', text), or None.
+Say = Callable[[Any, Any], "tuple[str, str] | None"]
+
+
+class Reporter:
+    """Logs, every :data:`REPORT_PERIOD_S` of the wall clock (the steady clock: reports go on
+    while a simulated clock stands still), the new lines of its fault counters and the changes of
+    its watched states."""
+
+    def __init__(self, node: Node, period_s: float = REPORT_PERIOD_S):
+        self._log = node.get_logger()
+        self._counters = []
+        self._watched: list[list] = []  # [read, say, last value]
+        node.create_timer(period_s, self.report, clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+    def counter(self, faults) -> None:
+        """Report the :meth:`FaultCounter.unreported` lines of ``faults`` (warnings)."""
+        self._counters.append(faults)
+
+    def watch(self, read: Callable[[], Any], say: Say) -> None:
+        """Report ``say(old, new)`` when ``read()`` changes between two reports."""
+        self._watched.append([read, say, read()])
+
+    def report(self) -> None:
+        for faults in self._counters:
+            for line in faults.unreported():
+                self._log.warning(line)
+        for w in self._watched:
+            new = w[0]()
+            if new != w[2]:
+                said = w[1](w[2], new)
+                w[2] = new
+                if said is not None:
+                    getattr(self._log, said[0])(said[1])
