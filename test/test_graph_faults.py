@@ -71,10 +71,10 @@ def test_bad_commands_are_held_or_saturated_and_never_applied(ros_context, execu
     sim.joint_limits.check = lambda q, qd: None
     fake = FaultyController(ros_context, commands)
     nodes.add(sim, fake)
-    assert spin_until(executor, lambda: sim.done, timeout_s=60.0), f"stuck at {sim.k}"
+    assert spin_until(executor, lambda: sim.loop.done, timeout_s=60.0), f"stuck at {sim.loop.k}"
     applied = np.array(applied)
     assert len(applied) == n and np.all(np.isfinite(applied))
-    assert sim.rejected_commands == 4 and "wrong length" in sim.last_command_fault
+    assert sim.loop.rejected_commands == 4 and "wrong length" in sim.loop.last_command_fault
     for k in (10, 11, 12, 13):  # refused: the previous torque is held
         np.testing.assert_array_equal(applied[k], applied[k - 1])
     assert np.all(np.abs(applied) <= TAU_MAX + 1e-12)
@@ -207,8 +207,8 @@ def test_invalid_wrench_estimate_holds_position_and_ramps_back(ros_context, exec
     controller.create_subscription(PoseStamped, Topics.CURRENT_POSE,
                                    lambda m: poses.append(m.pose.position.z), STREAM)
     nodes.add(sim, controller, fake)
-    assert spin_until(executor, lambda: sim.done and len(cmds) == n and len(poses) == n,
-                      timeout_s=60.0), sim.k
+    assert spin_until(executor, lambda: sim.loop.done and len(cmds) == n and len(poses) == n,
+                      timeout_s=60.0), sim.loop.k
     gate = controller.pipeline.wrench_gate
     assert gate.fallbacks == 1 and not gate.fallback and gate.reason == ""
     z = np.array(poses)
@@ -245,10 +245,10 @@ def test_diverged_ekf_is_reset_reported_and_recovers(ros_context, executor, node
     ekf.ekf.P[0, 1] += 1.0  # the fault: a covariance that is not symmetric
     assert spin_until(executor, lambda: ekf.health.repairs >= 1, timeout_s=30.0)
     assert is_spd(ekf.ekf.P)
-    assert spin_until(executor, lambda: sim.done and len(statuses) >= 2, timeout_s=60.0)
+    assert spin_until(executor, lambda: sim.loop.done and len(statuses) >= 2, timeout_s=60.0)
     assert statuses[0].level == DiagnosticStatus.WARN and "divergence" in statuses[0].message
     assert any("repaired" in s.message for s in statuses)
-    assert spin_until(executor, lambda: probe.complete(sim.k), timeout_s=10.0)
+    assert spin_until(executor, lambda: probe.complete(sim.loop.k), timeout_s=10.0)
     _, est = stacked(probe.est_tau["ekf_observer"])
     _, truth = stacked(probe.truth_tau)
     assert np.all(np.isfinite(est))
@@ -357,7 +357,7 @@ def test_far_equilibrium_is_refused_or_approached_at_bounded_speed(policy, ros_c
                                    lambda m: poses.append(m.pose.position.z), STREAM)
     pub = controller.create_publisher(PoseStamped, Topics.EQUILIBRIUM_POSE, qos.LOW_RATE)
     nodes.add(sim, controller)
-    assert spin_until(executor, lambda: sim.k >= 100, timeout_s=30.0)
+    assert spin_until(executor, lambda: sim.loop.k >= 100, timeout_s=30.0)
     imp = controller.controller.impedance
     p0, R0 = imp.p_d.copy(), imp.R_d.copy()
     degenerate = _pose_msg(p0, R0)
@@ -377,7 +377,7 @@ def test_far_equilibrium_is_refused_or_approached_at_bounded_speed(policy, ros_c
                                                           set_equilibrium(p, R))
     k = len(poses)
     pub.publish(_pose_msg(p1 - [0.0, 0.0, 0.15], R0))  # 15 cm down: beyond the 0.1 m step
-    assert spin_until(executor, lambda: sim.done, timeout_s=60.0)
+    assert spin_until(executor, lambda: sim.loop.done, timeout_s=60.0)
     if policy == "refuse":
         assert faults.counts["equilibrium_refused"] == 2
         assert "0.15 m" in faults.last["equilibrium_refused"]
@@ -403,7 +403,7 @@ def test_estimated_force_above_the_limit_stops_yielding(ros_context, executor, n
     controller.create_subscription(PoseStamped, Topics.CURRENT_POSE,
                                    lambda m: poses.append(m.pose.position.z), STREAM)
     nodes.add(sim, controller, fake)
-    assert spin_until(executor, lambda: sim.done and len(poses) == n, timeout_s=60.0)
+    assert spin_until(executor, lambda: sim.loop.done and len(poses) == n, timeout_s=60.0)
     limited = controller.pipeline.faults.counts["wrench_force_limited"]
     assert limited == pytest.approx(n - 400, abs=3)
     assert "above the limit 150 N" in controller.pipeline.wrench_limit_reason
@@ -609,16 +609,16 @@ def test_joint_limit_reflex_brakes_reports_and_needs_recovery(limit, ros_context
 
     def recording_step(tau, h):
         step(tau, h)
-        states.append((sim.plant.q.copy(), sim.plant.qd.copy(), sim.reflex is not None))
+        states.append((sim.plant.q.copy(), sim.plant.qd.copy(), sim.loop.reflex is not None))
 
     sim.plant.step = recording_step
     nodes.add(sim, pusher, probe)
     # /panda_sim/status keeps only its last message: start once the probe has the first.
     assert spin_until(executor, lambda: status == ["ok"] and sim._connected(), timeout_s=10.0)
     sim.start()
-    assert spin_until(executor, lambda: pusher.paused is not None, timeout_s=60.0), sim.k
+    assert spin_until(executor, lambda: pusher.paused is not None, timeout_s=60.0), sim.loop.k
     assert spin_until(executor, lambda: len(status) == 2, timeout_s=10.0), status
-    reflex = sim.reflex
+    reflex = sim.loop.reflex
     name = "joint_position_limits_violation" if limit == "position" \
         else "joint_velocity_violation"
     assert status == ["ok", reflex] and reflex.startswith(f"{name}: joint 7 at ")
@@ -628,7 +628,7 @@ def test_joint_limit_reflex_brakes_reports_and_needs_recovery(limit, ros_context
     braking = np.array([s[2] for s in states])
     k_reflex = int(np.argmax(braking))  # the first step taken with the brake
     assert not braking[:k_reflex].any() and braking[k_reflex:].all()
-    assert sim.ignored_commands == pause_at - k_reflex  # every command since, consumed
+    assert sim.loop.ignored_commands == pause_at - k_reflex  # every command since, consumed
     if limit == "position":
         assert 0.4 < k_reflex * DT < 0.8  # 0.3 rad at 0.5 rad/s, plus the PD's lag
         assert q[:, 6].max() - Q_MAX[6] < 2e-3  # [rad]: nothing moves further past the limit
@@ -643,11 +643,11 @@ def test_joint_limit_reflex_brakes_reports_and_needs_recovery(limit, ros_context
     future = recovery.call_async(Trigger.Request())
     assert spin_until(executor, future.done, timeout_s=10.0)
     assert future.result().success and name in future.result().message
-    assert sim.reflex is None
+    assert sim.loop.reflex is None
     recovered[0] = True
     pusher.release()
-    assert spin_until(executor, lambda: sim.done and status[-1] == "ok", timeout_s=60.0)
-    assert len(status) == 3 and sim.reflex is None
+    assert spin_until(executor, lambda: sim.loop.done and status[-1] == "ok", timeout_s=60.0)
+    assert len(status) == 3 and sim.loop.reflex is None
     q = np.array([s[0] for s in states])
     np.testing.assert_allclose(q[-1], q0, atol=0.01)  # followed the commands back in
     assert np.all(q[:, 6] <= Q_MAX[6] + 2e-3)
@@ -675,7 +675,7 @@ def test_apply_wrench_beyond_the_bounds_is_refused_and_the_previous_wrench_stays
                np.array([0.0, 0.0, 300.1, 0.0, 0.0, 0.0]),
                np.array([0.0, 0.0, 0.0, 0.0, 0.0, 30.1])]
     warnings, applied, step = [], [], sim.plant.step
-    sim.log.warning = warnings.append
+    sim.get_logger().warning = warnings.append
     sim.plant.step = lambda tau, h: (applied.append(h.copy()), step(tau, h))
     sim.joint_limits.check = lambda q, qd: None  # 300 N on an unheld arm: not this test's fault
     controller = FaultyController(ros_context, lambda k: [0.0] * 7)
@@ -684,18 +684,18 @@ def test_apply_wrench_beyond_the_bounds_is_refused_and_the_previous_wrench_stays
     nodes.add(sim, controller, probe)
     assert spin_until(executor, lambda: pub.get_subscription_count() > 0, timeout_s=10.0)
     pub.publish(_wrench_msg(accepted))
-    assert spin_until(executor, lambda: sim.applied_from is not None, timeout_s=10.0)
+    assert spin_until(executor, lambda: sim.loop.applied_from is not None, timeout_s=10.0)
     for h in refused:
         pub.publish(_wrench_msg(h))
-    assert spin_until(executor, lambda: sim.refused_wrenches == 3, timeout_s=10.0)
-    assert sim.last_wrench_refusal == "torque 30.1 Nm is above max_applied_torque 30 Nm"
+    assert spin_until(executor, lambda: sim.loop.refused_wrenches == 3, timeout_s=10.0)
+    assert sim.loop.last_wrench_refusal == "torque 30.1 Nm is above max_applied_torque 30 Nm"
     assert warnings and warnings[0].startswith("apply_wrench [2.8e-313, 5e+228, ")
     assert "force 5e+228 N is above max_applied_force 300 N" in warnings[0]
     assert "the previous wrench stays" in warnings[0]
     sim.start()
-    assert spin_until(executor, lambda: sim.done, timeout_s=60.0), f"stuck at {sim.k}"
+    assert spin_until(executor, lambda: sim.loop.done, timeout_s=60.0), f"stuck at {sim.loop.k}"
     np.testing.assert_array_equal(applied, np.tile(accepted, (n, 1)))
-    assert sim.applied_from == 0.0 and sim.reflex is None
+    assert sim.loop.applied_from == 0.0 and sim.loop.reflex is None
 
 
 def test_panda_sim_refuses_a_scenario_beyond_the_wrench_bound(ros_context, tmp_path):
@@ -739,7 +739,7 @@ def test_wrench_step_is_followed_at_a_bounded_rate(bounded, ros_context, executo
     controller.create_subscription(PoseStamped, Topics.CURRENT_POSE,
                                    lambda m: z.append(m.pose.position.z), STREAM)
     nodes.add(sim, controller, fake)
-    assert spin_until(executor, lambda: sim.done and len(z) == n, timeout_s=60.0), sim.k
+    assert spin_until(executor, lambda: sim.loop.done and len(z) == n, timeout_s=60.0), sim.loop.k
     used, z = np.array(used), np.array(z)
     # The push (k <= k_step uses the estimate of k - 1 < k_step): unchanged.
     np.testing.assert_array_equal(used[1:k_step + 1], [wrench(k) for k in range(k_step)])

@@ -71,7 +71,7 @@ def _cycle(sim, executor, ctrl_executor=None, timeout_s=10.0) -> bool:
     if ctrl_executor is not None:
         def fresh():
             ctrl_executor.spin_once(timeout_sec=0.001)
-            return sim._commands_in_cycle > 0
+            return sim.loop.commands_in_cycle > 0
         if not spin_until(executor, fresh, timeout_s=timeout_s, step_s=0.001):
             return False
     sim._on_tick()
@@ -87,15 +87,17 @@ def test_the_reflex_brakes_ignores_commands_and_needs_recovery(loop, executor):
     sim._rt_timer.cancel()  # the test ticks the plant itself (the timer never fires unspun)
     for _ in range(50):  # the closed loop, every cycle fresh
         assert _cycle(sim, executor, ctrl_executor)
-    assert sim.reflex is None and sim.consecutive_missed == 0 and ctrl.pipeline.cycles >= 50
+    assert sim.loop.reflex is None and sim.loop.consecutive_missed == 0
+    assert ctrl.pipeline.cycles >= 50
 
     # Pause the controller: no command any more. The reflex comes at the MAX_MISSED-th miss.
     for i in range(MAX_MISSED):
-        assert sim.reflex is None, f"reflex after {i} misses"
+        assert sim.loop.reflex is None, f"reflex after {i} misses"
         _cycle(sim, executor)
-    assert sim.reflex is not None and sim.reflex.startswith("communication_constraints_violation")
+    assert sim.loop.reflex is not None
+    assert sim.loop.reflex.startswith("communication_constraints_violation")
     assert spin_until(executor, lambda: len(status) == 2, timeout_s=10.0)
-    assert status[-1] == sim.reflex
+    assert status[-1] == sim.loop.reflex
 
     # Braking: the arm holds the position of the reflex, and commands are ignored.
     q_hold = sim.plant.q.copy()
@@ -105,7 +107,7 @@ def test_the_reflex_brakes_ignores_commands_and_needs_recovery(loop, executor):
         cmd_pub.publish(push)
         executor.spin_once(timeout_sec=0.001)
         _cycle(sim, executor)
-    assert sim.ignored_commands > 0
+    assert sim.loop.ignored_commands > 0
     assert np.abs(sim.plant.q - q_hold).max() < 0.01  # [rad]
     assert np.abs(sim.plant.qd).max() < 0.05  # [rad/s]
 
@@ -113,7 +115,7 @@ def test_the_reflex_brakes_ignores_commands_and_needs_recovery(loop, executor):
     future = recovery.call_async(Trigger.Request())
     assert spin_until(executor, future.done, timeout_s=10.0)
     assert future.result().success
-    assert sim.reflex is None
+    assert sim.loop.reflex is None
     assert spin_until(executor, lambda: status[-1] == "ok", timeout_s=10.0)
     # The controller's first joint state after its pause comes after a gap: refused as such.
     def gap_seen():
@@ -121,13 +123,13 @@ def test_the_reflex_brakes_ignores_commands_and_needs_recovery(loop, executor):
         return ctrl.gate.rejected["gap"] == 1
     assert spin_until(executor, gap_seen, timeout_s=10.0, step_s=0.001)
     sim._on_tick()
-    n = sim.k
+    n = sim.loop.k
     for _ in range(20):
         assert _cycle(sim, executor, ctrl_executor)
-    assert sim.reflex is None and sim.consecutive_missed == 0 and sim.k == n + 20
+    assert sim.loop.reflex is None and sim.loop.consecutive_missed == 0 and sim.loop.k == n + 20
     sim.timing.save()  # as destroy_node() does
     data = np.load(sim.params.active.node["stats_file"])
-    assert len(data["reflex"]) == 1 and len(data["tick"]) == sim.k
+    assert len(data["reflex"]) == 1 and len(data["tick"]) == sim.loop.k
 
 
 def test_the_plant_applies_a_command_waiting_in_its_reader_at_its_tick(loop, executor):
@@ -145,15 +147,16 @@ def test_the_plant_applies_a_command_waiting_in_its_reader_at_its_tick(loop, exe
         tau = sim.plant.tau_applied + 0.01 * (i + 1)  # within the torque-rate limit
         command.data = tau.tolist()
         cmd_pub.publish(command)  # same process: in the plant's reader at once, not dispatched
-        missing = sim.missing_commands
+        missing = sim.loop.missing_commands
         sim._on_tick()
-        assert sim.missing_commands == missing, f"cycle {i}: the waiting command was not taken"
+        assert sim.loop.missing_commands == missing, \
+            f"cycle {i}: the waiting command was not taken"
         np.testing.assert_array_equal(sim.plant.tau_applied, tau)
     received = sim.timing._n["cmd_recv"]
     for _ in range(20):  # the commands' events, dispatched now, find nothing
         executor.spin_once(timeout_sec=0.001)
-    assert sim._commands_in_cycle == 0 and sim.timing._n["cmd_recv"] == received == 20
-    assert sim.late_commands == 0
+    assert sim.loop.commands_in_cycle == 0 and sim.timing._n["cmd_recv"] == received == 20
+    assert sim.loop.late_commands == 0
 
 
 def test_the_ground_truth_waits_for_the_command_not_the_joint_state(loop, executor):
@@ -181,7 +184,7 @@ def test_the_ground_truth_waits_for_the_command_not_the_joint_state(loop, execut
             f"cycle {k}: the truth went out between the joint state and its command"
         command.data = sim.plant.tau_applied.tolist()
         cmd_pub.publish(command)
-        assert spin_until(executor, lambda: sim._commands_in_cycle > 0, timeout_s=10.0)
+        assert spin_until(executor, lambda: sim.loop.commands_in_cycle > 0, timeout_s=10.0)
         assert sim.published[Topics.TRUTH_TORQUES] == n0 + k + 1
     for k in range(3, 5):  # no command: the truth of the last step goes out at the next tick
         sim._on_tick()
@@ -388,13 +391,13 @@ def test_autostart_waits_for_every_subscriber_and_the_settling_delay(ros_context
         executor.add_node(probe)
         assert spin_until(executor, lambda: sim._pub_js.get_subscription_count() == 1
                           and sim._sub_cmd.get_publisher_count() == 1, timeout_s=30.0)
-        spin_until(executor, lambda: sim.started, timeout_s=0.5)
-        assert not sim.started  # one subscriber of the two
+        spin_until(executor, lambda: sim.loop.started, timeout_s=0.5)
+        assert not sim.loop.started  # one subscriber of the two
         probe.create_subscription(JointState, "/joint_states", lambda m: None,
                                   qos.REALTIME_STREAM)
-        assert spin_until(executor, lambda: sim._connected_at is not None, timeout_s=30.0)
-        connected = sim._connected_at
-        assert spin_until(executor, lambda: sim.started, timeout_s=30.0)
+        assert spin_until(executor, lambda: sim.starter.connected_at is not None, timeout_s=30.0)
+        connected = sim.starter.connected_at
+        assert spin_until(executor, lambda: sim.loop.started, timeout_s=30.0)
         assert _time.monotonic() - connected >= 0.3
     finally:
         for node in (probe, sim):
@@ -429,7 +432,7 @@ sim = graph[0]
 while not sim.finished.done():
     executor.spin_until_future_complete(sim.finished, timeout_sec=1.0)
 after = signatures()
-print(json.dumps({"samples": sim.k, "kernels": sum(map(len, before.values())),
+print(json.dumps({"samples": sim.loop.k, "kernels": sum(map(len, before.values())),
                   "new": {k: [s for s in v if s not in before.get(k, [])]
                           for k, v in after.items() if v != before.get(k)}}))
 for node in reversed(graph):
@@ -693,9 +696,9 @@ def test_a_command_taken_before_its_publish_call_returns_counts_as_answered(
 
         def publish(self, msg):
             self._pub.publish(msg)
-            before = sim._commands_in_cycle
+            before = sim.loop.commands_in_cycle
             sim._take_waiting_commands()  # the plant runs before publish() returns
-            taken.append(sim._commands_in_cycle > before)
+            taken.append(sim.loop.commands_in_cycle > before)
 
     ctrl._pub_cmd = PlantTakesDuringTheCall(ctrl._pub_cmd)
     executor.add_node(sim)

@@ -123,7 +123,7 @@ def test_recorder_reports_messages_it_could_not_write(ros_context, executor, nod
 
     recorder.bag.write = failing_write
     nodes.add(sim, fake, recorder)
-    assert spin_until(executor, lambda: sim.done and len(calls) == 300, timeout_s=60.0)
+    assert spin_until(executor, lambda: sim.loop.done and len(calls) == 300, timeout_s=60.0)
     assert recorder.failed == {Topics.JOINT_STATES: 30}
     assert recorder.counts[Topics.JOINT_STATES] == 270
     recorder.close()

@@ -53,14 +53,15 @@ def test_lockstep_graph_reproduces_the_runner(ros_context, executor, nodes, tmp_
     sim, controller, ekf, momentum, commanded, recorder = graph
     probe = Probe(ros_context)
     nodes.add(*graph, probe)
-    assert spin_until(executor, lambda: sim.done, timeout_s=120.0), f"stuck at sample {sim.k}"
+    assert spin_until(executor, lambda: sim.loop.done, timeout_s=120.0), \
+        f"stuck at sample {sim.loop.k}"
     published = {**sim.published, **controller.published, **ekf.published, **momentum.published,
                  **commanded.published}
     assert spin_until(executor, lambda: all(recorder.counts.get(t) == c
                                             for t, c in published.items()), timeout_s=10.0), \
         f"recorded {recorder.counts}, published {published}"
     recorder.close()
-    assert sim.k == n
+    assert sim.loop.k == n
     assert spin_until(executor, lambda: probe.complete(n, observers=OBSERVERS), timeout_s=10.0)
 
     log, settings = runner_log(SCENARIO, n)
@@ -190,10 +191,10 @@ def test_invalid_parameters_are_refused_and_the_loop_goes_on(ros_context, execut
     assert not result.successful and "below the minimum" in result.reason, result.reason
 
     # The old values are in force and the loop runs on; a valid change applies.
-    k = sim.k
+    k = sim.loop.k
     (result,) = _set(executor, client, k_pc=25.0)
     assert result.successful, result.reason
-    assert spin_until(executor, lambda: sim.k >= k + 100, timeout_s=30.0)
+    assert spin_until(executor, lambda: sim.loop.k >= k + 100, timeout_s=30.0)
     cfg = controller.controller.config
     assert cfg.k_pc == 25.0
     assert tuple(cfg.stiffness) == DEFAULTS["stiffness"]
@@ -211,8 +212,8 @@ def test_invalid_parameters_are_refused_and_the_loop_goes_on(ros_context, execut
     assert spin_until(executor, lambda: any("not a unit quaternion" in m.msg for m in log),
                       timeout_s=10.0)
     assert controller.pipeline.faults.counts["equilibrium_refused"] == 1
-    k = sim.k
-    assert spin_until(executor, lambda: sim.k >= k + 100, timeout_s=30.0)
+    k = sim.loop.k
+    assert spin_until(executor, lambda: sim.loop.k >= k + 100, timeout_s=30.0)
 
 
 def test_moving_the_equilibrium_moves_the_tcp(ros_context, executor, nodes):
@@ -247,12 +248,13 @@ def test_pid_gain_change_keeps_the_estimate_continuous(ros_context, executor, no
     (result,) = _set(executor, AsyncParameterClient(probe, "impedance_controller"), kp=kp)
     assert result.successful, result.reason
     t_change = probe.t
-    assert spin_until(executor, lambda: sim.done and probe.complete(sim.k), timeout_s=60.0)
+    assert spin_until(executor, lambda: sim.loop.done and probe.complete(sim.loop.k),
+                      timeout_s=60.0)
     np.testing.assert_array_equal(ekf.pid_gains[0], kp)
     # Exactly the runner's numbers with the change at the sample the controller applied it,
     # the EKF following one sample later (its first prediction over a new command).
     m = controller.config_applied_at_ns // NS_PER_SAMPLE
-    log, _ = runner_log(SCENARIO, sim.k, controller_changes={m: {"kp": tuple(kp)}})
+    log, _ = runner_log(SCENARIO, sim.loop.k, controller_changes={m: {"kp": tuple(kp)}})
     np.testing.assert_array_equal(np.array(probe.commands), log.command)
     np.testing.assert_array_equal(stacked(probe.est_tau["ekf_observer"])[1],
                                   log.estimates["ekf_observer"][0])
@@ -274,8 +276,8 @@ def test_applied_wrench_shows_in_truth_and_estimate(ros_context, executor, nodes
     sim, controller, ekf, probe = _open_loop_graph(ros_context, nodes, apply_wrench_duration=0.8)
     assert spin_until(executor, lambda: probe.t >= 0.2, timeout_s=30.0)
     _push(probe, executor, (10.0, 0.0, 0.0))
-    assert spin_until(executor, lambda: sim.applied_from is not None, timeout_s=10.0)
-    t_on = sim.applied_from
+    assert spin_until(executor, lambda: sim.loop.applied_from is not None, timeout_s=10.0)
+    t_on = sim.loop.applied_from
     assert spin_until(executor, lambda: probe.t >= t_on + 1.2, timeout_s=30.0)
     s, truth = stacked(probe.truth_wrench)
     t = s * 1e-9
@@ -373,8 +375,8 @@ def test_realtime_mode_holds_the_command_and_reports_the_success_rate(ros_contex
     probe.create_subscription(Float64, Topics.CONTROL_SUCCESS_RATE,
                               lambda m: rates.append(m.data), 10)
     nodes.add(*graph, probe)
-    assert spin_until(executor, lambda: sim.done and len(rates) >= 4, timeout_s=30.0)
-    assert sim.k == 500
+    assert spin_until(executor, lambda: sim.loop.done and len(rates) >= 4, timeout_s=30.0)
+    assert sim.loop.k == 500
     assert all(0.0 <= r <= 1.0 for r in rates)
     assert controller.pipeline.cycles > 0 and ekf.cycles > 0
-    assert sim.missing_commands <= sim.k
+    assert sim.loop.missing_commands <= sim.loop.k

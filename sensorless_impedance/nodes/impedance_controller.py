@@ -1,4 +1,4 @@
-"""``impedance_controller``: the sensorless impedance controller (core.controller_pipeline) as a node.
+"""``impedance_controller``: the sensorless impedance controller as a node (transport only).
 
 Subscribes /joint_states, the external wrench estimate (parameter ``wrench_topic``, default the
 EKF's /ekf_observer/external_wrench_in_base_frame; '' for none) and

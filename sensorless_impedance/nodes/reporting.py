@@ -29,18 +29,19 @@ class Reporter:
         self._watched: list[list] = []  # [read, say, last value]
         node.create_timer(period_s, self.report, clock=Clock(clock_type=ClockType.STEADY_TIME))
 
-    def counter(self, faults) -> None:
-        """Report the :meth:`FaultCounter.unreported` lines of ``faults`` (warnings)."""
-        self._counters.append(faults)
+    def counter(self, faults, level: str = "warning") -> None:
+        """Report the :meth:`FaultCounter.unreported` lines of ``faults`` at ``level`` ('info',
+        'warning' or 'error')."""
+        self._counters.append((faults, level))
 
     def watch(self, read: Callable[[], Any], say: Say) -> None:
         """Report ``say(old, new)`` when ``read()`` changes between two reports."""
         self._watched.append([read, say, read()])
 
     def report(self) -> None:
-        for faults in self._counters:
+        for faults, level in self._counters:
             for line in faults.unreported():
-                self._log.warning(line)
+                getattr(self._log, level)(line)
         for w in self._watched:
             new = w[0]()
             if new != w[2]:

@@ -1,0 +1,89 @@
+"""panda_sim's ROS-only control: the start of the run (the ~/start service and the autostart
+once the graph is connected) and the ~/error_recovery service with the reflex status."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from std_msgs.msg import String
+from std_srvs.srv import Trigger
+
+from . import qos
+
+_START_POLL_S = 0.01  # wall-clock period of the autostart check [s]
+
+
+class Starter:
+    """Starts a run: on a std_srvs/Trigger call of ~/start, or with ``autostart`` once
+    :meth:`connected` has held for ``delay`` [s] of the wall clock.
+
+    Args:
+        node: the plant's node.
+        start: starts the run (idempotent).
+        connected: whether the graph the run needs is connected.
+        autostart: start by itself.
+        delay: [s] of the wall clock between the graph connected and the start.
+
+    Attributes:
+        connected_at: time.monotonic() when the graph was first seen connected (None before).
+    """
+
+    def __init__(self, node: Node, start: Callable[[], bool], connected: Callable[[], bool],
+                 autostart: bool, delay: Callable[[], float]):
+        self._start, self.connected, self._delay = start, connected, delay
+        self.connected_at: float | None = None
+        node.create_service(Trigger, "~/start", self._on_start)
+        self._timer = (node.create_timer(_START_POLL_S, self._poll,
+                                         clock=Clock(clock_type=ClockType.STEADY_TIME))
+                       if autostart else None)
+
+    def cancel(self) -> None:
+        """No autostart any more (the run has started)."""
+        if self._timer is not None:
+            self._timer.cancel()
+
+    def _poll(self) -> None:
+        now = time.monotonic()
+        if self.connected_at is None and self.connected():
+            self.connected_at = now
+        if self.connected_at is not None and now - self.connected_at >= self._delay():
+            self._start()
+
+    def _on_start(self, request, response):
+        response.success = self._start()
+        response.message = "started" if response.success else "already running"
+        return response
+
+
+class ErrorRecovery:
+    """The reflexes' status on ~/status (std_msgs/String, reliable, transient-local: 'ok' or the
+    reflex's message) and their recovery by a std_srvs/Trigger call of ~/error_recovery.
+
+    Args:
+        node: the plant's node.
+        recover: recovers (core.sim_loop.SimLoop.recover): the message of the recovery; a
+            message starting with 'no error' says there was nothing to recover from.
+    """
+
+    def __init__(self, node: Node, recover: Callable[[], str]):
+        self._recover = recover
+        self._log = node.get_logger()
+        self._pub = node.create_publisher(String, "~/status", qos.STATUS)
+        node.create_service(Trigger, "~/error_recovery", self._on_call)
+        self.publish("ok")
+
+    def publish(self, text: str) -> None:
+        msg = String()
+        msg.data = text
+        self._pub.publish(msg)
+
+    def _on_call(self, request, response):
+        response.success = True
+        response.message = self._recover()
+        if not response.message.startswith("no error"):
+            self._log.info(f"error recovery: {response.message}")
+            self.publish("ok")
+        return response
