@@ -221,3 +221,35 @@ def test_wrench_buffer_finds_the_newest_estimate_at_or_before_a_stamp():
     assert s == 30 and h.tolist() == [3.0] * 3 + [-3.0] * 3
     assert buf.newest_at(50)[1] == 50 and buf.newest_stamp_ns == 50
     assert buf.newest_at(15) == (None, None)  # 10 was dropped
+
+
+def _runner(force_limit: float):
+    from sensorless_impedance.core.runner import ClosedLoop, RunSettings
+
+    settings = RunSettings(wrench_source="truth", momentum_sweep=(), commanded_torque_ekf=False,
+                           safety=dataclasses.replace(SafetyOptions.defaults(),
+                                                      max_wrench_force=force_limit))
+    push = np.array([0.0, 0.0, -60.0, 0.0, 0.0, 0.0])  # [N] ramped in over 0.1 s
+    return ClosedLoop(settings, lambda t: push * min(1.0, t / 0.1), Q_READY)
+
+
+def test_the_runner_closes_its_loop_through_the_same_limits_and_checks():
+    loop = _runner(force_limit=40.0)
+    used = _record(loop.pipeline)
+    loop.run(200)
+    used = np.array(used)
+    # Sample k yields to the truth of k - 1, 60 N min(1, (k - 1) dt / 0.1 s): above 40 N from
+    # k - 1 = 67 on.
+    above = sum(60.0 * min(1.0, (k - 1) * DT / 0.1) > 40.0 for k in range(1, 200))
+    assert loop.pipeline.faults.counts["wrench_force_limited"] == above
+    assert np.linalg.norm(used[:, :3], axis=1).max() == pytest.approx(40.0)
+    # Negative control: a limit above the push.
+    free = _runner(force_limit=150.0)
+    used = _record(free.pipeline)
+    free.run(200)
+    assert not free.pipeline.faults.counts
+    assert np.linalg.norm(np.array(used)[-1, :3]) == pytest.approx(60.0)
+    # A gain change without margin is refused by the runner too; the old gains stay.
+    with pytest.raises(ValueError, match=r"delay margin [01] sample"):
+        free.set_controller_config(make_config("controller", {"kd": (900.0,) * 7}))
+    np.testing.assert_array_equal(free.controller.config.kd, CONFIG.kd)

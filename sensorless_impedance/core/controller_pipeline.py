@@ -178,6 +178,8 @@ class ControllerPipeline:
         workspace: the regular workspace's checks for equilibrium moves (its collision model
             takes a while to load: a node passes one built at start-up; None: loaded at the
             first request).
+        uses_wrench: whether a wrench estimate closes the loop (False: zero wrench, stiff
+            position control); default: whether ``loop_gains`` has an observer.
 
     Attributes:
         controller: the ImpedanceController (its ``impedance`` holds the equilibrium x^d).
@@ -195,12 +197,13 @@ class ControllerPipeline:
 
     def __init__(self, model: RobotModel, config: ControllerConfig, options: SafetyOptions,
                  loop_gains: LoopGains, dt: float = DT,
-                 workspace: WorkspaceSampler | None = None):
+                 workspace: WorkspaceSampler | None = None, uses_wrench: bool | None = None):
         self.model = model
         self.dt = dt
         self.options = options
         self.loop_gains = dataclasses.replace(loop_gains, controller=config)
-        self.uses_wrench = loop_gains.observer != "none"
+        self.uses_wrench = (loop_gains.observer != "none" if uses_wrench is None
+                            else bool(uses_wrench))
         self.controller = ImpedanceController(model, config, dt)
         self.wrench_gate = WrenchGate(options.stale_wrench_samples, options.wrench_ramp_time, dt)
         self.wrench_rate_limiter = WrenchRateLimiter(options.max_wrench_force_rate,

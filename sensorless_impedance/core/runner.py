@@ -159,7 +159,8 @@ class ClosedLoop:
         #: node's; ``controller`` is its ImpedanceController.
         self.pipeline = ControllerPipeline(self.model, c, settings.safety, LoopGains(
             controller=c, ekf=settings.ekf, ekf_commanded=settings.ekf_commanded,
-            momentum=settings.momentum, observer=LOOP_OBSERVER[settings.wrench_source]), dt)
+            momentum=settings.momentum, observer=LOOP_OBSERVER[settings.wrench_source]), dt,
+            uses_wrench=settings.wrench_source != "none")
         self.controller = self.pipeline.controller
         ekf_model = observer_model(settings.ekf.armature, settings.ekf.calibration)
         self.ekf = PaperEKF(ekf_model, settings.ekf, (c.kp, c.kd, c.ki), dt,
