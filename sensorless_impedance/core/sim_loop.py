@@ -35,7 +35,7 @@ from collections import deque
 import numpy as np
 
 from .controller_pipeline import FaultCounter
-from .conventions import DT, Q_READY
+from .conventions import BASE_FRAME, DT, Q_READY
 from .operator import Scenario, ScriptedOperator
 from .params import PlantConfig, make_config
 from .plant import PandaPlant
@@ -200,22 +200,26 @@ class SimLoop:
         """Lockstep: the command and every awaited estimate of sample k are in."""
         return self._have_cmd and not self._missing
 
-    def apply_wrench(self, h: np.ndarray, max_force: float, max_torque: float,
-                     duration: float, reason: str | None = None) -> str | None:
-        """A wrench h (6,) [N, Nm] at the TCP, base frame, added to the scenario's from sample k
-        for ``duration`` [s] (0: until replaced); the reason it is refused (``reason``, or beyond
-        ``max_force`` [N] / ``max_torque`` [Nm]), or None."""
-        if reason is None:
-            reason = applied_wrench_fault(h, max_force, max_torque)
-        if reason is not None:  # the wrench applied so far stays in force
+    def apply_wrench(self, h: np.ndarray, frame: str, max_force: float, max_torque: float,
+                     duration: float) -> tuple[bool, str]:
+        """A wrench h (6,) [N, Nm] at the TCP in ``frame`` (the base frame, '' for it), added to
+        the scenario's from sample k for ``duration`` [s] (0: until replaced). Refused if in
+        another frame, not finite or beyond ``max_force`` [N] / ``max_torque`` [Nm] (the wrench
+        applied before stays). Returns (applied, what to say of it)."""
+        reason = (f"frame {frame!r} is not {BASE_FRAME!r} (the wrench must be in the base "
+                  "frame, at the TCP)" if frame not in ("", BASE_FRAME)
+                  else applied_wrench_fault(h, max_force, max_torque))
+        if reason is not None:
             self.refused_wrenches += 1
             self.last_wrench_refusal = reason
-            return reason
+            return False, (f"apply_wrench {h.tolist()} [N, Nm] refused ({self.refused_wrenches} "
+                           f"so far, the previous wrench stays): {reason}")
         self._applied[:] = h
         t = self.k * self.dt
         self._applied_until = t + duration if duration > 0.0 else math.inf
         self.applied_from = t
-        return None
+        return True, (f"applying {h.tolist()} [N, Nm] from t = {t:.3f} s"
+                      + (f" for {duration:g} s" if duration > 0.0 else ""))
 
     # --- stepping -------------------------------------------------------------------------
     def lockstep_torque(self) -> np.ndarray:

@@ -187,22 +187,14 @@ class PandaSim(Node):
 
     def _on_apply_wrench(self, msg: WrenchStamped) -> None:
         f, m = msg.wrench.force, msg.wrench.torque
-        h = np.array([f.x, f.y, f.z, m.x, m.y, m.z])
-        frame = (None if msg.header.frame_id in ("", BASE_FRAME) else
-                 f"frame {msg.header.frame_id!r} is not {BASE_FRAME!r} (the wrench must be in "
-                 "the base frame, at the TCP)")
-        cfg, duration = self.params.active.core, self.params.active.node["apply_wrench_duration"]
-        loop = self.loop
-        reason = loop.apply_wrench(h, cfg.max_applied_force, cfg.max_applied_torque, duration,
-                                   frame)
-        if reason is not None:
-            if self._say_wrench_refused():
-                self.get_logger().warning(
-                    f"apply_wrench {h.tolist()} [N, Nm] refused ({loop.refused_wrenches} so far, "
-                    f"the previous wrench stays): {reason}")
-            return
-        self.get_logger().info(f"applying {h.tolist()} [N, Nm] from t = {loop.applied_from:.3f} s"
-                               + (f" for {duration:g} s" if duration > 0.0 else ""))
+        cfg, opts = self.params.active.core, self.params.active.node
+        applied, text = self.loop.apply_wrench(
+            np.array([f.x, f.y, f.z, m.x, m.y, m.z]), msg.header.frame_id, cfg.max_applied_force,
+            cfg.max_applied_torque, opts["apply_wrench_duration"])
+        if applied:
+            self.get_logger().info(text)
+        elif self._say_wrench_refused():
+            self.get_logger().warning(text)
 
     # --- the loop -------------------------------------------------------------------------
     def _take_waiting_commands(self) -> None:
