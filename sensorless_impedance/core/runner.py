@@ -3,7 +3,9 @@
 Per sample k (stamp t_k = k dt):
 
 1. the plant's measurement y_k = (q_k, qd_k, effort_k);
-2. the controller's command tau_k from y_k and the wrench estimate of sample k-1;
+2. the controller's command tau_k from y_k and the wrench estimate of sample k-1 (stamped
+   t_{k-1}), through the impedance_controller node's pipeline (:mod:`.controller_pipeline`: the
+   wrench gate and limits, then the ImpedanceController);
 3. the EKF (predicted with the reference of k-1, updated with y_k) and the momentum observers
    (with effort_k, the torque applied over [k-1, k]) give the estimates of sample k;
 4. the plant applies tau_k and the operator's wrench h(t_k) over [t_k, t_k+1]; the ground
