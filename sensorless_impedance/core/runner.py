@@ -55,6 +55,7 @@ from .plant import PandaPlant
 from .robot_model import RobotModel
 from .reflex import Reflex
 from .safety import JointLimitMonitor, command_fault, plant_fault
+from .sim_loop import stamp_ns
 from .stability import LoopGains
 
 WRENCH_SOURCES = ("ekf", "ekf_commanded_torque", "momentum", "truth", "none")
@@ -133,11 +134,6 @@ LOOP_OBSERVER = {"ekf": "ekf", "ekf_commanded_torque": "ekf_commanded_torque",
                  "momentum": "momentum", "truth": "none", "none": "none"}
 
 
-def _stamp_ns(k: int, dt: float) -> int:
-    """The stamp [ns] of sample k (t_k = k dt), as panda_sim stamps it."""
-    return int(round(k * dt * 1e9))
-
-
 def momentum_prefix(k_o: float) -> str:
     return f"momentum_observer_ko{k_o:g}"
 
@@ -214,7 +210,7 @@ class ClosedLoop:
             self.reference.apply(self.controller, k * dt)
         t0 = perf_counter_ns()
         # The estimate of sample k-1 stamped t_{k-1}, through the node's gate and limits.
-        tau = self.pipeline.step(_stamp_ns(k, dt), q, qd, self.h_est, _stamp_ns(k - 1, dt))
+        tau = self.pipeline.step(stamp_ns(k, dt), q, qd, self.h_est, stamp_ns(k - 1, dt))
         t1 = perf_counter_ns()
         fault = command_fault(tau)
         if fault is not None:

@@ -47,7 +47,8 @@ SUCCESS_WINDOW = 100
 
 
 def stamp_ns(k: int, dt: float = DT) -> int:
-    """The stamp [ns] of sample k (t_k = k dt)."""
+    """The stamp [ns] of sample k (t_k = k dt), as panda_sim stamps its messages and the runner
+    its log."""
     return int(round(k * dt * 1e9))
 
 
