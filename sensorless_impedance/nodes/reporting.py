@@ -41,11 +41,20 @@ class Reporter:
     def report(self) -> None:
         for faults, level in self._counters:
             for line in faults.unreported():
-                getattr(self._log, level)(line)
+                self._say(level, line)
         for w in self._watched:
             new = w[0]()
             if new != w[2]:
                 said = w[1](w[2], new)
                 w[2] = new
                 if said is not None:
-                    getattr(self._log, said[0])(said[1])
+                    self._say(*said)
+
+    def _say(self, level: str, text: str) -> None:
+        # One call site per severity: rclpy's logger refuses a call site whose severity changes.
+        if level == "error":
+            self._log.error(text)
+        elif level == "warning":
+            self._log.warning(text)
+        else:
+            self._log.info(text)
