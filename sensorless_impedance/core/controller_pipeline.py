@@ -232,7 +232,7 @@ class ControllerPipeline:
         """Why ``config`` is refused (counted as 'config_refused'), or None: each joint's PID and
         the impedance update (:func:`check_impedance_stability`), then the whole linearised
         loop at :attr:`q_now` (:func:`.stability.check_loop`, once a sample has been stepped;
-        three eigenvalue computations of the ~120-state loop, ~20-50 ms)."""
+        three eigenvalue computations of the ~120-state loop: tens of milliseconds)."""
         try:
             check_impedance_stability(config, self.dt)
         except ValueError as e:
@@ -354,8 +354,8 @@ class ControllerPipeline:
 
     def warm_up(self, q: np.ndarray) -> None:
         """Two steps of a throwaway controller and the pose encoding: numba loads (or
-        compiles) each kernel at its first call, 0.2-0.5 s in all, which must not fall in the
-        first cycles of a 1 kHz loop."""
+        compiles) each kernel at its first call, a fraction of a second, which must not fall
+        in the first cycles of a 1 kHz loop."""
         c = ImpedanceController(self.model, self.controller.config, self.dt)
         c.reset(q)
         z = np.zeros(N_JOINTS)

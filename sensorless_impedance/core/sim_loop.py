@@ -298,7 +298,7 @@ class SimLoop:
 
     def warm_up(self) -> None:
         """A few steps of a throwaway plant: numba loads (or compiles) each kernel at its first
-        call, ~0.5 s, which must not fall in the first cycles of a 1 kHz loop."""
+        call, a fraction of a second, which must not fall in the first cycles of a 1 kHz loop."""
         warm = PandaPlant(self.plant.config, self.dt)
         q0 = self.plant.q.copy()
         warm.reset(q0)
