@@ -117,7 +117,7 @@ def test_the_momentum_linearisation_is_the_observers_step_linearised_at_rest(mod
 
 
 @pytest.mark.parametrize("name", OBSERVERS)
-def test_the_loop_closed_by_each_observer_holds_its_linearisations_states_and_yields_to_its_estimate(
+def test_the_loop_closed_by_each_observer_holds_its_states_and_yields_to_its_estimate(
         name, model):
     loop = LoopModel(LoopGains(observer=name), model).build(Q_READY, lag=1)
     observer_labels = loop.names[loop.names.index("command_2_old[7]") + 1:]

@@ -248,7 +248,7 @@ def test_any_installed_type_is_recorded_next_to_the_lockstep_streams(
         m.angular_velocity_covariance[4] = 1e-3 * (k + 1)
         imu_pub.publish(m)
         str_pub.publish(String(data=f"message {k} ✓"))
-    assert spin_until(executor, lambda: sim.done and recorder.received.get(imu_topic) == 5
+    assert spin_until(executor, lambda: sim.loop.done and recorder.received.get(imu_topic) == 5
                       and recorder.received.get(chatter) == 5, 60.0)
     published = dict(sim.published)
     assert spin_until(executor, lambda: all(recorder.counts.get(t) == c

@@ -30,7 +30,6 @@ def test_bag_of_a_killed_writer_is_readable_up_to_the_last_chunk(tmp_path):
 
     from mcap.records import Message
     from mcap.stream_reader import StreamReader
-
     from rosbags.typesys import Stores, get_typestore
 
     jazzy = get_typestore(Stores.ROS2_JAZZY)  # an independent decoder
@@ -50,7 +49,7 @@ def test_bag_of_a_killed_writer_is_readable_up_to_the_last_chunk(tmp_path):
     (path,) = bag.glob("*.mcap")
     stamps = []
     with open(path, "rb") as f:
-        with pytest.raises(Exception) as truncated:  # noqa: PT011 (mcap's EndOfFile)
+        with pytest.raises(Exception) as truncated:
             for record in StreamReader(f).records:
                 if isinstance(record, Message):
                     stamps.append(decode_clock(bytes(record.data)))
@@ -73,7 +72,6 @@ def test_recorder_killed_leaves_a_bag_readable_up_to_the_last_chunk(ros_domain, 
 
     from mcap.records import Channel, Message
     from mcap.stream_reader import StreamReader
-
     from rosbags.typesys import Stores, get_typestore
 
     from sensorless_impedance.core.resources import config_dir
@@ -109,7 +107,7 @@ def test_recorder_killed_leaves_a_bag_readable_up_to_the_last_chunk(ros_domain, 
                     stamp = jazzy.deserialize_cdr(bytes(record.data),
                                                   "sensor_msgs/msg/JointState").header.stamp
                     stamps.append(stamp.sec * 1_000_000_000 + stamp.nanosec)
-        except Exception as e:  # noqa: BLE001 (the file ends mid-record: where it was killed)
+        except Exception as e:
             assert type(e).__name__ == "EndOfFile", e
     assert len(stamps) > 100
     assert stamps == [k * NS for k in range(len(stamps))]
@@ -134,7 +132,7 @@ def test_recorder_reports_messages_it_could_not_write(ros_context, executor, nod
 
     recorder.bag.write = failing_write
     nodes.add(sim, fake, recorder)
-    assert spin_until(executor, lambda: sim.done and len(calls) == 300, timeout_s=60.0)
+    assert spin_until(executor, lambda: sim.loop.done and len(calls) == 300, timeout_s=60.0)
     assert recorder.failed == {Topics.JOINT_STATES: 30}
     assert recorder.counts[Topics.JOINT_STATES] == 270
     recorder.close()

@@ -322,8 +322,10 @@ def test_cli_stability_reports_the_margin_and_exits_1_without_it(tmp_path, capsy
 
 
 def test_the_damped_wrench_kernel_is_the_damped_least_squares_wrench():
-    from sensorless_impedance.core.controller import (jacobian_transpose_pinv,
-                                                      wrench_from_joint_torques)
+    from sensorless_impedance.core.controller import (
+        jacobian_transpose_pinv,
+        wrench_from_joint_torques,
+    )
 
     model = RobotModel()
     rng = np.random.default_rng(6)

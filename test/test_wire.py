@@ -550,25 +550,3 @@ def test_throttle_lets_one_call_through_per_period():
     t = Throttle(60.0)
     assert t() and not t() and not t()
     assert Throttle(0.0)() and Throttle(0.0)()
-
-
-def test_fast_logger_writes_through_rcutils_with_the_callers_location(capfd, ros_context):
-    import rclpy
-    from rclpy.logging import LoggingSeverity
-
-    from sensorless_impedance.nodes.runtime import FastLogger
-
-    node = rclpy.create_node("fast_logger_probe", context=ros_context)
-    try:
-        log = FastLogger(node.get_logger())
-        log.warning("tau_ext estimate refused: not finite")
-        log.debug("not shown at the default level")
-        node.get_logger().set_level(LoggingSeverity.ERROR)
-        log.warning("suppressed below ERROR")
-        log.error("shown at ERROR")
-    finally:
-        node.destroy_node()
-    err = capfd.readouterr().err
-    assert "[WARN]" in err and "[fast_logger_probe]: tau_ext estimate refused: not finite" in err
-    assert "not shown" not in err and "suppressed" not in err
-    assert "[ERROR]" in err and "shown at ERROR" in err

@@ -42,7 +42,8 @@ def stability_report(q=None, sample: int | None = None, seed: int = 0, params_fi
     and whether every configuration has the required margin."""
     if sample is not None:
         if sample < 1:
-            raise ValueError(f"--sample: expected a positive number of configurations, got {sample}")
+            raise ValueError("--sample: expected a positive number of configurations, "
+                             f"got {sample}")
         qs = WorkspaceSampler().sample(sample, seed=seed)
     else:
         q = np.array(Q_READY if q is None else q, dtype=float)

@@ -21,7 +21,7 @@ follow the plant's /clock):
 
 Every figure comes from the processes' own timestamps (``time.monotonic_ns``, one clock for all
 the processes of the machine), written at shutdown to ``stats_file`` (.npz, see
-:class:`~sensorless_impedance.nodes.runtime.TimingLog`):
+:class:`~sensorless_impedance.nodes.timing.TimingLog`):
 
 - plant cycle period: the differences of the 1 kHz timer's callback times;
 - state-to-command latency of sample k: the plant's receipt of the command the controller
@@ -209,7 +209,7 @@ class _Domain:
         folder = Path(tempfile.gettempdir()) / "sensorless_impedance_ros_domains"
         folder.mkdir(exist_ok=True)
         for domain in _DOMAIN_IDS:
-            lock = open(folder / f"{domain}.lock", "w")  # noqa: SIM115 (held until exit)
+            lock = open(folder / f"{domain}.lock", "w")
             try:
                 fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except OSError:

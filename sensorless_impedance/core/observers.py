@@ -33,8 +33,9 @@ unchanged (its B is the calibrated one).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, Protocol
+from typing import Protocol
 
 import numpy as np
 
@@ -43,8 +44,12 @@ from .conventions import DT, N_JOINTS, OBSERVER_PREFIX
 from .ekf import JointTorqueEKF, PaperEKF
 from .ekf_commanded import CommandedTorqueEKF
 from .momentum_observer import MomentumObserver, momentum_terms
-from .observer_linearisation import (CommandedEkfLinearisation, MomentumLinearisation,
-                                     ObserverLinearisation, PaperEkfLinearisation)
+from .observer_linearisation import (
+    CommandedEkfLinearisation,
+    MomentumLinearisation,
+    ObserverLinearisation,
+    PaperEkfLinearisation,
+)
 from .params import ControllerConfig, make_config
 from .robot_model import RobotModel
 

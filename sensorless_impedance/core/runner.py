@@ -3,7 +3,9 @@
 Per sample k (stamp t_k = k dt):
 
 1. the plant's measurement y_k = (q_k, qd_k, effort_k);
-2. the controller's command tau_k from y_k and the wrench estimate of sample k-1;
+2. the controller's command tau_k from y_k and the wrench estimate of sample k-1 (stamped
+   t_{k-1}), through the impedance_controller node's pipeline (:mod:`.controller_pipeline`: the
+   wrench gate and limits, then the ImpedanceController);
 3. the EKF (predicted with the reference of k-1, updated with y_k) and the momentum observers
    (with effort_k, the torque applied over [k-1, k]) give the estimates of sample k;
 4. the plant applies tau_k and the operator's wrench h(t_k) over [t_k, t_k+1]; the ground
@@ -30,13 +32,13 @@ were valid: nobody can forget to check a returned status.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from time import perf_counter_ns
-from typing import Callable
 
 import numpy as np
 
-from .controller import ImpedanceController
+from .controller_pipeline import ControllerPipeline, SafetyOptions
 from .conventions import DT
 from .observer_pipeline import ObserverPipeline
 from .observers import OBSERVERS, make_observer
@@ -49,9 +51,11 @@ from .params import (
     make_config,
 )
 from .plant import PandaPlant
-from .robot_model import RobotModel
 from .reflex import Reflex
+from .robot_model import RobotModel
 from .safety import JointLimitMonitor, command_fault, plant_fault
+from .sim_loop import stamp_ns
+from .stability import LoopGains
 
 WRENCH_SOURCES = ("ekf", "ekf_commanded_torque", "momentum", "truth", "none")
 
@@ -72,10 +76,14 @@ class RunSettings:
     #: Samples by which every command reaches the plant late (the plant holds the previous one
     #: meanwhile, as a robot or panda_sim in realtime mode does when the loop runs behind).
     command_lag: int = 0
+    #: The controller's safety layer (wrench gate and limits, equilibrium limiter): the
+    #: impedance_controller node's parameters of the same names.
+    safety: SafetyOptions = field(default_factory=SafetyOptions.defaults)
 
     def __post_init__(self):
         if self.wrench_source not in WRENCH_SOURCES:
-            raise ValueError(f"wrench_source: {self.wrench_source!r} is not one of {list(WRENCH_SOURCES)}")
+            raise ValueError(f"wrench_source: {self.wrench_source!r} is not one of "
+                             f"{list(WRENCH_SOURCES)}")
         if self.wrench_source == "ekf_commanded_torque" and not self.commanded_torque_ekf:
             raise ValueError("wrench_source: 'ekf_commanded_torque' needs commanded_torque_ekf")
         if not (isinstance(self.command_lag, int) and 0 <= self.command_lag <= 100):
@@ -100,13 +108,13 @@ class RunLog:
     n: int = 0
 
     @classmethod
-    def allocate(cls, n: int, prefixes: dict) -> "RunLog":
+    def allocate(cls, n: int, prefixes: dict) -> RunLog:
         """Arrays for n samples; ``prefixes`` maps observer prefix -> whether it has a wrench."""
-        z = lambda *s: np.zeros((n,) + s)  # noqa: E731
+        z = lambda *s: np.zeros((n,) + s)
         return cls(np.zeros(n, dtype=np.int64), z(7), z(7), z(7), z(7), z(21), z(7), z(6), z(7),
                    {p: (z(7), z(6) if has_w else None) for p, has_w in prefixes.items()}, z())
 
-    def rows(self, start: int, stop: int) -> "RunLog":
+    def rows(self, start: int, stop: int) -> RunLog:
         """Samples [start, stop) as a RunLog of views."""
         sl = slice(start, stop)
         return RunLog(self.stamp_ns[sl], self.q[sl], self.qd[sl], self.effort[sl],
@@ -116,8 +124,14 @@ class RunLog:
                        for k, (t, w) in self.estimates.items()},
                       self.ekf_nis[sl], stop - start)
 
-    def trimmed(self) -> "RunLog":
+    def trimmed(self) -> RunLog:
         return self.rows(0, self.n)
+
+
+#: wrench_source -> the observer the loop's checks analyse (core.stability.LoopGains); the
+#: truth of a scripted operator is exogenous: no observer in the loop.
+LOOP_OBSERVER = {"ekf": "ekf", "ekf_commanded_torque": "ekf_commanded_torque",
+                 "momentum": "momentum", "truth": "none", "none": "none"}
 
 
 def momentum_prefix(k_o: float) -> str:
@@ -139,7 +153,13 @@ class ClosedLoop:
         self.model = RobotModel(armature=c.armature)
         self.plant = PandaPlant(settings.plant, dt)
         self.plant.reset(np.asarray(q0, dtype=float))
-        self.controller = ImpedanceController(self.model, c, dt)
+        #: The controller's per-sample pipeline (safety layer + ImpedanceController), the
+        #: node's; ``controller`` is its ImpedanceController.
+        self.pipeline = ControllerPipeline(self.model, c, settings.safety, LoopGains(
+            controller=c, ekf=settings.ekf, ekf_commanded=settings.ekf_commanded,
+            momentum=settings.momentum, observer=LOOP_OBSERVER[settings.wrench_source]), dt,
+            uses_wrench=settings.wrench_source != "none")
+        self.controller = self.pipeline.controller
         # One pipeline per observer (registry name -> pipeline), in the order they step. The
         # momentum observer is a bank: row 0 the configured gain, rows 1.. the K_O sweep.
         names = ("ekf", "momentum") + (("ekf_commanded_torque",)
@@ -186,11 +206,12 @@ class ClosedLoop:
         timings = self.timings
         q, qd, effort = plant.measure()
         if k == 0:
-            self.controller.reset(q)
-        if self.reference is not None:
+            self.pipeline.reset(q)
+        if self.reference is not None:  # a scripted equilibrium: not bounded by the limiter
             self.reference.apply(self.controller, k * dt)
         t0 = perf_counter_ns()
-        tau = self.controller.step(q, qd, self.h_est)
+        # The estimate of sample k-1 stamped t_{k-1}, through the node's gate and limits.
+        tau = self.pipeline.step(stamp_ns(k, dt), q, qd, self.h_est, stamp_ns(k - 1, dt))
         t1 = perf_counter_ns()
         fault = command_fault(tau)
         if fault is not None:
@@ -257,9 +278,17 @@ class ClosedLoop:
         self.k += 1
 
     def set_controller_config(self, config: ControllerConfig) -> None:
-        """New controller gains from the next sample on; the EKF's model follows them exactly
-        from the first prediction that spans a command computed with them (one sample later)."""
-        self.controller.set_config(config)
+        """New controller gains from the next sample on, checked as the node checks them
+        (:meth:`.controller_pipeline.ControllerPipeline.check_config`, at the last measured q);
+        the EKF's model follows them exactly from the first prediction that spans a command
+        computed with them (one sample later).
+
+        Raises:
+            ValueError: the gains are refused (with the reason); the ones in force stay.
+        """
+        reason = self.pipeline.configure(config)
+        if reason is not None:
+            raise ValueError(f"controller gains refused: {reason}")
         self._pending_ekf_gains = (config.kp, config.kd, config.ki)
 
     def run(self, n_steps: int, progress: Callable[[int], None] | None = None,

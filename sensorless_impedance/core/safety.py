@@ -424,7 +424,7 @@ class WrenchRateLimiter:
         buffer when limited: read it before the next call."""
         d = np.subtract(h, self._out, out=self._d)
         limited = False
-        for i, step in zip((0, 3), self._steps):
+        for i, step in zip((0, 3), self._steps, strict=True):
             if step <= 0.0:
                 continue
             n2 = d.item(i) ** 2 + d.item(i + 1) ** 2 + d.item(i + 2) ** 2

@@ -54,8 +54,7 @@ from .conventions import DT, N_JOINTS, Q_MAX, Q_MIN
 from .observer_linearisation import LoopSignals, ObserverLinearisation, joint_labels
 from .observers import OBSERVERS as REGISTRY
 from .observers import observer_entry
-from .params import (ControllerConfig, EkfCommandedConfig, EkfConfig, MomentumConfig,
-                     make_config)
+from .params import ControllerConfig, EkfCommandedConfig, EkfConfig, MomentumConfig, make_config
 from .robot_model import RobotModel
 
 N = N_JOINTS
@@ -278,7 +277,7 @@ class LoopModel:
         so = {name: L.add(name, size, labels) for name, size, labels in obs.states()}
         n = L.n
         eye = np.eye(n)
-        X = lambda s: eye[s]  # noqa: E731 (rows selecting a block of the state)
+        X = lambda s: eye[s]
         x_obs = {name: X(s) for name, s in so.items()}
         y_q, y_v = X(sq), X(sv)
         effort = X(hist[lag])  # tau_{k-1-lag}: the torque applied over [k-1, k]

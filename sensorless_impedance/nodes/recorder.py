@@ -51,7 +51,7 @@ from sensorless_impedance.formats.interfaces import split_type
 
 from . import qos
 from .parameters import ParameterSet
-from .runtime import FastLogger, parse_args, run, take_waiting
+from .runtime import parse_args, run, take_waiting
 
 NODE = "recorder"
 _DISCOVERY_PERIOD_S = 0.05  # wall-clock period of the look for publishers [s]
@@ -92,8 +92,7 @@ class Recorder(Node):
 
     def __init__(self, node_name: str = NODE, output: str | Path | None = None, **kwargs):
         super().__init__(node_name, **kwargs)
-        #: The node's logger without rclpy's per-call frame inspection (runtime.FastLogger).
-        self.log = FastLogger(self.get_logger())
+        self.log = self.get_logger()
         self.params = ParameterSet(self, node_specs(NODE))
         opts = self.params.active.node
         self.topics = tuple(dict.fromkeys(opts["topics"]))

@@ -24,12 +24,10 @@ import textwrap
 import time
 from collections.abc import Callable, Sequence
 
-import numpy as np
 import rclpy
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
-from rclpy.logging import LoggingSeverity
 from rclpy.node import Node
 from rclpy.task import Future
 from rclpy.utilities import remove_ros_args
@@ -87,42 +85,6 @@ def apply_realtime_options(spec: str | None = None,
     return done
 
 
-class FastLogger:
-    """A node's rclpy logger without its per-call frame inspection.
-
-    rclpy's ``RcutilsLogger`` looks up the caller with ``inspect.getframeinfo`` on every call
-    (it reads the caller's source file): ~300 us per call here, and ~90 ms for the first call of
-    a process (it resolves the path of every loaded module), even when a throttle then suppresses
-    the line. That belongs nowhere near a 1 kHz callback. This logger hands the message, the
-    caller's function, file and line (from ``sys._getframe``) straight to rcutils, which is what
-    rclpy does after its inspection: the same output, /rosout included, in ~7 us. It supports no
-    rclpy filters (throttle, once): guard a call with a :class:`Throttle` instead.
-    """
-
-    def __init__(self, logger):
-        self._logger = logger
-        self.name = logger.name
-
-    def _log(self, severity: LoggingSeverity, message: str) -> None:
-        if self._logger.is_enabled_for(severity):
-            frame = sys._getframe(2)
-            code = frame.f_code
-            _rclpy.rclpy_logging_rcutils_log(severity, self.name, str(message), code.co_name,
-                                             code.co_filename, frame.f_lineno)
-
-    def debug(self, message: str) -> None:
-        self._log(LoggingSeverity.DEBUG, message)
-
-    def info(self, message: str) -> None:
-        self._log(LoggingSeverity.INFO, message)
-
-    def warning(self, message: str) -> None:
-        self._log(LoggingSeverity.WARN, message)
-
-    def error(self, message: str) -> None:
-        self._log(LoggingSeverity.ERROR, message)
-
-
 class Throttle:
     """True at most once per ``period_s`` of the steady clock: guards a log call in a 1 kHz
     callback. (An rclpy logger call with ``throttle_duration_sec`` costs ~300 us here even when it
@@ -138,35 +100,6 @@ class Throttle:
             return False
         self._next = now + self.period_s
         return True
-
-
-class TimingLog:
-    """Per-event times for the graph benchmark: named series of (key, value) int64 rows,
-    preallocated (no allocation per event), saved as a numpy .npz at shutdown.
-
-    ``add(series, key)`` stores (key, time.monotonic_ns()) — the monotonic clock is the same in
-    every process of the machine, so the files of several processes can be joined —, and
-    ``add(series, key, value)`` stores (key, value). Rows beyond ``capacity`` are dropped.
-    """
-
-    def __init__(self, path: str, series: Sequence[str], capacity: int | None = None):
-        self.path = path
-        capacity = 600_000 if capacity is None else capacity  # 10 min at 1 kHz
-        # np.zeros: pages are touched only as rows are written.
-        self._rows = {s: np.zeros((capacity, 2), dtype=np.int64) for s in series}
-        self._n = dict.fromkeys(series, 0)
-        self._now = time.monotonic_ns
-
-    def add(self, series: str, key: int, value: int | None = None) -> None:
-        i = self._n[series]
-        rows = self._rows[series]
-        if i < len(rows):
-            rows[i, 0] = key
-            rows[i, 1] = self._now() if value is None else value
-            self._n[series] = i + 1
-
-    def save(self) -> None:
-        np.savez(self.path, **{s: r[:self._n[s]] for s, r in self._rows.items()})
 
 
 def parameters_help(node: str) -> str:
