@@ -23,6 +23,12 @@ for arg in "$@"; do
     fi
 done
 
+# The linter first (configuration: ruff.toml); a finding fails the run as a test would.
+"$ROOT/.venv/bin/ruff" check --quiet "$ROOT" || {
+    echo "test.sh: error: ruff check found the problems above (configuration: ruff.toml)." >&2
+    exit 1
+}
+
 status=0
 "$ROOT/.venv/bin/python" -m pytest "${targets[@]}" -q "$@" || status=$?
 if [[ $status -eq 5 ]]; then
