@@ -109,7 +109,7 @@ def test_a_restart_after_a_gap_keeps_tau_ext_and_tracks_on(run, name):
     k_gap, k_restart = GAP.stop, GAP.stop + 1
     assert np.all(np.isnan(gapped[k_gap]))  # the first sample after the gap is refused ...
     assert pipeline.faults["gap"] == 1 and pipeline.faults["restart"] == 1
-    assert "restarted" in pipeline.last_fault
+    assert "restarted" in pipeline.faults.last_reason
     kept = gapped[GAP.start - 1]
     assert np.abs(kept).max() > 1.0  # there is an estimate to keep
     np.testing.assert_array_equal(gapped[k_restart], kept)  # ... the next restarts, tau kept
@@ -146,8 +146,8 @@ def test_a_refused_joint_state_is_counted_and_changes_nothing(run):
             np.testing.assert_array_equal(faulty.estimate.tau_ext, est)
         out_faulty[k] = faulty.process(faulty.admit(JOINT_NAMES, q[k], qd[k], effort[k],
                                                     k * 1_000_000), u).tau_ext
-    assert dict(faulty.faults) == {"finite": 1, "length": 1}
-    assert "expected 7" in faulty.last_fault
+    assert dict(faulty.faults.counts) == {"finite": 1, "length": 1}
+    assert "expected 7" in faulty.faults.last_reason
     assert faulty.samples == clean.samples == N_SAMPLES
     np.testing.assert_array_equal(out_faulty, out_clean)
 
@@ -166,10 +166,10 @@ def test_a_diverged_ekf_is_reset_counted_and_tracks_again(run, name):
             events.append((k, est.health, est.tau_ext.copy()))
     # (with the push on, the first recovery may not be the last: each is counted)
     assert pipeline.faults["divergence"] == len(events) >= 1
-    assert set(pipeline.faults) == {"divergence"}
+    assert set(pipeline.faults.counts) == {"divergence"}
     k, reason, tau = events[0]
     assert 100 < k <= 100 + window + 1 and "divergence" in reason
-    assert pipeline.last_fault == events[-1][1]
+    assert pipeline.faults.last_reason == events[-1][1]
     np.testing.assert_array_equal(tau, np.zeros(7))  # the estimate of that sample: reset
     bare = _bare(name)
     truth = np.array([bare(k, q, qd, effort, ref) for k in range(N_SAMPLES)])
@@ -182,7 +182,7 @@ def test_without_a_fault_the_health_monitor_stays_silent(run):
     pipeline = _pipeline("ekf")
     for k in range(N_SAMPLES):
         assert pipeline.step(q[k], qd[k], effort[k], ref[k - 1] if k else None).health is None
-    assert not pipeline.faults and pipeline.last_fault == ""
+    assert not pipeline.faults and pipeline.faults.last_reason == ""
 
 
 def test_a_bad_covariance_is_repaired_and_counted(run):
@@ -192,7 +192,8 @@ def test_a_bad_covariance_is_repaired_and_counted(run):
         if k == 20:
             pipeline.observer.filter.P[0, 1] += 1.0  # not symmetric
         pipeline.step(q[k], qd[k], effort[k])
-    assert dict(pipeline.faults) == {"repair": 1} and "repaired" in pipeline.last_fault
+    assert dict(pipeline.faults.counts) == {"repair": 1}
+    assert "repaired" in pipeline.faults.last_reason
     P = pipeline.observer.filter.P
     assert np.allclose(P, P.T) and np.linalg.eigvalsh(P).min() > 0.0
 

@@ -359,11 +359,12 @@ def test_the_ekf_restarts_after_a_gap_in_the_joint_states(ros_context, deferred)
             if k == 450:
                 gate = ekf.pipeline.gate
                 assert gate.rejected["gap"] == 1 and "gap of 51 ms" in gate.last_reason
-                assert ekf.pipeline.faults["restart"] == 0
+                assert ekf.pipeline.faults.counts["restart"] == 0
             if k == 451:
-                assert ekf.pipeline.faults["restart"] == 1  # restarted at 451, the estimate kept
+                # restarted at 451, the estimate kept
+                assert ekf.pipeline.faults.counts["restart"] == 1
                 np.testing.assert_array_equal(ekf.pipeline.observer.filter.tau_ext, kept)
-        assert ekf.pipeline.faults["restart"] == 1
+        assert ekf.pipeline.faults.counts["restart"] == 1
         assert np.abs(ekf.pipeline.observer.filter.tau_ext).max() < 0.5
     finally:
         ekf.destroy_node()

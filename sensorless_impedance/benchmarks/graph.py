@@ -28,7 +28,7 @@ the processes of the machine), written at shutdown to ``stats_file`` (.npz, see
   published for joint state k (the first receipt after its publication: commands arrive in
   order) minus the plant's publication of joint state k. Both publication times are taken just
   before the ``publish`` call, as the ping-pong's send time: the plant, at a higher priority,
-  can take a command before the controller's call returns (measured: up to 2.8 ms before). A
+  can take a command before the controller's call returns (when the controller is preempted). A
   joint state the controller never answered (dropped by the best-effort stream) counts in
   ``unanswered``;
 - late cycles: cycles (from the first answered joint state on) whose tick came before the
@@ -332,7 +332,7 @@ def _run_graph(tmp: Path, seconds: float, scenario: str, rt: str, one_process: b
         clock = f"use_sim_time:={'true' if sim_time else 'false'}"
         # The plant starts once every subscriber of /joint_states is there (the controller, the
         # EKF, the recorder) and discovery has settled: an endpoint that matches during the run
-        # can stall the plant's executor for ~330 ms.
+        # can stall the plant's executor (docs/late_joiners.md).
         plant_p = ["mode:=realtime", f"scenario:={scenario}", f"duration:={seconds}",
                    "exit_when_done:=true", f"stats_file:={plant_stats}",
                    "max_missed_cycles:=1000000", f"autostart_subscribers:={2 + int(record)}",

@@ -27,7 +27,7 @@ def jacobian_transpose_pinv(J: np.ndarray, damping: float = 1e-6) -> np.ndarray:
 def wrench_from_joint_torques(J: np.ndarray, tau: np.ndarray, damping: float = 1e-6,
                               out: np.ndarray | None = None) -> np.ndarray:
     """h = J^-T tau (6,) [N, Nm] for joint torques tau (7,) [Nm] (:func:`jacobian_transpose_pinv`
-    applied, solved for the one vector in a compiled kernel: ~1 us against ~7 us); into ``out``
+    applied, solved for the one vector in a compiled kernel); into ``out``
     if given."""
     out = np.empty(J.shape[0]) if out is None else out
     J = np.ascontiguousarray(J, dtype=float)

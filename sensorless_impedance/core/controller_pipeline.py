@@ -15,15 +15,14 @@ Per sample (stamp t_k, measured q_k, qd_k, the wrench estimate of sample k-1):
    (:class:`.controller.ImpedanceController`) give the command tau_k (7,) [Nm].
 
 The wrench is the environment's on the robot at the TCP, base frame [N, Nm]
-(:mod:`.conventions`). Faults are counted (:class:`FaultCounter`), never logged here: the caller
-reports them at a low rate. Buffers are allocated once; a sample allocates no arrays beyond what
-the controller's kernels do.
+(:mod:`.conventions`). Faults are counted (:class:`.faults.FaultCounter`), never logged here:
+the caller reports them at a low rate. Buffers are allocated once; a sample allocates no
+arrays beyond what the controller's kernels do.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -34,13 +33,14 @@ from . import kernels
 from .config_file import NODE_ONLY_PARAMS
 from .controller import ImpedanceController
 from .conventions import DT, N_JOINTS
+from .faults import FaultCounter
 from .params import ControllerConfig
 from .position_controller import check_pid_stability
 from .robot_model import RobotModel
 from .safety import EquilibriumLimiter, WrenchGate, WrenchRateLimiter, limit_wrench
 from .stability import LoopGains, WorkspaceSampler, check_equilibrium, check_loop
 
-#: Fault kinds the pipeline counts (:attr:`FaultCounter.counts` keys).
+#: Fault kinds the pipeline counts (:attr:`.faults.FaultCounter.counts` keys).
 FAULT_KINDS = ("wrench_fallback", "wrench_force_limited", "wrench_rate_limited",
                "equilibrium_refused", "config_refused")
 
@@ -94,38 +94,6 @@ def check_impedance_stability(config: ControllerConfig, dt: float = DT) -> None:
                 f"impedance axis {i}: mass {config.mass[i]:g}, stiffness {config.stiffness[i]:g}, "
                 f"damping ratio {config.damping_ratio[i]:g} make the {1 / dt:g} Hz impedance "
                 "update unstable (need dt D/M < 2 and dt^2 K/M + 2 dt D/M < 4)")
-
-
-class FaultCounter:
-    """Faults by kind: how many, and the last reason of each.
-
-    Attributes:
-        counts: Counter kind -> occurrences.
-        last: kind -> the reason of its last occurrence.
-        last_reason: the reason of the last fault of any kind ('' before one).
-    """
-
-    def __init__(self):
-        self.counts: Counter[str] = Counter()
-        self.last: dict[str, str] = {}
-        self.last_reason = ""
-        self._reported: Counter[str] = Counter()
-
-    def count(self, kind: str, reason: str) -> None:
-        self.counts[kind] += 1
-        self.last[kind] = reason
-        self.last_reason = reason
-
-    def unreported(self) -> list[str]:
-        """One line per kind counted since the last call: the count so far and the last
-        reason (what a node logs from a low-rate timer)."""
-        lines = []
-        for kind, n in self.counts.items():
-            new = n - self._reported[kind]
-            if new:
-                self._reported[kind] = n
-                lines.append(f"{kind}: {new} new ({n} so far), last: {self.last[kind]}")
-        return lines
 
 
 class WrenchBuffer:

@@ -15,18 +15,17 @@ Per joint-state sample:
 4. the wrench ``h = J^-T tau_ext`` (:func:`.controller.wrench_from_joint_torques`) at the TCP in
    the base frame [N, Nm].
 
-Faults (refused samples, recoveries, restarts) are counted here (:attr:`ObserverPipeline.faults`
-and :attr:`ObserverPipeline.last_fault`), never logged: a caller reports them at its own pace.
+Faults (refused samples, recoveries, restarts) are counted here (:attr:`ObserverPipeline.faults`,
+a :class:`.faults.FaultCounter`), never logged: a caller reports them at its own pace.
 ``tau_ext`` is the torque the environment applies to the joints (:mod:`.conventions`).
 """
 
 from __future__ import annotations
 
-from collections import Counter
-
 import numpy as np
 
 from .controller import wrench_from_joint_torques
+from .faults import FaultCounter
 from .observers import REFERENCE, Observer
 from .robot_model import RobotModel
 from .safety import EkfHealth, JointStateGate
@@ -76,10 +75,9 @@ class ObserverPipeline:
             then every ``diagnostics_period``-th [samples]; 0 for never.
 
     Attributes:
-        faults: Counter fault kind -> count: the gate's refusals (its kinds, e.g. 'gap',
-            'finite'), the health monitor's recoveries ('divergence', 'repair', 'reset'),
-            'restart', and whatever a caller adds with :meth:`count` (e.g. 'reference').
-        last_fault: the reason of the last fault ('' before one).
+        faults: FaultCounter, kind -> count and last reason: the gate's refusals (its kinds,
+            e.g. 'gap', 'finite'), the health monitor's recoveries ('divergence', 'repair',
+            'reset'), 'restart', and whatever a caller adds with :meth:`count` (e.g. 'reference').
         samples: samples processed.
         estimate: the :class:`Estimate` of the last sample.
     """
@@ -92,8 +90,7 @@ class ObserverPipeline:
         self.gate = gate
         self.health = None if observer.filter is None else \
             (EkfHealth() if health is None else health)
-        self.faults: Counter[str] = Counter()
-        self.last_fault = ""
+        self.faults = FaultCounter()
         self.samples = 0
         self.estimate = Estimate()
         self._takes_reference = observer.input == REFERENCE
@@ -103,8 +100,7 @@ class ObserverPipeline:
 
     def count(self, kind: str, reason: str) -> None:
         """Count a fault of ``kind`` and remember its reason."""
-        self.faults[kind] += 1
-        self.last_fault = reason
+        self.faults.count(kind, reason)
 
     # --- the gate ---------------------------------------------------------------------------
     def admit(self, names, position, velocity, effort, stamp_ns: int):

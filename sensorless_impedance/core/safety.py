@@ -212,7 +212,7 @@ def chi2_quantile(p: float, dof: int) -> float:
 
 def is_spd(P: np.ndarray) -> bool:
     """Whether P is finite, symmetric (to 1e-9 relative) and positive-definite (a compiled
-    check: ~3 us for the EKF's 28 x 28 against ~15 us with NumPy's Cholesky)."""
+    check, cheaper than NumPy's Cholesky for the EKF's 28 x 28)."""
     P = np.asarray(P, dtype=float)
     if P.ndim != 2 or P.shape[0] != P.shape[1]:
         return False
@@ -270,7 +270,7 @@ class EkfHealth:
     def check(self, kf, qd: np.ndarray, q: np.ndarray) -> str | None:
         """Check ``kf`` after its step with measurement (qd, q); recover it in place if needed.
         Returns the reason of a recovery (None if the filter is healthy)."""
-        code = kernels.filter_state_code(kf.x, kf.P, 1e-9)  # one pass, ~2 us
+        code = kernels.filter_state_code(kf.x, kf.P, 1e-9)  # one compiled pass
         if code == 1:
             kf.reset(qd, q)
             self.resets += 1
@@ -481,7 +481,7 @@ class JointLimitMonitor:
         [rad/s] trips, or None."""
         if self._relaxed:
             self._follow(q)
-        if not kernels.outside_limits(q, qd, self.low, self.high, QD_MAX):  # ~1 us
+        if not kernels.outside_limits(q, qd, self.low, self.high, QD_MAX):  # compiled
             return None
         return self._reason(q, qd)
 

@@ -23,7 +23,7 @@ and the plant holds the torque it applied last until the next command.
 
 A command that is not 7 finite values is refused and the torque applied so far is held; a wrench
 applied from outside beyond max_applied_force / max_applied_torque (or not finite) is refused and
-the wrench applied before stays. Faults are counted (:class:`.controller_pipeline.FaultCounter`),
+the wrench applied before stays. Faults are counted (:class:`.faults.FaultCounter`),
 never logged here.
 """
 
@@ -34,8 +34,8 @@ from collections import deque
 
 import numpy as np
 
-from .controller_pipeline import FaultCounter
 from .conventions import BASE_FRAME, DT, Q_READY
+from .faults import FaultCounter
 from .operator import Scenario, ScriptedOperator
 from .params import PlantConfig, make_config
 from .plant import PandaPlant

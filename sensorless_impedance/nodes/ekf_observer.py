@@ -36,7 +36,6 @@ from __future__ import annotations
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from geometry_msgs.msg import WrenchStamped
-from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
@@ -59,6 +58,7 @@ from sensorless_impedance.formats import cdr
 from . import qos
 from .controller_gains import ControllerGains
 from .parameters import ParameterSet, descriptor
+from .reporting import Reporter
 from .runtime import parse_args, run, take_waiting
 from .scheduling import StepScheduler
 
@@ -68,7 +68,6 @@ SECTION = dict(OBSERVER_PREFIX)
 GROUP = {kind: NODE_GROUPS[section] for kind, section in SECTION.items()}
 #: layout.dim of the diagnostics message.
 DIAGNOSTICS_DIMS = (("innovation_norm_qd,innovation_norm_q,nis", 3, 3),)
-REPORT_PERIOD_S = 1.0  # wall-clock period of the fault report [s]
 
 
 class ObserverNode(Node):
@@ -124,8 +123,9 @@ class ObserverNode(Node):
             self._diag_encoder = cdr.Float64MultiArrayEncoder(3, DIAGNOSTICS_DIMS)
         self.gains: ControllerGains | None = None
         if takes_reference:
-            # The 1 kHz streams travel as CDR bytes (raw=True, and bytes published): rclpy's
-            # conversion between its message objects and C structs costs 10-30 us per message.
+            # The 1 kHz streams travel as CDR bytes (raw=True, and bytes published): the
+            # hand-written codecs (formats/cdr.py) cost less than rclpy's conversion between its
+            # message objects and C structs (`sensorless-impedance benchmark` prints both).
             self.create_subscription(Float64MultiArray, Topics.REFERENCE, self._on_reference,
                                      stream, raw=True)
             self._ref_decoder = cdr.Float64MultiArrayDecoder(3 * N_JOINTS)
@@ -142,10 +142,11 @@ class ObserverNode(Node):
         self._js_decoder = cdr.JointStateDecoder(JOINT_NAMES)
         self._tau_encoder = cdr.JointStateEncoder(JOINT_NAMES)
         self._wrench_encoder = cdr.WrenchStampedEncoder(BASE_FRAME)
-        self._notes: list[str] = []  # said at the next report
-        self._reported = self.pipeline.faults.copy()
-        self.create_timer(REPORT_PERIOD_S, self._report,
-                          clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self._reporter = Reporter(self)
+        self._reporter.counter(self.pipeline.faults)
+        self._reporter.watch(lambda: self.scheduler.deferred, lambda _, on: (
+            "info", "the controller shares this executor: each joint state is processed when its "
+            "reference arrives (process_on_reference 'auto')") if on else None)
 
     def _warm_up(self, cfg) -> None:
         """A few samples through a throwaway pipeline, before the loop: numba loads (or
@@ -181,9 +182,7 @@ class ObserverNode(Node):
         """process_on_reference 'auto': on when the controller node is on this node's executor."""
         ex, controller = self.executor, self.gains.controller_node if self.gains else ""
         local = None if ex is None else [n.get_fully_qualified_name() for n in ex.get_nodes()]
-        if self.scheduler.decide(local, controller):
-            self._notes.append(f"{controller} shares this executor: each joint state is processed "
-                               "when its reference arrives (process_on_reference 'auto')")
+        self.scheduler.decide(local, controller)
 
     # --- one step -------------------------------------------------------------------------
     def _process(self, sample, reference: np.ndarray | None) -> None:
@@ -222,19 +221,6 @@ class ObserverNode(Node):
                          KeyValue(key="repairs", value=str(h.repairs)),
                          KeyValue(key="resets", value=str(h.resets))]
         self._pub_health.publish(status)
-
-    def _report(self) -> None:
-        """At most once a second: the faults the pipeline counted since the last report."""
-        log = self.get_logger()
-        while self._notes:
-            log.info(self._notes.pop(0))
-        faults = self.pipeline.faults
-        if faults == self._reported:
-            return
-        new = faults - self._reported
-        log.warning(f"since the last report: {dict(new)} (in all {dict(faults)}); the last: "
-                    f"{self.pipeline.last_fault}")
-        self._reported = faults.copy()
 
 
 def main(argv=None) -> int:

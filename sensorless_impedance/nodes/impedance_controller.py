@@ -93,8 +93,9 @@ class ImpedanceControllerNode(Node):
         self._pub_cmd = self.create_publisher(Float64MultiArray, Topics.EFFORT_COMMAND, stream)
         self._pub_ref = self.create_publisher(Float64MultiArray, Topics.REFERENCE, stream)
         self._pub_pose = self.create_publisher(PoseStamped, Topics.CURRENT_POSE, stream)
-        # The 1 kHz streams travel as CDR bytes (raw=True, and bytes published): rclpy's
-        # conversion between its message objects and C structs costs 10-30 us per message here.
+        # The 1 kHz streams travel as CDR bytes (raw=True, and bytes published): the
+        # hand-written codecs (formats/cdr.py) cost less than rclpy's conversion between its
+        # message objects and C structs (`sensorless-impedance benchmark` prints both).
         self.create_subscription(JointState, Topics.JOINT_STATES, self._on_joint_state, stream,
                                  raw=True)
         if self.wrench_topic:
@@ -117,8 +118,8 @@ class ImpedanceControllerNode(Node):
         self.stop_reason = ""
         # Last valid joint state: its stamp and the wall clock (time.time_ns, the ROS system
         # clock) when it came; the stale check compares the node's clock with the first under
-        # sim time (/clock follows the stamps), with the second otherwise. (Reading the node's
-        # clock per sample costs ~30 us.)
+        # sim time (/clock follows the stamps), with the second otherwise. (The node's clock is
+        # not read per sample: it costs more than the wall clock.)
         self._last_js: tuple[int, int] | None = None
         self._stale_ns = int(round(opts["stale_joint_state_samples"] * DT * 1e9))
         self.create_timer(_STALE_CHECK_S, self._check_stale)
@@ -224,8 +225,8 @@ class ImpedanceControllerNode(Node):
         command = self._cmd_encoder.encode(tau)
         if self.timing is not None:
             # Before the call: the plant (another process, a higher priority) may receive the
-            # command and log it before publish() returns here (measured: up to 2.8 ms later,
-            # the controller preempted), and a receipt must not precede its publication.
+            # command and log it before publish() returns (when the controller is
+            # preempted), and a receipt must not precede its publication.
             self.timing.add("cmd_pub", stamp_ns)
         self._pub_cmd.publish(command)
         self.published[Topics.EFFORT_COMMAND] += 1
@@ -234,9 +235,9 @@ class ImpedanceControllerNode(Node):
         executor = self.executor
         if self.mode == "realtime" and executor is not None:
             # The command first: in one process (bringup) the plant's command callback, queued
-            # by the command, then runs before these two publications (~50 us each here with
-            # the recorder subscribed); the executor runs them at its next turn, long before
-            # the next joint state.
+            # by the command, then runs before these two publications (each costs tens of
+            # microseconds with the recorder subscribed); the executor runs them at its next
+            # turn, long before the next joint state.
             executor.create_task(self._publish_records, ref, pose)
         else:
             self._publish_records(ref, pose)

@@ -93,8 +93,9 @@ class PandaSim(Node):
         self._pub_js = self.create_publisher(JointState, Topics.JOINT_STATES, stream)
         self._pub_truth_tau = self.create_publisher(JointState, Topics.TRUTH_TORQUES, stream)
         self._pub_truth_wrench = self.create_publisher(WrenchStamped, Topics.TRUTH_WRENCH, stream)
-        # The 1 kHz streams travel as CDR bytes (raw=True, and bytes published): rclpy's
-        # conversion between its message objects and C structs costs 10-30 us per message here.
+        # The 1 kHz streams travel as CDR bytes (raw=True, and bytes published): the
+        # hand-written codecs (formats/cdr.py) cost less than rclpy's conversion between its
+        # message objects and C structs (`sensorless-impedance benchmark` prints both).
         self._sub_cmd = self.create_subscription(Float64MultiArray, Topics.EFFORT_COMMAND,
                                                  self._on_command, stream, raw=True)
         self.create_subscription(WrenchStamped, Topics.APPLY_WRENCH, self._on_apply_wrench,

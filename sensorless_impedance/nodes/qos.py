@@ -35,8 +35,8 @@ LOCKSTEP_DEPTH = 1000
 RECORDER_DEPTH = 10000
 #: Queue depth of the recorder's subscriptions of best-effort streams [messages]: 1 s at 1 kHz.
 #: A best-effort stream is lossy by contract and the recorder's callback only queues, so a deep
-#: reader gains nothing; a 10000-deep reader joining a running realtime graph was seen to stall
-#: the publishing plant once for 333 ms (1 of 5 tries; 0 of 2 with 1000).
+#: reader gains nothing, and a reader that joins a running realtime graph allocates its queue
+#: while the plant publishes (docs/late_joiners.md).
 RECORDER_BEST_EFFORT_DEPTH = 1000
 
 LOCKSTEP_STREAM = QoSProfile(

@@ -1,5 +1,5 @@
 """Fault reports of a node at a low rate: the 1 kHz callbacks only count (core
-:class:`~sensorless_impedance.core.controller_pipeline.FaultCounter`, attributes of the core
+:class:`~sensorless_impedance.core.faults.FaultCounter`, attributes of the core
 objects), and a wall-clock timer logs what changed since its last turn through the node's rclpy
 logger (its /rosout included)."""
 

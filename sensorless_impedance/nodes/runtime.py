@@ -1,8 +1,8 @@
 """What every node's ``main()`` shares: command-line help, the executor, the Jazzy spin idiom.
 
-The executor is rclpy's experimental ``EventsExecutor`` (in one process it runs the lockstep
-loop about 8x faster than the ``SingleThreadedExecutor``: 59 against 473 us for a joint-state ->
-command round trip measured here); ``SENSORLESS_IMPEDANCE_EXECUTOR=single`` selects the
+The executor is rclpy's experimental ``EventsExecutor`` (it dispatches events in C++ and runs
+the 1 kHz loop several times faster than the ``SingleThreadedExecutor``; the graph benchmark
+measures it, docs/performance.md); ``SENSORLESS_IMPEDANCE_EXECUTOR=single`` selects the
 ``SingleThreadedExecutor`` instead, which is also the fallback where the EventsExecutor is missing.
 The ``MultiThreadedExecutor`` is not used (reports of hangs and CPU burn at high rates).
 
@@ -87,8 +87,8 @@ def apply_realtime_options(spec: str | None = None,
 
 class Throttle:
     """True at most once per ``period_s`` of the steady clock: guards a log call in a 1 kHz
-    callback. (An rclpy logger call with ``throttle_duration_sec`` costs ~300 us here even when it
-    prints nothing, since rclpy inspects the caller's frame; this check costs ~0.1 us.)"""
+    callback. (An rclpy logger call with ``throttle_duration_sec`` inspects the caller's frame even
+    when it prints nothing; this check is one clock read.)"""
 
     def __init__(self, period_s: float = 1.0):
         self.period_s = period_s
@@ -151,8 +151,8 @@ def run(make_nodes: Callable[[], list[Node]], argv: Sequence[str] | None = None)
             executor.add_node(node)
         finished = [f for f in (getattr(n, "finished", None) for n in nodes) if f is not None]
         # spin_until_future_complete with a bounded wait, in a loop: the executor dispatches
-        # events in C++ without returning to Python between them (~18 us less per event than a
-        # spin_once loop, ~100 us per 1 kHz cycle in bringup), and the loop still sees Ctrl-C,
+        # events in C++ without returning to Python between them (less per event than a spin_once
+        # loop), and the loop still sees Ctrl-C,
         # SIGTERM and every node's ``finished``.
         watched = finished[0] if len(finished) == 1 else Future()
         while rclpy.ok() and not any(f.done() for f in finished):

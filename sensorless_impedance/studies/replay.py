@@ -4,7 +4,7 @@
 
 Any bag in this package's format qualifies, a simulated run or a real robot's log converted to
 it: ``/joint_states`` with q [rad], qd [rad/s] and effort = the torque applied to the joints
-over the period before the sample [Nm] (:mod:`.core.conventions`, bag format of issue 2).
+over the period before the sample [Nm] (:mod:`..core.conventions`, docs/recording.md).
 Observers:
 
 - ``ekf_commanded_torque`` (:mod:`.core.ekf_commanded`): needs only the joint states;
@@ -159,7 +159,7 @@ def estimate(bag, observer: str, *, calibration: str | None = None,
         tau[k] = est.tau_ext
         wrench[k] = est.wrench
     if pipeline.faults:
-        notes.append(f"observer faults {dict(pipeline.faults)}; the last: {pipeline.last_fault}")
+        notes.append(f"observer faults {pipeline.faults.summary()}")
     return {"prefix": prefix, "stamp_ns": stamp, "log_time_ns": np.asarray(js.log_time_ns),
             "tau": tau, "wrench": wrench, "dt": dt, "notes": notes}
 
