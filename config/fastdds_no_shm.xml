@@ -9,7 +9,7 @@
   send, in the thread that publishes, and Fast DDS's health check of an idle port can sleep a
   third of that port's healthy_check_timeout_ms (1000 ms by default: 333 ms) there: inside
   panda_sim's publish() call, which stops the loop for that long. Over UDP there is no port to
-  open. See docs/late_joiners.md for what it measured and what it costs.
+  open. See docs/late_joiners.md for when to use it and what it costs.
 
   Use it in the shells that start the graph's nodes, with the discovery range left to the
   profile (rmw_fastrtps replaces a profile's transports with its own, shared memory included,

@@ -57,7 +57,8 @@ from .safety import JointLimitMonitor, command_fault, plant_fault
 from .sim_loop import stamp_ns
 from .stability import LoopGains
 
-WRENCH_SOURCES = ("ekf", "ekf_commanded_torque", "momentum", "truth", "none")
+#: What may close the impedance loop: an observer of the registry, the truth, or nothing.
+WRENCH_SOURCES = (*OBSERVERS, "truth", "none")
 
 
 @dataclass(frozen=True)
@@ -130,8 +131,7 @@ class RunLog:
 
 #: wrench_source -> the observer the loop's checks analyse (core.stability.LoopGains); the
 #: truth of a scripted operator is exogenous: no observer in the loop.
-LOOP_OBSERVER = {"ekf": "ekf", "ekf_commanded_torque": "ekf_commanded_torque",
-                 "momentum": "momentum", "truth": "none", "none": "none"}
+LOOP_OBSERVER = {**{name: name for name in OBSERVERS}, "truth": "none", "none": "none"}
 
 
 def momentum_prefix(k_o: float) -> str:
