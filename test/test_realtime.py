@@ -700,7 +700,7 @@ def test_a_command_taken_before_its_publish_call_returns_counts_as_answered(
         def publish(self, msg):
             self._pub.publish(msg)
             before = sim.loop.commands_in_cycle
-            sim._take_waiting_commands()  # the plant runs before publish() returns
+            sim.scheduler.take_waiting()  # the plant runs before publish() returns
             taken.append(sim.loop.commands_in_cycle > before)
 
     ctrl._pub_cmd = PlantTakesDuringTheCall(ctrl._pub_cmd)

@@ -13,9 +13,9 @@ type has one:
 - /impedance_controller/current_pose (PoseStamped, the TCP pose of the measured q, base frame).
 
 Command k is computed from joint state k and the wrench estimate of sample k-1 (stamped with
-the previous joint state's stamp; zero for the first sample): a joint state waits until that
-estimate has arrived, as core.runner orders it (lockstep). In realtime mode nothing waits: a
-joint state is processed at once with the newest estimate stamped at or before the previous one.
+the previous joint state's stamp; zero for the first sample); whether a joint state waits for
+that estimate (lockstep) or is processed at once with the newest (realtime), and when the
+reference and the pose go out after the command, is :class:`.scheduling.CommandScheduler`'s.
 Gains change at a cycle boundary, through the parameters: a change accepted while the node's
 clock (the plant's, with use_sim_time) reads t applies from the first joint state stamped after t;
 t is the stamp of the /parameter_events message, from which the EKF aligns its model.
@@ -24,8 +24,6 @@ logged at most once a second, from a wall-clock timer.
 """
 
 from __future__ import annotations
-
-import time
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
@@ -63,6 +61,8 @@ from . import qos
 from .parameters import ParameterSet, Settings
 from .reporting import Reporter
 from .runtime import parse_args, run
+from .scheduling import CommandScheduler
+from .streams import StaleWatch, raw_subscription
 from .timing import timing_log
 
 NODE = "impedance_controller"
@@ -93,14 +93,9 @@ class ImpedanceControllerNode(Node):
         self._pub_cmd = self.create_publisher(Float64MultiArray, Topics.EFFORT_COMMAND, stream)
         self._pub_ref = self.create_publisher(Float64MultiArray, Topics.REFERENCE, stream)
         self._pub_pose = self.create_publisher(PoseStamped, Topics.CURRENT_POSE, stream)
-        # The 1 kHz streams travel as CDR bytes (raw=True, and bytes published): the
-        # hand-written codecs (formats/cdr.py) cost less than rclpy's conversion between its
-        # message objects and C structs (`sensorless-impedance benchmark` prints both).
-        self.create_subscription(JointState, Topics.JOINT_STATES, self._on_joint_state, stream,
-                                 raw=True)
+        raw_subscription(self, JointState, Topics.JOINT_STATES, self._on_joint_state, stream)
         if self.wrench_topic:
-            self.create_subscription(WrenchStamped, self.wrench_topic, self._on_wrench, stream,
-                                     raw=True)
+            raw_subscription(self, WrenchStamped, self.wrench_topic, self._on_wrench, stream)
         self.create_subscription(PoseStamped, Topics.EQUILIBRIUM_POSE, self._on_equilibrium,
                                  qos.LOW_RATE)
         self._js_decoder = cdr.JointStateDecoder(JOINT_NAMES)
@@ -109,20 +104,22 @@ class ImpedanceControllerNode(Node):
         self._ref_encoder = cdr.Float64MultiArrayEncoder(3 * N_JOINTS)
         self._pose_encoder = cdr.PoseStampedEncoder(BASE_FRAME)
         self._wrenches = WrenchBuffer()
-        self._pending_js: tuple[int, np.ndarray, np.ndarray] | None = None
+        #: When a joint state is processed and its records published (.scheduling).
+        self.scheduler = CommandScheduler(
+            self.mode, bool(self.wrench_topic), self._process,
+            prev_stamp_ns=lambda: self.pipeline.prev_stamp_ns,
+            newest_estimate_ns=lambda: self._wrenches.newest_stamp_ns,
+            dropped=lambda: self.pipeline.faults.count(
+                "joint_state_dropped",
+                "joint state received before the previous one was processed: dropping the older"),
+            executor=lambda: self.executor, publish_records=self._publish_records)
         #: Stamp [ns] of the first joint state the last parameter change was applied to.
         self.config_applied_at_ns: int | None = None
         #: Checks of the joint states (core.safety).
         self.gate = JointStateGate(max_gap_samples=opts["max_joint_state_gap"])
-        #: Why the controller is not commanding ('' while it is).
-        self.stop_reason = ""
-        # Last valid joint state: its stamp and the wall clock (time.time_ns, the ROS system
-        # clock) when it came; the stale check compares the node's clock with the first under
-        # sim time (/clock follows the stamps), with the second otherwise. (The node's clock is
-        # not read per sample: it costs more than the wall clock.)
-        self._last_js: tuple[int, int] | None = None
-        self._stale_ns = int(round(opts["stale_joint_state_samples"] * DT * 1e9))
-        self.create_timer(_STALE_CHECK_S, self._check_stale)
+        #: Says why no command is sent once valid joint states stopped coming.
+        self.stale = StaleWatch(self, int(round(opts["stale_joint_state_samples"] * DT * 1e9)),
+                                _STALE_CHECK_S)
         self.create_timer(1.0, self._status_tick)
         self._reporter = self._make_reporter()
         self.published = {Topics.EFFORT_COMMAND: 0, Topics.REFERENCE: 0, Topics.CURRENT_POSE: 0}
@@ -150,20 +147,12 @@ class ImpedanceControllerNode(Node):
         if self.timing is not None:
             self.timing.add("wrench_recv", msg.stamp_ns)
         self._wrenches.add(msg.stamp_ns, msg.force, msg.torque)
-        self._try_process()
+        self.scheduler.estimate()
 
-    def _check_stale(self) -> None:
-        """On the node's clock (the plant's /clock with use_sim_time): no valid joint state
-        received for ``stale_joint_state_samples`` samples -> say that (and why) no command is
-        sent."""
-        if self._last_js is None or self.stop_reason:
-            return
-        clock = self.get_clock()
-        last = self._last_js[0] if clock.ros_time_is_active else self._last_js[1]
-        age = clock.now().nanoseconds - last
-        if age > self._stale_ns:
-            self.stop_reason = (f"no valid joint state for {age * 1e-6:g} ms: not commanding "
-                                "(commands resume with the next valid joint state)")
+    @property
+    def stop_reason(self) -> str:
+        """Why the controller is not commanding ('' while it is)."""
+        return self.stale.stop_reason
 
     def _on_joint_state(self, data: bytes) -> None:
         sample = self.gate.check_message(self._js_decoder, data)
@@ -172,13 +161,8 @@ class ImpedanceControllerNode(Node):
         stamp_ns = self.gate.last_stamp_ns
         if self.timing is not None:
             self.timing.add("js_recv", stamp_ns)
-        self._last_js = (stamp_ns, time.time_ns())
-        self.stop_reason = ""
-        if self._pending_js is not None and self.mode == "lockstep":
-            self.pipeline.faults.count("joint_state_dropped", "joint state received before the "
-                                       "previous one was processed: dropping the older")
-        self._pending_js = (stamp_ns, sample[0], sample[1])
-        self._try_process()
+        self.stale.received(stamp_ns)
+        self.scheduler.joint_state(stamp_ns, sample[0], sample[1])
 
     def _on_equilibrium(self, msg: PoseStamped) -> None:
         p, o = msg.pose.position, msg.pose.orientation
@@ -196,25 +180,9 @@ class ImpedanceControllerNode(Node):
         self.get_logger().info(f"equilibrium target p = {position.round(4).tolist()} m")
 
     # --- the loop -------------------------------------------------------------------------
-    def _try_process(self) -> None:
-        sample = self._pending_js
-        if sample is None:
-            return
-        prev, newest = self.pipeline.prev_stamp_ns, self._wrenches.newest_stamp_ns
-        if (self.wrench_topic and prev is not None and self.mode == "lockstep"
-                and (newest is None or newest < prev)):
-            return  # the estimate of the previous sample is not in yet
-        self._pending_js = None
-        self._process(*sample)
-
     def _process(self, stamp_ns: int, q: np.ndarray, qd: np.ndarray) -> None:
-        # A change applies from the first joint state stamped after the (simulated) time it was
-        # accepted at, which /parameter_events announces: so the EKF knows the sample too.
-        accepted = self.params.pending_accepted_ns
-        pipeline = self.pipeline
-        if accepted is not None and (stamp_ns > accepted
-                                     or not self.get_clock().ros_time_is_active):
-            settings = self.params.take_pending()
+        pipeline, settings = self.pipeline, self.params.take_due(stamp_ns)
+        if settings is not None:  # so the EKF knows the sample too (ParameterSet.take_due)
             pipeline.set_config(settings.core, settings.node["max_wrench_force"])
             self.config_applied_at_ns = stamp_ns
         prev = pipeline.prev_stamp_ns  # the newest estimate stamped at or before it
@@ -230,17 +198,8 @@ class ImpedanceControllerNode(Node):
             self.timing.add("cmd_pub", stamp_ns)
         self._pub_cmd.publish(command)
         self.published[Topics.EFFORT_COMMAND] += 1
-        ref = self._ref_encoder.encode(pipeline.reference)
-        pose = self._pose_encoder.encode(stamp_ns, *pipeline.tcp_pose())
-        executor = self.executor
-        if self.mode == "realtime" and executor is not None:
-            # The command first: in one process (bringup) the plant's command callback, queued
-            # by the command, then runs before these two publications (each costs tens of
-            # microseconds with the recorder subscribed); the executor runs them at its next
-            # turn, long before the next joint state.
-            executor.create_task(self._publish_records, ref, pose)
-        else:
-            self._publish_records(ref, pose)
+        self.scheduler.records(self._ref_encoder.encode(pipeline.reference),
+                               self._pose_encoder.encode(stamp_ns, *pipeline.tcp_pose()))
 
     def _publish_records(self, ref: bytes, pose: bytes) -> None:
         """The reference (the EKF's input) and the TCP pose of the cycle just commanded."""

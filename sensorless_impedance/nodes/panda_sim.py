@@ -17,7 +17,8 @@ Modes (parameter ``mode``; the stepping and the reflexes are
 ``lockstep_observers``, steps and publishes the ground truth stamped t_k: the order of
 :class:`~sensorless_impedance.core.runner.ClosedLoop`, so a run gives the runner's numbers.
 ``realtime`` steps at a 1 kHz wall-clock timer with the newest command received (taken from the
-subscription's reader at each tick, dispatched or not), publishes Franka's
+subscription's reader at each tick, dispatched or not: :class:`.scheduling.TickScheduler`),
+publishes Franka's
 control_command_success_rate of the last 100 cycles every 100 cycles (std_msgs/Float64 on
 /panda_sim/control_command_success_rate) and, with ``autostart``, starts once the controller is
 connected (else on a std_srvs/Trigger call of /panda_sim/start).
@@ -50,8 +51,10 @@ from sensorless_impedance.formats import cdr
 from . import qos
 from .parameters import ParameterSet
 from .reporting import Reporter
-from .runtime import Throttle, parse_args, run, take_waiting
+from .runtime import Throttle, parse_args, run
+from .scheduling import TickScheduler, reader
 from .sim_services import ErrorRecovery, Starter
+from .streams import raw_subscription
 from .timing import timing_log
 
 NODE = "panda_sim"
@@ -93,18 +96,13 @@ class PandaSim(Node):
         self._pub_js = self.create_publisher(JointState, Topics.JOINT_STATES, stream)
         self._pub_truth_tau = self.create_publisher(JointState, Topics.TRUTH_TORQUES, stream)
         self._pub_truth_wrench = self.create_publisher(WrenchStamped, Topics.TRUTH_WRENCH, stream)
-        # The 1 kHz streams travel as CDR bytes (raw=True, and bytes published): the
-        # hand-written codecs (formats/cdr.py) cost less than rclpy's conversion between its
-        # message objects and C structs (`sensorless-impedance benchmark` prints both).
-        self._sub_cmd = self.create_subscription(Float64MultiArray, Topics.EFFORT_COMMAND,
-                                                 self._on_command, stream, raw=True)
+        self._sub_cmd = raw_subscription(self, Float64MultiArray, Topics.EFFORT_COMMAND,
+                                         self._on_command, stream)
         self.create_subscription(WrenchStamped, Topics.APPLY_WRENCH, self._on_apply_wrench,
                                  qos.LOW_RATE)
-        self._obs_subs = [
-            self.create_subscription(JointState, Topics.estimate_torques(o),
-                                     lambda data, o=o: self._on_estimate(o, data), stream,
-                                     raw=True)
-            for o in self.loop.observers]
+        self._obs_subs = [raw_subscription(self, JointState, Topics.estimate_torques(o),
+                                           lambda data, o=o: self._on_estimate(o, data), stream)
+                          for o in self.loop.observers]
         self._js_encoder = cdr.JointStateEncoder(JOINT_NAMES)
         self._wrench_encoder = cdr.WrenchStampedEncoder(BASE_FRAME)
         self._cmd_decoder = cdr.Float64MultiArrayDecoder(len(JOINT_NAMES))
@@ -112,10 +110,9 @@ class PandaSim(Node):
         #: Messages published per topic (the recorder's counts must equal these).
         self.published = {t: 0 for t in (Topics.CLOCK, Topics.JOINT_STATES, Topics.TRUTH_TORQUES,
                                          Topics.TRUTH_WRENCH)}
-        #: Realtime: the encoded ground truth of the last step, published once the command for
-        #: the joint state after it is in (or at the next tick), not between that joint state
-        #: and its command.
-        self._truth_pending: tuple[bytes, bytes] | None = None
+        #: The commands taken at the tick, and when the ground truth goes out (.scheduling).
+        self.scheduler = TickScheduler(self.mode, reader(self._sub_cmd), self._on_command,
+                                       self._publish_truth)
         self._reflexes = 0  # reflexes whose status is published
         #: Per-cycle times for the graph benchmark (None without ``stats_file``).
         self.timing = timing_log(opts["stats_file"],
@@ -173,7 +170,7 @@ class PandaSim(Node):
             if self.timing is not None:
                 self.timing.add("cmd_recv", self.loop.k)
             if self.loop.command_realtime(tau):
-                self._publish_truth()
+                self.scheduler.release_truth()
         elif self.loop.command_lockstep(tau):
             self._advance(self.loop.lockstep_torque())
 
@@ -198,17 +195,8 @@ class PandaSim(Node):
             self.get_logger().warning(text)
 
     # --- the loop -------------------------------------------------------------------------
-    def _take_waiting_commands(self) -> None:
-        """Realtime: hand every command already in the subscription's reader queue to
-        :meth:`_on_command` now: at its tick the plant uses the newest command that has arrived,
-        as a robot does, even one whose event sits behind the timer's in the executor's queue
-        (in one process, bringup). An event whose message was taken here calls nothing."""
-        for data, _ in take_waiting(self._sub_cmd.handle, self._sub_cmd.msg_type):
-            self._on_command(data)
-
     def _on_tick(self) -> None:
-        self._take_waiting_commands()
-        self._publish_truth()  # no command came for the last joint state: the truth now
+        self.scheduler.tick()
         if self.timing is not None:
             self.timing.add("tick", self.loop.k)
             self.timing.add("commands", self.loop.k, self.loop.commands_in_cycle)
@@ -237,9 +225,7 @@ class PandaSim(Node):
                      self._wrench_encoder.encode(stamp_ns, tw[:3], tw[3:]))
         if not loop.done:
             self._publish_sample()
-        self._truth_pending = truth
-        if loop.done or self.mode != "realtime":
-            self._publish_truth()
+        self.scheduler.truth(truth, final=loop.done)
         if loop.done:
             self._finish()
 
@@ -252,15 +238,10 @@ class PandaSim(Node):
                 self.timing.add("reflex", k)
             self.recovery.publish(self.loop.reflex)
 
-    def _publish_truth(self) -> None:
-        """Publish the pending ground truth (torques, wrench), if any. Lockstep: right after
-        the joint state. Realtime: once the command for that joint state is in (or at the next
-        tick), not between a joint state and its command."""
-        truth, self._truth_pending = self._truth_pending, None
-        if truth is None:
-            return
-        self._pub_truth_tau.publish(truth[0])
-        self._pub_truth_wrench.publish(truth[1])
+    def _publish_truth(self, tau_ext: bytes, wrench: bytes) -> None:
+        """The ground truth of a step, torques and wrench (when: .scheduling.TickScheduler)."""
+        self._pub_truth_tau.publish(tau_ext)
+        self._pub_truth_wrench.publish(wrench)
         self.published[Topics.TRUTH_TORQUES] += 1
         self.published[Topics.TRUTH_WRENCH] += 1
 

@@ -167,6 +167,17 @@ class ParameterSet:
         /parameter_events message announcing it), or None if nothing is pending."""
         return self._accepted_ns if self._pending is not None else None
 
+    def take_due(self, stamp_ns: int) -> Settings | None:
+        """:meth:`take_pending` for the sample stamped ``stamp_ns`` [ns]: a snapshot accepted
+        while the node's clock read t applies from the first sample stamped after t (the stamp
+        of the /parameter_events message announcing it, so every node knows the sample); off
+        sim time, at once."""
+        accepted = self.pending_accepted_ns
+        if accepted is None or (stamp_ns <= accepted
+                                and self._node.get_clock().ros_time_is_active):
+            return None
+        return self.take_pending()
+
     def take_pending(self) -> Settings | None:
         """The snapshot accepted since the last call (now :attr:`active`), or None. Call it once
         per cycle, at the cycle boundary."""
