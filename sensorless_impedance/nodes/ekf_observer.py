@@ -59,8 +59,9 @@ from . import qos
 from .controller_gains import ControllerGains
 from .parameters import ParameterSet, descriptor
 from .reporting import Reporter
-from .runtime import parse_args, run, take_waiting
-from .scheduling import StepScheduler
+from .runtime import parse_args, run
+from .scheduling import StepScheduler, reader
+from .streams import raw_subscription
 
 NODE = "ekf_observer"
 #: config/panda.yaml section (= topic prefix) and core group of each observer kind.
@@ -123,22 +124,17 @@ class ObserverNode(Node):
             self._diag_encoder = cdr.Float64MultiArrayEncoder(3, DIAGNOSTICS_DIMS)
         self.gains: ControllerGains | None = None
         if takes_reference:
-            # The 1 kHz streams travel as CDR bytes (raw=True, and bytes published): the
-            # hand-written codecs (formats/cdr.py) cost less than rclpy's conversion between its
-            # message objects and C structs (`sensorless-impedance benchmark` prints both).
-            self.create_subscription(Float64MultiArray, Topics.REFERENCE, self._on_reference,
-                                     stream, raw=True)
+            raw_subscription(self, Float64MultiArray, Topics.REFERENCE, self._on_reference,
+                             stream)
             self._ref_decoder = cdr.Float64MultiArrayDecoder(3 * N_JOINTS)
             self.gains = ControllerGains(self, opts["controller_node"], observer.set_controller,
                                          lambda: self.scheduler.flush())
-        self._sub_js = self.create_subscription(JointState, Topics.JOINT_STATES,
-                                                self._on_joint_state, stream, raw=True)
+        self._sub_js = raw_subscription(self, JointState, Topics.JOINT_STATES,
+                                        self._on_joint_state, stream)
         self.scheduler = StepScheduler(
             self.mode, takes_reference, opts.get("process_on_reference", "never"), self._process,
             ready=lambda: self.gains is None or self.gains.known,
-            waiting=lambda: [d for d, _ in take_waiting(self._sub_js.handle,
-                                                        self._sub_js.msg_type)],
-            resubmit=self._on_joint_state)
+            waiting=reader(self._sub_js), resubmit=self._on_joint_state)
         self._js_decoder = cdr.JointStateDecoder(JOINT_NAMES)
         self._tau_encoder = cdr.JointStateEncoder(JOINT_NAMES)
         self._wrench_encoder = cdr.WrenchStampedEncoder(BASE_FRAME)

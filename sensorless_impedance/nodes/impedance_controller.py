@@ -63,13 +63,13 @@ from .reporting import Reporter
 from .runtime import parse_args, run
 from .scheduling import CommandScheduler
 from .streams import StaleWatch, raw_subscription
-from .timing import timing_log
+from .timing import SavesTiming, timing_log
 
 NODE = "impedance_controller"
 _STALE_CHECK_S = 0.01  # period of the stale joint state check, on the node's clock [s]
 
 
-class ImpedanceControllerNode(Node):
+class ImpedanceControllerNode(SavesTiming, Node):
     def __init__(self, node_name: str = NODE, **kwargs):
         super().__init__(node_name, **kwargs)
         self.pipeline: ControllerPipeline | None = None  # built once the parameters are read
@@ -239,12 +239,6 @@ class ImpedanceControllerNode(Node):
             level=level, name=self.get_name(), message=text,
             values=[KeyValue(key="sigma_min", value=f"{cond.sigma_min:.6g}"),
                     KeyValue(key="wrench_sigma_threshold", value=f"{cond.sigma_threshold:g}")]))
-
-    def destroy_node(self) -> None:
-        if self.timing is not None:
-            self.timing.save()
-            self.timing = None
-        super().destroy_node()
 
 
 def main(argv=None) -> int:

@@ -44,50 +44,33 @@ from std_msgs.msg import Float64, Float64MultiArray
 
 from sensorless_impedance.core.config_file import node_specs
 from sensorless_impedance.core.conventions import BASE_FRAME, DT, JOINT_NAMES, Topics
-from sensorless_impedance.core.operator import load_scenario
-from sensorless_impedance.core.sim_loop import SUCCESS_WINDOW, SimLoop, plant_config
+from sensorless_impedance.core.sim_loop import SUCCESS_WINDOW, plant_config
 from sensorless_impedance.formats import cdr
 
 from . import qos
 from .parameters import ParameterSet
-from .reporting import Reporter
 from .runtime import Throttle, parse_args, run
 from .scheduling import TickScheduler, reader
-from .sim_services import ErrorRecovery, Starter
+from .sim_services import ErrorRecovery, Starter, build_loop, check_clock, make_reporter
 from .streams import raw_subscription
-from .timing import timing_log
+from .timing import SavesTiming, timing_log
 
 NODE = "panda_sim"
 
 
-def _check_clock(settings) -> None:
-    """Lockstep's nodes follow the plant's /clock: it cannot be switched off there."""
-    if settings.node["mode"] == "lockstep" and not settings.node["publish_clock"]:
-        raise ValueError("publish_clock: false is refused in lockstep mode, whose nodes follow "
-                         "the plant's /clock (use mode: realtime with the nodes on the wall "
-                         "clock)")
-
-
-class PandaSim(Node):
+class PandaSim(SavesTiming, Node):
     """The simulated robot node. ``finished`` is a Future done at the end of the run when
     ``exit_when_done`` is set (``main()`` then returns)."""
 
     def __init__(self, node_name: str = NODE, **kwargs):
         super().__init__(node_name, **kwargs)
-        self.params = ParameterSet(self, node_specs(NODE), group="plant", check=_check_clock)
+        self.params = ParameterSet(self, node_specs(NODE), group="plant", check=check_clock)
         opts, cfg = self.params.active.node, self.params.active.core
         self.mode = opts["mode"]
-        name = opts["scenario"]
-        self.scenario = None if name == "none" else load_scenario(name)
-        observers = tuple(o for o in opts["lockstep_observers"] if o)
         #: The plant, its operator and reflexes, stepped per sample (core.sim_loop).
-        self.loop = SimLoop.for_scenario(
-            self.scenario, cfg, self.mode, opts["duration"], observers=observers,
-            max_missed_cycles=opts["max_missed_cycles"],
-            joint_limit_margin=opts["joint_limit_margin"])
-        self.loop.warm_up()
-        plant, n_steps = self.loop.plant, self.loop.n_steps
-        self.plant, self.joint_limits = plant, self.loop.joint_limits
+        self.scenario, self.loop = build_loop(opts, cfg)
+        self.plant, self.joint_limits = self.loop.plant, self.loop.joint_limits
+        n_steps = self.loop.n_steps
         self.finished: Future | None = Future() if opts["exit_when_done"] else None
 
         stream = qos.stream_qos(self.mode)
@@ -128,17 +111,11 @@ class PandaSim(Node):
         self.recovery = ErrorRecovery(self, self.loop.recover)
         self.starter = Starter(self, self.start, self._connected, opts["autostart"],
                                lambda: self.params.active.node["autostart_delay"])
-        self._reporter = Reporter(self)
-        self._reporter.counter(self.loop.faults)
-        self._reporter.counter(self.loop.reflexes, "error")
-        self._reporter.watch(lambda: plant.n_rate_limited + plant.n_torque_limited,
-                             lambda old, new: ("warning", f"commands saturated: "
-                                               f"{plant.n_rate_limited} at the torque-rate limit, "
-                                               f"{plant.n_torque_limited} at the torque limit"))
+        self._reporter = make_reporter(self, self.loop)
         self.get_logger().info(
-            f"{self.mode}, scenario {name}, "
+            f"{self.mode}, scenario {opts['scenario']}, "
             f"{'until stopped' if n_steps is None else f'{n_steps} samples'}"
-            + (f", waiting for {', '.join(observers)}" if self.loop.observers else ""))
+            + (f", waiting for {', '.join(self.loop.observers)}" if self.loop.observers else ""))
 
     def _connected(self) -> bool:
         return (self._sub_cmd.get_publisher_count() > 0
@@ -268,12 +245,6 @@ class PandaSim(Node):
         self.get_logger().info(f"done: {loop.k} samples ({loop.k * DT:g} s simulated){extra}")
         if self.finished is not None and not self.finished.done():
             self.finished.set_result(True)
-
-    def destroy_node(self) -> None:
-        if self.timing is not None:
-            self.timing.save()
-            self.timing = None
-        super().destroy_node()
 
 
 def main(argv=None) -> int:

@@ -1,4 +1,5 @@
-"""panda_sim's ROS-only control: the start of the run (the ~/start service and the autostart
+"""panda_sim's set-up and ROS-only control: the check of its parameters, the simulated loop built
+from its options, its fault reports, the start of the run (the ~/start service and the autostart
 once the graph is connected) and the ~/error_recovery service with the reflex status."""
 
 from __future__ import annotations
@@ -11,9 +12,49 @@ from rclpy.node import Node
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
+from sensorless_impedance.core.operator import Scenario, load_scenario
+from sensorless_impedance.core.sim_loop import SimLoop
+
 from . import qos
+from .reporting import Reporter
 
 _START_POLL_S = 0.01  # wall-clock period of the autostart check [s]
+
+
+def check_clock(settings) -> None:
+    """Lockstep's nodes follow the plant's /clock: it cannot be switched off there."""
+    if settings.node["mode"] == "lockstep" and not settings.node["publish_clock"]:
+        raise ValueError("publish_clock: false is refused in lockstep mode, whose nodes follow "
+                         "the plant's /clock (use mode: realtime with the nodes on the wall "
+                         "clock)")
+
+
+def build_loop(opts, cfg) -> tuple[Scenario | None, SimLoop]:
+    """The scenario named by ``opts['scenario']`` ('none': None) and the SimLoop of the node's
+    options ``opts`` and plant config ``cfg``, warmed up (its kernels loaded before the first
+    cycle)."""
+    name = opts["scenario"]
+    scenario = None if name == "none" else load_scenario(name)
+    loop = SimLoop.for_scenario(
+        scenario, cfg, opts["mode"], opts["duration"],
+        observers=tuple(o for o in opts["lockstep_observers"] if o),
+        max_missed_cycles=opts["max_missed_cycles"],
+        joint_limit_margin=opts["joint_limit_margin"])
+    loop.warm_up()
+    return scenario, loop
+
+
+def make_reporter(node: Node, loop: SimLoop) -> Reporter:
+    """Once a second: the loop's faults (warnings), its reflexes (errors) and the commands
+    saturated by the plant, when they changed."""
+    plant, reporter = loop.plant, Reporter(node)
+    reporter.counter(loop.faults)
+    reporter.counter(loop.reflexes, "error")
+    reporter.watch(lambda: plant.n_rate_limited + plant.n_torque_limited,
+                   lambda old, new: ("warning", f"commands saturated: {plant.n_rate_limited} at "
+                                     f"the torque-rate limit, {plant.n_torque_limited} at the "
+                                     "torque limit"))
+    return reporter
 
 
 class Starter:

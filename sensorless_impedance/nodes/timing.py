@@ -42,6 +42,19 @@ class TimingLog:
         np.savez(self.path, **{s: r[:self._n[s]] for s, r in self._rows.items()})
 
 
+class SavesTiming:
+    """Mixin of a node whose ``timing`` attribute is a :class:`TimingLog` or None:
+    ``destroy_node`` saves the log, once."""
+
+    timing: TimingLog | None = None
+
+    def destroy_node(self) -> None:
+        if self.timing is not None:
+            self.timing.save()
+            self.timing = None
+        super().destroy_node()
+
+
 def timing_log(stats_file: str, series: Sequence[str],
                capacity: int | None = None) -> TimingLog | None:
     """The TimingLog a node's ``stats_file`` parameter asks for ('' -> None: no timing)."""
