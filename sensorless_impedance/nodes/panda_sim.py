@@ -12,16 +12,15 @@ applies to the joints) and /panda_sim/external_wrench_in_base_frame (WrenchStamp
 the environment's wrench on the robot at the TCP), both of the period [t_k, t_k+1] stamped t_k.
 
 Modes (parameter ``mode``; the stepping and the reflexes are
-:mod:`~sensorless_impedance.core.sim_loop`'s): ``lockstep`` publishes /clock t_k and
-/joint_states k, waits for the command for k and the estimates stamped t_k of each of
-``lockstep_observers``, steps and publishes the ground truth stamped t_k: the order of
+:mod:`~sensorless_impedance.core.sim_loop`'s): ``lockstep`` publishes /clock t_k and /joint_states
+k, waits for the command for k and the estimates stamped t_k of each of ``lockstep_observers``,
+steps and publishes the ground truth stamped t_k: the order of
 :class:`~sensorless_impedance.core.runner.ClosedLoop`, so a run gives the runner's numbers.
 ``realtime`` steps at a 1 kHz wall-clock timer with the newest command received (taken from the
 subscription's reader at each tick, dispatched or not: :class:`.scheduling.TickScheduler`),
-publishes Franka's
-control_command_success_rate of the last 100 cycles every 100 cycles (std_msgs/Float64 on
-/panda_sim/control_command_success_rate) and, with ``autostart``, starts once the controller is
-connected (else on a std_srvs/Trigger call of /panda_sim/start).
+publishes Franka's control_command_success_rate of the last 100 cycles every 100 cycles
+(std_msgs/Float64 on /panda_sim/control_command_success_rate) and, with ``autostart``, starts once
+the controller is connected (else on a std_srvs/Trigger call of /panda_sim/start).
 
 A reflex (communication_constraints_violation in realtime, joint_position_limits_violation,
 joint_velocity_violation, simulation_unstable) brakes the plant, is published on
@@ -96,7 +95,6 @@ class PandaSim(SavesTiming, Node):
         #: The commands taken at the tick, and when the ground truth goes out (.scheduling).
         self.scheduler = TickScheduler(self.mode, reader(self._sub_cmd), self._on_command,
                                        self._publish_truth)
-        self._reflexes = 0  # reflexes whose status is published
         #: Per-cycle times for the graph benchmark (None without ``stats_file``).
         self.timing = timing_log(opts["stats_file"],
                                  ("js_pub", "tick", "commands", "cmd_recv", "reflex"),
@@ -208,9 +206,7 @@ class PandaSim(SavesTiming, Node):
 
     def _publish_reflex(self, k: int) -> None:
         """A reflex raised since the last call (at sample k): its status now."""
-        n = self.loop.reflexes.counts["reflex"]
-        if n != self._reflexes:
-            self._reflexes = n
+        if self.recovery.raised(self.loop.reflexes.counts["reflex"]):
             if self.timing is not None:
                 self.timing.add("reflex", k)
             self.recovery.publish(self.loop.reflex)

@@ -111,10 +111,17 @@ class ErrorRecovery:
 
     def __init__(self, node: Node, recover: Callable[[], str]):
         self._recover = recover
+        self._raised = 0  # reflexes whose status is published
         self._log = node.get_logger()
         self._pub = node.create_publisher(String, "~/status", qos.STATUS)
         node.create_service(Trigger, "~/error_recovery", self._on_call)
         self.publish("ok")
+
+    def raised(self, count: int) -> bool:
+        """Whether ``count``, the reflexes raised so far, changed since the last call (then the
+        caller publishes the new status)."""
+        changed, self._raised = count != self._raised, count
+        return changed
 
     def publish(self, text: str) -> None:
         msg = String()
