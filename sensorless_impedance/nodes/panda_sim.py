@@ -12,15 +12,15 @@ applies to the joints) and /panda_sim/external_wrench_in_base_frame (WrenchStamp
 the environment's wrench on the robot at the TCP), both of the period [t_k, t_k+1] stamped t_k.
 
 Modes (parameter ``mode``; the stepping and the reflexes are
-:mod:`~sensorless_impedance.core.sim_loop`'s): ``lockstep`` publishes /clock t_k and
-/joint_states k, waits for the command for k and the estimates stamped t_k of each of
-``lockstep_observers``, steps and publishes the ground truth stamped t_k: the order of
+:mod:`~sensorless_impedance.core.sim_loop`'s): ``lockstep`` publishes /clock t_k and /joint_states
+k, waits for the command for k and the estimates stamped t_k of each of ``lockstep_observers``,
+steps and publishes the ground truth stamped t_k: the order of
 :class:`~sensorless_impedance.core.runner.ClosedLoop`, so a run gives the runner's numbers.
 ``realtime`` steps at a 1 kHz wall-clock timer with the newest command received (taken from the
-subscription's reader at each tick, dispatched or not), publishes Franka's
-control_command_success_rate of the last 100 cycles every 100 cycles (std_msgs/Float64 on
-/panda_sim/control_command_success_rate) and, with ``autostart``, starts once the controller is
-connected (else on a std_srvs/Trigger call of /panda_sim/start).
+subscription's reader at each tick, dispatched or not: :class:`.scheduling.TickScheduler`),
+publishes Franka's control_command_success_rate of the last 100 cycles every 100 cycles
+(std_msgs/Float64 on /panda_sim/control_command_success_rate) and, with ``autostart``, starts once
+the controller is connected (else on a std_srvs/Trigger call of /panda_sim/start).
 
 A reflex (communication_constraints_violation in realtime, joint_position_limits_violation,
 joint_velocity_violation, simulation_unstable) brakes the plant, is published on
@@ -43,48 +43,33 @@ from std_msgs.msg import Float64, Float64MultiArray
 
 from sensorless_impedance.core.config_file import node_specs
 from sensorless_impedance.core.conventions import BASE_FRAME, DT, JOINT_NAMES, Topics
-from sensorless_impedance.core.operator import load_scenario
-from sensorless_impedance.core.sim_loop import SUCCESS_WINDOW, SimLoop, plant_config
+from sensorless_impedance.core.sim_loop import SUCCESS_WINDOW, plant_config
 from sensorless_impedance.formats import cdr
 
 from . import qos
 from .parameters import ParameterSet
-from .reporting import Reporter
-from .runtime import Throttle, parse_args, run, take_waiting
-from .sim_services import ErrorRecovery, Starter
-from .timing import timing_log
+from .runtime import Throttle, parse_args, run
+from .scheduling import TickScheduler, reader
+from .sim_services import ErrorRecovery, Starter, build_loop, check_clock, make_reporter
+from .streams import raw_subscription
+from .timing import SavesTiming, timing_log
 
 NODE = "panda_sim"
 
 
-def _check_clock(settings) -> None:
-    """Lockstep's nodes follow the plant's /clock: it cannot be switched off there."""
-    if settings.node["mode"] == "lockstep" and not settings.node["publish_clock"]:
-        raise ValueError("publish_clock: false is refused in lockstep mode, whose nodes follow "
-                         "the plant's /clock (use mode: realtime with the nodes on the wall "
-                         "clock)")
-
-
-class PandaSim(Node):
+class PandaSim(SavesTiming, Node):
     """The simulated robot node. ``finished`` is a Future done at the end of the run when
     ``exit_when_done`` is set (``main()`` then returns)."""
 
     def __init__(self, node_name: str = NODE, **kwargs):
         super().__init__(node_name, **kwargs)
-        self.params = ParameterSet(self, node_specs(NODE), group="plant", check=_check_clock)
+        self.params = ParameterSet(self, node_specs(NODE), group="plant", check=check_clock)
         opts, cfg = self.params.active.node, self.params.active.core
         self.mode = opts["mode"]
-        name = opts["scenario"]
-        self.scenario = None if name == "none" else load_scenario(name)
-        observers = tuple(o for o in opts["lockstep_observers"] if o)
         #: The plant, its operator and reflexes, stepped per sample (core.sim_loop).
-        self.loop = SimLoop.for_scenario(
-            self.scenario, cfg, self.mode, opts["duration"], observers=observers,
-            max_missed_cycles=opts["max_missed_cycles"],
-            joint_limit_margin=opts["joint_limit_margin"])
-        self.loop.warm_up()
-        plant, n_steps = self.loop.plant, self.loop.n_steps
-        self.plant, self.joint_limits = plant, self.loop.joint_limits
+        self.scenario, self.loop = build_loop(opts, cfg)
+        self.plant, self.joint_limits = self.loop.plant, self.loop.joint_limits
+        n_steps = self.loop.n_steps
         self.finished: Future | None = Future() if opts["exit_when_done"] else None
 
         stream = qos.stream_qos(self.mode)
@@ -93,18 +78,13 @@ class PandaSim(Node):
         self._pub_js = self.create_publisher(JointState, Topics.JOINT_STATES, stream)
         self._pub_truth_tau = self.create_publisher(JointState, Topics.TRUTH_TORQUES, stream)
         self._pub_truth_wrench = self.create_publisher(WrenchStamped, Topics.TRUTH_WRENCH, stream)
-        # The 1 kHz streams travel as CDR bytes (raw=True, and bytes published): the
-        # hand-written codecs (formats/cdr.py) cost less than rclpy's conversion between its
-        # message objects and C structs (`sensorless-impedance benchmark` prints both).
-        self._sub_cmd = self.create_subscription(Float64MultiArray, Topics.EFFORT_COMMAND,
-                                                 self._on_command, stream, raw=True)
+        self._sub_cmd = raw_subscription(self, Float64MultiArray, Topics.EFFORT_COMMAND,
+                                         self._on_command, stream)
         self.create_subscription(WrenchStamped, Topics.APPLY_WRENCH, self._on_apply_wrench,
                                  qos.LOW_RATE)
-        self._obs_subs = [
-            self.create_subscription(JointState, Topics.estimate_torques(o),
-                                     lambda data, o=o: self._on_estimate(o, data), stream,
-                                     raw=True)
-            for o in self.loop.observers]
+        self._obs_subs = [raw_subscription(self, JointState, Topics.estimate_torques(o),
+                                           lambda data, o=o: self._on_estimate(o, data), stream)
+                          for o in self.loop.observers]
         self._js_encoder = cdr.JointStateEncoder(JOINT_NAMES)
         self._wrench_encoder = cdr.WrenchStampedEncoder(BASE_FRAME)
         self._cmd_decoder = cdr.Float64MultiArrayDecoder(len(JOINT_NAMES))
@@ -112,11 +92,9 @@ class PandaSim(Node):
         #: Messages published per topic (the recorder's counts must equal these).
         self.published = {t: 0 for t in (Topics.CLOCK, Topics.JOINT_STATES, Topics.TRUTH_TORQUES,
                                          Topics.TRUTH_WRENCH)}
-        #: Realtime: the encoded ground truth of the last step, published once the command for
-        #: the joint state after it is in (or at the next tick), not between that joint state
-        #: and its command.
-        self._truth_pending: tuple[bytes, bytes] | None = None
-        self._reflexes = 0  # reflexes whose status is published
+        #: The commands taken at the tick, and when the ground truth goes out (.scheduling).
+        self.scheduler = TickScheduler(self.mode, reader(self._sub_cmd), self._on_command,
+                                       self._publish_truth)
         #: Per-cycle times for the graph benchmark (None without ``stats_file``).
         self.timing = timing_log(opts["stats_file"],
                                  ("js_pub", "tick", "commands", "cmd_recv", "reflex"),
@@ -131,17 +109,11 @@ class PandaSim(Node):
         self.recovery = ErrorRecovery(self, self.loop.recover)
         self.starter = Starter(self, self.start, self._connected, opts["autostart"],
                                lambda: self.params.active.node["autostart_delay"])
-        self._reporter = Reporter(self)
-        self._reporter.counter(self.loop.faults)
-        self._reporter.counter(self.loop.reflexes, "error")
-        self._reporter.watch(lambda: plant.n_rate_limited + plant.n_torque_limited,
-                             lambda old, new: ("warning", f"commands saturated: "
-                                               f"{plant.n_rate_limited} at the torque-rate limit, "
-                                               f"{plant.n_torque_limited} at the torque limit"))
+        self._reporter = make_reporter(self, self.loop)
         self.get_logger().info(
-            f"{self.mode}, scenario {name}, "
+            f"{self.mode}, scenario {opts['scenario']}, "
             f"{'until stopped' if n_steps is None else f'{n_steps} samples'}"
-            + (f", waiting for {', '.join(observers)}" if self.loop.observers else ""))
+            + (f", waiting for {', '.join(self.loop.observers)}" if self.loop.observers else ""))
 
     def _connected(self) -> bool:
         return (self._sub_cmd.get_publisher_count() > 0
@@ -173,7 +145,7 @@ class PandaSim(Node):
             if self.timing is not None:
                 self.timing.add("cmd_recv", self.loop.k)
             if self.loop.command_realtime(tau):
-                self._publish_truth()
+                self.scheduler.release_truth()
         elif self.loop.command_lockstep(tau):
             self._advance(self.loop.lockstep_torque())
 
@@ -198,17 +170,8 @@ class PandaSim(Node):
             self.get_logger().warning(text)
 
     # --- the loop -------------------------------------------------------------------------
-    def _take_waiting_commands(self) -> None:
-        """Realtime: hand every command already in the subscription's reader queue to
-        :meth:`_on_command` now: at its tick the plant uses the newest command that has arrived,
-        as a robot does, even one whose event sits behind the timer's in the executor's queue
-        (in one process, bringup). An event whose message was taken here calls nothing."""
-        for data, _ in take_waiting(self._sub_cmd.handle, self._sub_cmd.msg_type):
-            self._on_command(data)
-
     def _on_tick(self) -> None:
-        self._take_waiting_commands()
-        self._publish_truth()  # no command came for the last joint state: the truth now
+        self.scheduler.tick()
         if self.timing is not None:
             self.timing.add("tick", self.loop.k)
             self.timing.add("commands", self.loop.k, self.loop.commands_in_cycle)
@@ -237,30 +200,21 @@ class PandaSim(Node):
                      self._wrench_encoder.encode(stamp_ns, tw[:3], tw[3:]))
         if not loop.done:
             self._publish_sample()
-        self._truth_pending = truth
-        if loop.done or self.mode != "realtime":
-            self._publish_truth()
+        self.scheduler.truth(truth, final=loop.done)
         if loop.done:
             self._finish()
 
     def _publish_reflex(self, k: int) -> None:
         """A reflex raised since the last call (at sample k): its status now."""
-        n = self.loop.reflexes.counts["reflex"]
-        if n != self._reflexes:
-            self._reflexes = n
+        if self.recovery.raised(self.loop.reflexes.counts["reflex"]):
             if self.timing is not None:
                 self.timing.add("reflex", k)
             self.recovery.publish(self.loop.reflex)
 
-    def _publish_truth(self) -> None:
-        """Publish the pending ground truth (torques, wrench), if any. Lockstep: right after
-        the joint state. Realtime: once the command for that joint state is in (or at the next
-        tick), not between a joint state and its command."""
-        truth, self._truth_pending = self._truth_pending, None
-        if truth is None:
-            return
-        self._pub_truth_tau.publish(truth[0])
-        self._pub_truth_wrench.publish(truth[1])
+    def _publish_truth(self, tau_ext: bytes, wrench: bytes) -> None:
+        """The ground truth of a step, torques and wrench (when: .scheduling.TickScheduler)."""
+        self._pub_truth_tau.publish(tau_ext)
+        self._pub_truth_wrench.publish(wrench)
         self.published[Topics.TRUTH_TORQUES] += 1
         self.published[Topics.TRUTH_WRENCH] += 1
 
@@ -287,12 +241,6 @@ class PandaSim(Node):
         self.get_logger().info(f"done: {loop.k} samples ({loop.k * DT:g} s simulated){extra}")
         if self.finished is not None and not self.finished.done():
             self.finished.set_result(True)
-
-    def destroy_node(self) -> None:
-        if self.timing is not None:
-            self.timing.save()
-            self.timing = None
-        super().destroy_node()
 
 
 def main(argv=None) -> int:
