@@ -250,7 +250,8 @@ _BENCHMARK_ROWS = (
 
 def render_benchmark(result: dict) -> str:
     """Median and p99 time per 1 kHz step of each component [us], its share of the 1 ms
-    period, the whole loop's step and the real-time factors."""
+    period, the whole loop's step and the real-time factors; and per 1 kHz message type the
+    cost of rclpy's (de)serialisation against the hand-written codec's [us]."""
     lines = ["| component | median [us] | p99 [us] | share of 1 ms |", "|---|---|---|---|"]
     for label, name, key in _BENCHMARK_ROWS:
         lines.append(f"| {label} | {result[key]:.1f} | {result['p99_us'][name]:.1f} | "
@@ -260,6 +261,16 @@ def render_benchmark(result: dict) -> str:
               f"{result['realtime_factor_loop']:.2f} until the loop ends, "
               f"{result['realtime_factor']:.2f} until the bag is closed "
               f"({result['simulated_s']:g} s simulated)."]
+    if result.get("codecs"):
+        lines += ["", "The 1 kHz messages: rclpy (message object, `serialize_message` / "
+                  "`deserialize_message`, reading the fields) against the hand-written codec "
+                  "(`formats/cdr.py`), measured back to back:", "",
+                  "| message | direction | rclpy [us] | codec [us] | rclpy / codec |",
+                  "|---|---|---|---|---|"]
+        for msg, directions in result["codecs"].items():
+            for direction, c in directions.items():
+                lines.append(f"| {msg} | {direction} | {c['rclpy_us']:.1f} | {c['codec_us']:.1f} "
+                             f"| {c['ratio']:.1f} |")
     return "\n".join(lines)
 
 
