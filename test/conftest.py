@@ -8,12 +8,12 @@ no OpenGL for the render) cannot pass as skips. Outside CI a skip stays a skip w
 
 from __future__ import annotations
 
-import fcntl
 import os
-import tempfile
-from pathlib import Path
 
+import numpy as np
 import pytest
+
+from sensorless_impedance.nodes.domains import held_domain_id
 
 #: True where skips count as failures.
 UNDER_CI = os.environ.get("CI", "").strip().lower() not in ("", "0", "false")
@@ -46,23 +46,10 @@ DOMAIN_IDS = range(30, 100)
 @pytest.fixture
 def ros_domain(monkeypatch):
     """A ROS_DOMAIN_ID no other test (of any process on this machine) is using meanwhile."""
-    folder = Path(tempfile.gettempdir()) / "sensorless_impedance_ros_domains"
-    folder.mkdir(exist_ok=True)
-    for domain in DOMAIN_IDS:
-        lock = open(folder / f"{domain}.lock", "w")
-        try:
-            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            lock.close()
-            continue
+    with held_domain_id(DOMAIN_IDS) as domain:
         monkeypatch.setenv("ROS_DOMAIN_ID", str(domain))
         monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-        try:
-            yield domain
-        finally:
-            lock.close()
-        return
-    pytest.fail(f"no free ROS domain id in {DOMAIN_IDS}")
+        yield domain
 
 
 @pytest.fixture
@@ -100,3 +87,30 @@ def nodes(ros_context, executor):
     for node in reversed(created):
         executor.remove_node(node)
         node.destroy_node()
+
+
+@pytest.fixture
+def rclpy_ser():
+    """rclpy's own (de)serialisation: the oracle of the hand-written codecs."""
+    from rclpy import serialization
+
+    return serialization
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(42)
+
+
+@pytest.fixture
+def encoders():
+    """The hand-written encoders of the 1 kHz messages (formats/cdr.py)."""
+    from sensorless_impedance.core.conventions import BASE_FRAME, JOINT_NAMES
+    from sensorless_impedance.formats import cdr
+
+    return {
+        "js": cdr.JointStateEncoder(JOINT_NAMES),
+        "wrench": cdr.WrenchStampedEncoder(BASE_FRAME),
+        "array": cdr.Float64MultiArrayEncoder(7),
+        "pose": cdr.PoseStampedEncoder(BASE_FRAME),
+    }

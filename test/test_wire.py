@@ -114,24 +114,6 @@ def time_dict(stamp_ns: int) -> dict:
 
 
 
-@pytest.fixture
-def rclpy_ser():
-    return pytest.importorskip("rclpy.serialization")
-
-
-@pytest.fixture
-def rng() -> np.random.Generator:
-    return np.random.default_rng(42)
-
-
-@pytest.fixture
-def encoders():
-    return {
-        "js": cdr.JointStateEncoder(JOINT_NAMES),
-        "wrench": cdr.WrenchStampedEncoder(BASE_FRAME),
-        "array": cdr.Float64MultiArrayEncoder(7),
-        "pose": cdr.PoseStampedEncoder(BASE_FRAME),
-    }
 
 
 def rclpy_joint_state(data: bytes) -> cdr.JointStateMsg:

@@ -47,7 +47,6 @@ Nothing here asserts a time.
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import math
 import os
 import signal
@@ -58,6 +57,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from ..nodes.domains import held_domain_id
 
 NS_PER_SAMPLE = 1_000_000  # stamp of sample k = k * 1 ms [ns]
 WINDOW = 100  # cycles of the success-rate window
@@ -202,25 +203,6 @@ def ping_figures(rtt_ns: np.ndarray) -> dict:
 
 
 # --- processes ----------------------------------------------------------------------------
-class _Domain:
-    """A ROS_DOMAIN_ID held (lock file) while the benchmark runs."""
-
-    def __enter__(self) -> int:
-        folder = Path(tempfile.gettempdir()) / "sensorless_impedance_ros_domains"
-        folder.mkdir(exist_ok=True)
-        for domain in _DOMAIN_IDS:
-            lock = open(folder / f"{domain}.lock", "w")
-            try:
-                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError:
-                lock.close()
-                continue
-            self._lock = lock
-            return domain
-        raise RuntimeError(f"no free ROS domain id in {_DOMAIN_IDS}")
-
-    def __exit__(self, *exc) -> None:
-        self._lock.close()
 
 
 def _cpu_ticks(pid: int) -> int | None:
@@ -326,7 +308,7 @@ def _run_graph(tmp: Path, seconds: float, scenario: str, rt: str, one_process: b
     folder = tmp / tag
     folder.mkdir()
     plant_stats, ctrl_stats = folder / "plant.npz", folder / "controller.npz"
-    with _Domain() as domain:
+    with held_domain_id(_DOMAIN_IDS) as domain:
         procs = _Processes(_env(domain, rt), folder)
         base = ["--ros-args", "--params-file", _params_file()]
         clock = f"use_sim_time:={'true' if sim_time else 'false'}"
@@ -393,7 +375,7 @@ def _run_lockstep(tmp: Path, seconds: float, scenario: str, rt: str) -> dict:
     folder = tmp / "lockstep"
     folder.mkdir()
     plant_stats = folder / "plant.npz"
-    with _Domain() as domain:
+    with held_domain_id(_DOMAIN_IDS) as domain:
         procs = _Processes(_env(domain, rt), folder)
         base = ["--ros-args", "--params-file", _params_file()]
         try:
@@ -417,7 +399,7 @@ def _run_baseline(tmp: Path, seconds: float, rt: str) -> dict:
     folder = tmp / "baseline"
     folder.mkdir()
     out = folder / "ping.npz"
-    with _Domain() as domain:
+    with held_domain_id(_DOMAIN_IDS) as domain:
         procs = _Processes(_env(domain, rt), folder)
         mod = [sys.executable, "-m", "sensorless_impedance.benchmarks.graph"]
         try:
