@@ -77,7 +77,8 @@ class ObserverPipeline:
     Attributes:
         faults: FaultCounter, kind -> count and last reason: the gate's refusals (its kinds,
             e.g. 'gap', 'finite'), the health monitor's recoveries ('divergence', 'repair',
-            'reset'), 'restart', and whatever a caller adds with :meth:`count` (e.g. 'reference').
+            'reset'), 'restart', and whatever a caller adds with ``faults.count``
+            (e.g. 'reference').
         samples: samples processed.
         estimate: the :class:`Estimate` of the last sample.
     """
@@ -98,10 +99,6 @@ class ObserverPipeline:
         self._diag_period = int(diagnostics_period) if has_diagnostics else 0
         self._diag_countdown = 1  # steps until the next diagnostics
 
-    def count(self, kind: str, reason: str) -> None:
-        """Count a fault of ``kind`` and remember its reason."""
-        self.faults.count(kind, reason)
-
     # --- the gate ---------------------------------------------------------------------------
     def admit(self, names, position, velocity, effort, stamp_ns: int):
         """A joint state through the gate: the sample ``(stamp_ns, q, qd, effort, after_gap)``
@@ -115,7 +112,7 @@ class ObserverPipeline:
     def _admitted(self, checked):
         gate = self.gate
         if checked is None:
-            self.count(gate.last_kind, gate.last_reason)
+            self.faults.count(gate.last_kind, gate.last_reason)
             return None
         return (gate.last_stamp_ns, *checked, gate.after_gap)
 
@@ -145,7 +142,7 @@ class ObserverPipeline:
         est.restarted = after_gap
         if after_gap or not obs.initialized:
             if after_gap:
-                self.count(RESTART, RESTART_REASON)
+                self.faults.count(RESTART, RESTART_REASON)
             tau = obs.reset(qd, q, u)
         else:
             tau = obs.step(qd, q, u)
@@ -153,7 +150,7 @@ class ObserverPipeline:
         if self.health is not None:
             reason = self.health.check(obs.filter, qd, q)
             if reason is not None:
-                self.count(self.health.kind, reason)
+                self.faults.count(self.health.kind, reason)
                 est.health = reason
                 tau = obs.current(q, qd)
         J = self.kinematics.jacobian(q) if jacobian is None else jacobian

@@ -163,7 +163,7 @@ class ObserverNode(Node):
             if not np.isfinite(u).all():
                 raise ValueError("not finite")
         except ValueError as e:
-            self.pipeline.count("reference", f"reference refused: {e}")
+            self.pipeline.faults.count("reference", f"reference refused: {e}")
             return
         self.scheduler.reference(u.copy())
 
