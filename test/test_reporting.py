@@ -25,6 +25,8 @@ def test_the_report_logs_each_change_once_at_its_severity(ros_context, executor,
     faults, reflexes, state = FaultCounter(), FaultCounter(), {"stop": ""}
     reporter.counter(faults)
     reporter.counter(reflexes, "error")
+    duties = []
+    reporter.every_report(lambda: duties.append(1))  # a node's low-rate duty rides the report
     reporter.watch(lambda: state["stop"], lambda old, new: (
         ("error", f"stopped: {new}") if new else ("info", "running again")))
     reporter.report()  # nothing changed: nothing said
@@ -37,6 +39,7 @@ def test_the_report_logs_each_change_once_at_its_severity(ros_context, executor,
     faults.count("config_refused", "no margin")
     reporter.report()
     reporter.report()  # nothing new
+    assert len(duties) == 4  # once per report, whether or not anything is said
     expected = [(Log.WARN, "wrench_force_limited: 2 new (2 so far), last: above 150 N"),
                 (Log.ERROR, "reflex: 1 new (1 so far), last: joint_velocity_violation"),
                 (Log.ERROR, "stopped: no joint state"),

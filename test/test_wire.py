@@ -321,6 +321,75 @@ def test_joint_state_decoder_reads_every_layout_as_rclpy(case):
     assert got.stamp_ns == 5
 
 
+def _with_padding(data: bytes, msg_type: str, fill: int) -> bytes:
+    """``data`` with every alignment padding byte (found by the independent walker) = fill."""
+    _, padding = cdr_layout(data, PROGRAMS[msg_type])
+    assert padding, "the case must have padding"
+    return bytes(fill if i in padding else b for i, b in enumerate(data))
+
+
+def test_fast_decoders_ignore_what_a_serializer_leaves_in_the_padding():
+    """Fast-CDR (rclpy, a C++ driver) leaves padding bytes uninitialised: the fast paths must
+    not fall back to the library for them, and must still fall back for any other byte."""
+    q, qd, tau = RNG.standard_normal((3, 7))
+    h = RNG.standard_normal(6)
+    cases = [
+        (cdr.JointStateDecoder(JOINT_NAMES, learn=False), MsgType.JOINT_STATE,
+         cdr.JointStateEncoder(JOINT_NAMES).encode(5, q, qd, tau)),
+        (cdr.WrenchStampedDecoder("panda_hand"), MsgType.WRENCH_STAMPED,  # 1 byte of padding
+         cdr.WrenchStampedEncoder("panda_hand").encode(5, h[:3], h[3:])),
+        (cdr.Float64MultiArrayDecoder(7), MsgType.FLOAT64_MULTI_ARRAY,
+         cdr.Float64MultiArrayEncoder(7).encode(q)),
+    ]
+    types = interfaces.installed_types()
+    for dec, msg_type, data in cases:
+        dirty = _with_padding(data, msg_type, 0xA5)
+        a, b = dec.decode(data), dec.decode(dirty)
+        assert dec.library_reads == 0, msg_type
+        for x, y in zip(a if isinstance(a, tuple) else (a,), b if isinstance(b, tuple) else (b,),
+                        strict=True):
+            np.testing.assert_array_equal(x, y)
+        # Negative control: a changed byte of the constant part (a name, a frame, a count)
+        # is not the fast layout any more; the library reads it (or refuses it).
+        _, padding = cdr_layout(data, PROGRAMS[msg_type])
+        i = next(i for i in range(12, len(data)) if i not in padding)
+        changed = data[:i] + bytes([data[i] ^ 0x01]) + data[i + 1:]
+        try:
+            types.deserialize(changed, msg_type)
+        except ValueError:
+            with pytest.raises(ValueError):
+                dec.decode(changed)
+        else:
+            dec.decode(changed)
+            assert dec.library_reads == 1, msg_type
+
+
+def test_joint_state_decoder_takes_a_drivers_steady_layout_onto_the_fast_path(rclpy_ser):
+    """joint_state_broadcaster's shape: the hardware's order, finger joints, garbage padding.
+    The first message is read by the library, the next ones on the fast path, all as rclpy
+    reads them; the names are then one tuple (the gate's check is an identity test)."""
+    from sensor_msgs.msg import JointState
+
+    names = [*JOINT_NAMES[3:], "panda_finger_joint1", *JOINT_NAMES[:3], "panda_finger_joint2"]
+    dec = cdr.JointStateDecoder(JOINT_NAMES)
+    got = []
+    for k in range(4):
+        m = JointState(name=names)
+        m.header.stamp.sec, m.header.stamp.nanosec = 1, 1000 * k
+        m.position, m.velocity, m.effort = RNG.standard_normal((3, len(names))).tolist()
+        data = _with_padding(rclpy_ser.serialize_message(m), MsgType.JOINT_STATE, 0x5A)
+        got.append(dec.decode(data))
+        _same_joint_state(got[-1], rclpy_joint_state(data))
+    assert dec.library_reads == 1
+    assert got[1].names is got[3].names is dec.names
+    # A layout change (the driver restarted without efforts) is read, then learnt.
+    m = JointState(name=names, position=[0.0] * len(names), velocity=[0.0] * len(names))
+    for _ in range(2):
+        data = rclpy_ser.serialize_message(m)
+        assert dec.decode(data).effort.size == 0
+    assert dec.library_reads == 2
+
+
 def test_malformed_joint_state_is_refused_by_the_gate_with_the_decoder_reason():
     dec = cdr.JointStateDecoder(JOINT_NAMES)
     gate = JointStateGate()

@@ -16,7 +16,8 @@ Plain CDR (XCDR1) little-endian, as rmw_fastrtps and ``rclpy.serialization`` pro
 Every primitive is aligned to its own size (8 for float64), counted from the first byte AFTER the
 encapsulation header. Strings are a uint32 length that counts the terminating NUL, the UTF-8
 bytes and the NUL. Sequences are a uint32 element count, then the elements; an empty float64
-sequence has no alignment padding. Padding bytes are written as zeros.
+sequence has no alignment padding. Padding bytes are written as zeros and never read: Fast-CDR
+(rclpy, a C++ driver) leaves them uninitialised.
 
 Encoders produce exactly the CDR bytes and nothing after them (``rclpy.serialization.
 serialize_message`` may append bytes after an empty sequence). Each encoder precomputes what
@@ -73,13 +74,22 @@ def _encode_string(value: str, what: str) -> bytes:
 
 
 class _Builder:
-    """Appends CDR fields, aligning relative to the end of the encapsulation header."""
+    """Appends CDR fields, aligning relative to the end of the encapsulation header.
+
+    Attributes:
+        body: the bytes after the encapsulation header.
+        pads: (start, end) of each run of alignment padding in ``body``.
+    """
 
     def __init__(self) -> None:
         self.body = bytearray()
+        self.pads: list[tuple[int, int]] = []
 
     def align(self, size: int) -> None:
-        self.body += bytes(-len(self.body) % size)
+        n = -len(self.body) % size
+        if n:
+            self.pads.append((len(self.body), len(self.body) + n))
+            self.body += bytes(n)
 
     def stamp(self, stamp_ns: int) -> None:
         self.align(4)
@@ -132,6 +142,70 @@ def _stamp_ns_at_head(data: bytes) -> int:
     """The builtin_interfaces/Time right after the encapsulation header [ns] (no checks)."""
     sec, nanosec = _STAMP.unpack_from(data, len(ENCAPSULATION))
     return sec * _NS_PER_S + nanosec
+
+
+class _Fixed:
+    """The constant bytes of a layout in a message: ``region`` (start, end, bytes) in message
+    offsets, and ``runs``, the same bytes without the alignment padding, which a serializer may
+    leave uninitialised (Fast-CDR does). :meth:`matches` compares the whole region first (one
+    comparison when the padding is zero, as this module writes it), then the runs."""
+
+    __slots__ = ("region", "runs")
+
+    def __init__(self, b: _Builder, start: int, end: int) -> None:
+        body, off = bytes(b.body), len(ENCAPSULATION)
+        self.region = (start + off, end + off, body[start:end])
+        runs, i = [], start
+        for p0, p1 in b.pads:
+            if p1 <= start or p0 >= end:
+                continue
+            if p0 > i:
+                runs.append((i + off, p0 + off, body[i:p0]))
+            i = max(i, p1)
+        if i < end:
+            runs.append((i + off, end + off, body[i:end]))
+        self.runs = tuple(runs)
+
+    def matches(self, data: bytes) -> bool:
+        start, end, seg = self.region
+        if data[start:end] == seg:
+            return True
+        for start, end, seg in self.runs:
+            if data[start:end] != seg:
+                return False
+        return True
+
+
+class _JointStateLayout:
+    """Where everything of a JointState with given names, frame and present arrays lies."""
+
+    def __init__(self, names: tuple[str, ...], frame_id: str,
+                 pattern: tuple[bool, bool, bool]) -> None:
+        self.names, self.frame_id, self.pattern = names, frame_id, pattern
+        n = len(names)
+        b = _Builder()
+        b.stamp(0)
+        start = len(b.body)
+        b.string(frame_id, "frame_id")
+        b.u32(n)
+        for name in names:
+            b.string(name, "name")
+        fixed, offsets = [], []
+        for present in pattern:
+            b.u32(n if present else 0)
+            if present:
+                if n:
+                    b.align(8)
+                fixed.append(_Fixed(b, start, len(b.body)))
+                offsets.append(len(ENCAPSULATION) + len(b.body))
+                b.body += bytes(8 * n)
+                start = len(b.body)
+            else:
+                offsets.append(None)
+        fixed.append(_Fixed(b, start, len(b.body)))
+        self.fixed = tuple(fixed)
+        self.offsets = tuple(offsets)
+        self.length = len(ENCAPSULATION) + len(b.body)
 
 
 def _header_tail(frame_id: str) -> bytes:
@@ -348,50 +422,43 @@ def _f64_array(values) -> np.ndarray:
 
 
 class JointStateDecoder:
-    """Decodes sensor_msgs/msg/JointState, fast for the layout a given encoder writes.
+    """Decodes sensor_msgs/msg/JointState, fast for the layout of the messages it reads.
 
-    A message whose bytes after the stamp are those of ``JointStateEncoder(names, frame_id)``
-    with the arrays ``arrays`` (position, velocity, effort) present (the same frame, names,
-    counts and padding) is read with byte comparisons and array views; its ``names`` is then
-    this decoder's tuple itself, so a check of the names against it is an identity test. Any
-    other message is read by the library (:class:`.interfaces.InstalledTypes`), so every valid
-    JointState decodes and a malformed one raises ``ValueError``.
+    A message with the current layout (its frame, names, which of position, velocity, effort
+    are present, their counts; the padding bytes are not compared) is read with byte
+    comparisons and array views; its ``names`` is then this decoder's tuple itself, so a check
+    of the names against it is an identity test. Any other message is read by the library
+    (:class:`.interfaces.InstalledTypes`), so every valid JointState decodes and a malformed
+    one raises ``ValueError``; with ``learn`` its layout becomes the current one, so the
+    steady layout of a driver (its joint order, extra joints, arrays left empty) is read on the
+    fast path from its second message on.
 
     Args:
-        names: joint names of the fast layout.
-        frame_id: ``header.frame_id`` of the fast layout.
-        arrays: which of position, velocity, effort the fast layout has (default all).
+        names: joint names of the initial layout.
+        frame_id: ``header.frame_id`` of the initial layout.
+        arrays: which of position, velocity, effort the initial layout has (default all).
         types: the typestore of other layouts (default: the installed definitions).
+        learn: take the layout of a message read by the library as the current one.
+
+    Attributes:
+        names: the joint names of the current layout.
+        library_reads: messages read by the library (not on the fast path).
     """
 
     def __init__(self, names: Sequence[str], frame_id: str = "",
-                 arrays: tuple[bool, bool, bool] = (True, True, True), types=None) -> None:
-        self.names: tuple[str, ...] = tuple(names)
-        self.frame_id = frame_id
+                 arrays: tuple[bool, bool, bool] = (True, True, True), types=None,
+                 learn: bool = True) -> None:
         self._types = types
-        n = len(self.names)
-        pattern = tuple(bool(a) for a in arrays)
-        segs = JointStateEncoder(self.names, frame_id)._segments_for(pattern)
-        head = len(ENCAPSULATION) + _STAMP.size
-        self._n = n
-        self._head = head
-        # (offset, constant bytes) to compare, and where each present array starts
-        checks, starts = [], []
-        pos = head
-        for present in pattern:
-            seg = segs[len(starts)]
-            if present:
-                checks.append((pos, seg))
-                pos += len(seg)
-                starts.append(pos)
-                pos += 8 * n
-        checks.append((pos, segs[len(starts)]))
-        self._length = pos + len(segs[len(starts)])
-        self._checks = tuple((i, i + len(seg), seg) for i, seg in checks)
-        it = iter(starts)
-        # Start of position, velocity, effort in the message; None: empty in this layout.
-        self._offsets = tuple(next(it) if present else None for present in pattern)
+        self._learn = learn
+        self.library_reads = 0
         self._empty = np.empty(0, _F64)
+        self._use(_JointStateLayout(tuple(names), frame_id, tuple(bool(a) for a in arrays)))
+
+    def _use(self, layout: _JointStateLayout) -> None:
+        self._layout = layout
+        self.names: tuple[str, ...] = layout.names
+        self.frame_id = layout.frame_id
+        self._n = len(layout.names)
 
     def decode(self, data: bytes, *, strict: bool = False) -> JointStateMsg:
         """The message (arrays of the fast path are read-only views into ``data``).
@@ -399,54 +466,69 @@ class JointStateDecoder:
         Args:
             strict: reject bytes after the message (beyond the declared padding).
         """
+        lay = self._layout
         size = len(data)
-        if (size == self._length or (size > self._length and not strict)) \
+        if (size == lay.length or (size > lay.length and not strict)) \
                 and data[:2] == ENCAPSULATION[:2]:
-            for start, end, segment in self._checks:
-                if data[start:end] != segment:
+            for fixed in lay.fixed:
+                if not fixed.matches(data):
                     break
             else:
                 n, empty = self._n, self._empty
-                p, v, e = self._offsets
+                p, v, e = lay.offsets
                 return JointStateMsg(
-                    _stamp_ns_at_head(data), self.frame_id, self.names,
+                    _stamp_ns_at_head(data), lay.frame_id, lay.names,
                     empty if p is None else np.frombuffer(data, _F64, n, p),
                     empty if v is None else np.frombuffer(data, _F64, n, v),
                     empty if e is None else np.frombuffer(data, _F64, n, e))
         m = _library(self._types).deserialize(data, MsgType.JOINT_STATE, strict=strict)
-        return JointStateMsg(_stamp_ns_of(m.header.stamp), m.header.frame_id, tuple(m.name),
-                             _f64_array(m.position), _f64_array(m.velocity),
-                             _f64_array(m.effort))
+        self.library_reads += 1
+        names = tuple(m.name)
+        arrays = (_f64_array(m.position), _f64_array(m.velocity), _f64_array(m.effort))
+        if self._learn and all(a.size in (0, len(names)) for a in arrays):
+            layout = _JointStateLayout(names, m.header.frame_id,
+                                       tuple(a.size > 0 for a in arrays))
+            if layout.length <= len(data):
+                self._use(layout)
+                names = layout.names
+        return JointStateMsg(_stamp_ns_of(m.header.stamp), m.header.frame_id, names, *arrays)
 
 
 class WrenchStampedDecoder:
-    """Decodes geometry_msgs/msg/WrenchStamped, fast for the frame ``frame_id`` (one byte
-    comparison and one view); any other message is read by the library, so every valid message
-    decodes and a malformed one raises ``ValueError``.
+    """Decodes geometry_msgs/msg/WrenchStamped, fast for the frame ``frame_id`` (byte
+    comparisons that skip the padding, and one view); any other message is read by the
+    library, so every valid message decodes and a malformed one raises ``ValueError``.
 
     Args:
         frame_id: ``header.frame_id`` of the fast layout.
         types: the typestore of other layouts (default: the installed definitions).
+
+    Attributes:
+        library_reads: messages read by the library (not on the fast path).
     """
 
     def __init__(self, frame_id: str, types=None) -> None:
         self.frame_id = frame_id
         self._types = types
-        self._tail = _header_tail(frame_id)
-        self._head = len(ENCAPSULATION) + _STAMP.size
-        self._data = self._head + len(self._tail)
+        b = _Builder()
+        b.stamp(0)
+        b.string(frame_id, "frame_id")
+        b.align(8)
+        self._tail = _Fixed(b, _STAMP.size, len(b.body))
+        self._data = len(ENCAPSULATION) + len(b.body)
         self._length = self._data + 48
+        self.library_reads = 0
 
     def decode(self, data: bytes, *, strict: bool = False) -> WrenchStampedMsg:
         """The message: force (3,) [N], torque (3,) [Nm] (read-only views on the fast path)."""
         size = len(data)
         if ((size == self._length or (size > self._length and not strict))
-                and data[:2] == ENCAPSULATION[:2]
-                and data[self._head:self._data] == self._tail):
+                and data[:2] == ENCAPSULATION[:2] and self._tail.matches(data)):
             values = np.frombuffer(data, _F64, 6, self._data)
             return WrenchStampedMsg(_stamp_ns_at_head(data), self.frame_id, values[:3],
                                     values[3:])
         m = _library(self._types).deserialize(data, MsgType.WRENCH_STAMPED, strict=strict)
+        self.library_reads += 1
         f, t = m.wrench.force, m.wrench.torque
         return WrenchStampedMsg(_stamp_ns_of(m.header.stamp), m.header.frame_id,
                                 np.array([f.x, f.y, f.z]), np.array([t.x, t.y, t.z]))
@@ -454,29 +536,41 @@ class WrenchStampedDecoder:
 
 class Float64MultiArrayDecoder:
     """Decodes std_msgs/msg/Float64MultiArray, fast for what ``Float64MultiArrayEncoder(length)``
-    writes (no dims, data_offset 0, ``length`` values: one byte comparison and one view); any
+    writes (no dims, data_offset 0, ``length`` values: byte comparisons that skip the padding,
+    and one view); any
     other message is read by the library, so a message of another length decodes too (the
     caller checks the length) and a malformed one raises ``ValueError``.
 
     Args:
         length: number of values of the fast layout.
         types: the typestore of other layouts (default: the installed definitions).
+
+    Attributes:
+        library_reads: messages read by the library (not on the fast path).
     """
 
     def __init__(self, length: int, types=None) -> None:
         self.length = length
         self._types = types
-        self._head = Float64MultiArrayEncoder(length)._head
-        self._length = len(self._head) + 8 * length
+        b = _Builder()
+        b.u32(0)  # layout.dim
+        b.u32(0)  # layout.data_offset
+        b.u32(length)
+        if length:
+            b.align(8)
+        self._head = _Fixed(b, 0, len(b.body))
+        self._data = len(ENCAPSULATION) + len(b.body)
+        self._length = self._data + 8 * length
+        self.library_reads = 0
 
     def decode(self, data: bytes, *, strict: bool = False) -> np.ndarray:
         """The values (a read-only view into ``data`` on the fast path)."""
-        n = len(self._head)
         size = len(data)
         if ((size == self._length or (size > self._length and not strict))
-                and data[:n] == self._head):
-            return np.frombuffer(data, _F64, self.length, n)
+                and data[:2] == ENCAPSULATION[:2] and self._head.matches(data)):
+            return np.frombuffer(data, _F64, self.length, self._data)
         m = _library(self._types).deserialize(data, MsgType.FLOAT64_MULTI_ARRAY, strict=strict)
+        self.library_reads += 1
         return _f64_array(m.data)
 
 

@@ -120,8 +120,8 @@ class ImpedanceControllerNode(SavesTiming, Node):
         #: Says why no command is sent once valid joint states stopped coming.
         self.stale = StaleWatch(self, int(round(opts["stale_joint_state_samples"] * DT * 1e9)),
                                 _STALE_CHECK_S)
-        self.create_timer(1.0, self._status_tick)
         self._reporter = self._make_reporter()
+        self._reporter.every_report(self._status_tick)  # the status, once a second
         self.published = {Topics.EFFORT_COMMAND: 0, Topics.REFERENCE: 0, Topics.CURRENT_POSE: 0}
         #: Per-cycle times for the graph benchmark (None without ``stats_file``), keyed by stamp.
         self.timing = timing_log(opts["stats_file"], ("js_recv", "cmd_pub", "wrench_recv"))

@@ -27,6 +27,7 @@ class Reporter:
         self._log = node.get_logger()
         self._counters = []
         self._watched: list[list] = []  # [read, say, last value]
+        self._periodic: list[Callable[[], None]] = []
         node.create_timer(period_s, self.report, clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     def counter(self, faults, level: str = "warning") -> None:
@@ -38,7 +39,14 @@ class Reporter:
         """Report ``say(old, new)`` when ``read()`` changes between two reports."""
         self._watched.append([read, say, read()])
 
+    def every_report(self, fn: Callable[[], None]) -> None:
+        """Also call ``fn`` at each report (a low-rate duty of the node, on this timer rather
+        than one more timer in the executor's wait set)."""
+        self._periodic.append(fn)
+
     def report(self) -> None:
+        for fn in self._periodic:
+            fn()
         for faults, level in self._counters:
             for line in faults.unreported():
                 self._say(level, line)
