@@ -65,7 +65,8 @@ def run_codec_benchmark(number: int = 20_000) -> dict:
     """Time per message [us] of what a node does to send or take each 1 kHz message: with
     rclpy (build the message object and ``serialize_message``; ``deserialize_message`` and
     read the fields into arrays) and with the hand-written codec of ``formats.cdr`` (``encode``;
-    ``decode``), measured back to back, and their ratio. Empty if rclpy is not installed.
+    ``decode``), measured back to back, and their ratio. Both decode rclpy's bytes (what any
+    other publisher sends, its padding uninitialised). Empty if rclpy is not installed.
 
     Args:
         number: messages per measurement.
@@ -154,7 +155,7 @@ def run_codec_benchmark(number: int = 20_000) -> dict:
         theirs, ours = _per_message_us(ros_encode, number), _per_message_us(encode, number)
         out[name] = {"encode": {"rclpy_us": theirs, "codec_us": ours, "ratio": theirs / ours}}
         if decode is not None:
-            data = encode()
+            data = ros_encode()  # what rclpy (Fast-CDR) sends: its padding uninitialised
             theirs = _per_message_us(lambda f=ros_decode, d=data: f(d), number)
             ours = _per_message_us(lambda f=decode, d=data: f(d), number)
             out[name]["decode"] = {"rclpy_us": theirs, "codec_us": ours, "ratio": theirs / ours}
