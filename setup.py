@@ -15,6 +15,8 @@ setup(
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml") + glob("config/*.xml"))),
         (f"share/{PACKAGE}/config/scenarios", sorted(glob("config/scenarios/*.yaml"))),
+        (f"share/{PACKAGE}/config/viz", sorted(glob("config/viz/*.rviz")
+                                               + glob("config/viz/*.json"))),
     ],
     maintainer="Sensorlessimpedance maintainers",
     maintainer_email="maintainers@users.noreply.sensorlessimpedance.example",
@@ -29,6 +31,7 @@ setup(
             f"impedance_controller = {PACKAGE}.nodes.impedance_controller:main",
             f"recorder = {PACKAGE}.nodes.recorder:main",
             f"bringup = {PACKAGE}.nodes.bringup:main",
+            f"visualizer = {PACKAGE}.nodes.visualizer:main",
         ],
     },
 )

@@ -227,10 +227,25 @@ recorder:
     # bag directory to create (refused if not empty); '' for rosbag2_YYYY_MM_DD-HH_MM_SS in the working directory (read-only)
     output: ""
     # topics to record (each subscribed once a publisher appears, with that publisher's reliability and durability) (read-only)
-    topics: ["/clock", "/joint_states", "/effort_command", "/impedance_controller/reference", "/impedance_controller/current_pose", "/impedance_controller/equilibrium_pose", "/panda_sim/external_joint_torques", "/panda_sim/external_wrench_in_base_frame", "/panda_sim/apply_wrench", "/ekf_observer/external_joint_torques", "/ekf_observer/external_wrench_in_base_frame", "/momentum_observer/external_joint_torques", "/momentum_observer/external_wrench_in_base_frame", "/ekf_commanded_torque_observer/external_joint_torques", "/ekf_commanded_torque_observer/external_wrench_in_base_frame", "/ekf_observer/diagnostics", "/ekf_commanded_torque_observer/diagnostics"]
+    topics: ["/clock", "/joint_states", "/effort_command", "/impedance_controller/reference", "/impedance_controller/current_pose", "/impedance_controller/equilibrium_pose", "/panda_sim/external_joint_torques", "/panda_sim/external_wrench_in_base_frame", "/panda_sim/apply_wrench", "/ekf_observer/external_joint_torques", "/ekf_observer/external_wrench_in_base_frame", "/momentum_observer/external_joint_torques", "/momentum_observer/external_wrench_in_base_frame", "/ekf_commanded_torque_observer/external_joint_torques", "/ekf_commanded_torque_observer/external_wrench_in_base_frame", "/ekf_observer/diagnostics", "/ekf_commanded_torque_observer/diagnostics", "/robot_description", "/visualizer/markers", "/visualizer/tcp_displacement", "/visualizer/force_over_stiffness"]
     # MCAP chunk compression (read-only)
     compression: "zstd"
     # uncompressed size at which an MCAP chunk is closed and written (after a SIGKILL the file is readable up to the last chunk written; smaller loses less) [bytes] (read-only)
     chunk_size: 786432
     # messages received and not yet written that the recorder holds (the default: 10 s of the graph's ~10 kHz, ~45 MB); when it is full new messages are dropped, counted per topic and reported [messages] (read-only)
     queue_capacity: 100000
+
+visualizer:
+  ros__parameters:
+    # take the time from the plant's /clock (rclpy's default: false)
+    use_sim_time: true
+    # delivery of the 1 kHz streams: 'lockstep' (reliable, deep, transient-local queues; the plant steps only once the command and the observers' estimates of the sample are in, so a run is deterministic) or 'realtime' (best-effort keep-last; the plant steps at 1 kHz wall clock). Set the same mode on every node (read-only)
+    mode: "lockstep"
+    # publication rate of the markers and the compliance check, on the node's clock (the plant's /clock with use_sim_time) [Hz] (read-only)
+    rate: 30.0
+    # mesh URIs of the link markers and /robot_description: 'file' (absolute file:// URIs of example-robot-data's meshes on this machine) or 'package' (package://example-robot-data/..., resolved by the viewer's ROS package path) (read-only)
+    mesh_uris: "file"
+    # topic prefixes of the observers whose estimated wrench is drawn (read-only)
+    observers: ["ekf_observer", "momentum_observer", "ekf_commanded_torque_observer"]
+    # translational stiffness of the impedance law, for F/K (set it to the controller's) [N/m]
+    stiffness: [2000.0, 2000.0, 2000.0]

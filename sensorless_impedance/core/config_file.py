@@ -71,6 +71,10 @@ def _stats_file(what: str) -> ParamSpec:
                      "`sensorless-impedance benchmark --graph`); '' for none", read_only=True)
 
 
+#: The controller's default translational stiffness [N/m] (the visualizer's F/K).
+_TRANSLATIONAL_STIFFNESS = tuple(
+    next(spec.default for spec in SPECS["controller"] if spec.name == "stiffness")[:3])
+
 #: Every topic of the table a recorder records by default.
 RECORDED_TOPICS: tuple[str, ...] = (
     Topics.CLOCK, Topics.JOINT_STATES, Topics.EFFORT_COMMAND, Topics.REFERENCE,
@@ -80,6 +84,8 @@ RECORDED_TOPICS: tuple[str, ...] = (
       for t in (Topics.estimate_torques(prefix), Topics.estimate_wrench(prefix))),
     *(Topics.diagnostics(prefix) for kind, prefix in OBSERVER_PREFIX.items()
       if kind != "momentum"),
+    Topics.ROBOT_DESCRIPTION, Topics.MARKERS, Topics.TCP_DISPLACEMENT,
+    Topics.FORCE_OVER_STIFFNESS,
 )
 
 def _max_gap() -> ParamSpec:
@@ -266,12 +272,30 @@ NODE_ONLY_PARAMS: dict[str, tuple[ParamSpec, ...]] = {
                   "10 s of the graph's ~10 kHz, ~45 MB); when it is full new messages are dropped, "
                   "counted per topic and reported [messages]", 1, 100_000_000, read_only=True),
     ),
+    "visualizer": (
+        _mode(),
+        ParamSpec("rate", 30.0,
+                  "publication rate of the markers and the compliance check, on the node's "
+                  "clock (the plant's /clock with use_sim_time) [Hz]", 1.0, 100.0,
+                  read_only=True),
+        ParamSpec("mesh_uris", "file",
+                  "mesh URIs of the link markers and /robot_description: 'file' (absolute "
+                  "file:// URIs of example-robot-data's meshes on this machine) or 'package' "
+                  "(package://example-robot-data/..., resolved by the viewer's ROS package path)",
+                  read_only=True, choices=("file", "package")),
+        StringListSpec("observers", tuple(OBSERVER_PREFIX.values()),
+                       "topic prefixes of the observers whose estimated wrench is drawn",
+                       read_only=True),
+        ParamSpec("stiffness", _TRANSLATIONAL_STIFFNESS,
+                  "translational stiffness of the impedance law, for F/K (set it to the "
+                  "controller's) [N/m]", 1.0, 1.0e6, length=3),
+    ),
 }
 
 #: Nodes that take their time from the plant's /clock in this deployment.
 SIM_TIME_NODES: tuple[str, ...] = ("impedance_controller", "ekf_observer",
                                    "ekf_commanded_torque_observer", "momentum_observer",
-                                   "recorder")
+                                   "recorder", "visualizer")
 
 
 def node_specs(node: str) -> tuple[ParamSpec, ...]:

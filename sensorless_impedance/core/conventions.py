@@ -65,6 +65,14 @@ class Topics:
     #: diagnostic_msgs/DiagnosticStatus of the controller: one message when compliance is
     #: reduced near a singularity or back to full, and one a second while it is reduced.
     CONTROLLER_STATUS = "/impedance_controller/status"
+    #: std_msgs/String, transient local: the URDF the model is built from (the visualizer's).
+    ROBOT_DESCRIPTION = "/robot_description"
+    #: visualization_msgs/MarkerArray of the 3-D view (core/markers.py), base frame.
+    MARKERS = "/visualizer/markers"
+    #: geometry_msgs/Vector3Stamped: the TCP's displacement from the equilibrium [m].
+    TCP_DISPLACEMENT = "/visualizer/tcp_displacement"
+    #: geometry_msgs/Vector3Stamped: the true force over the translational stiffness, F/K [m].
+    FORCE_OVER_STIFFNESS = "/visualizer/force_over_stiffness"
 
     @staticmethod
     def estimate_torques(prefix: str) -> str:

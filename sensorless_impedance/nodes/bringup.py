@@ -1,6 +1,6 @@
 """``bringup``: panda_sim, impedance_controller, ekf_observer, momentum_observer and optionally the
-commanded-torque EKF and the recorder in one process, on one executor: a one-command start of
-the simulated graph.
+commanded-torque EKF, the visualizer and the recorder in one process, on one executor: a
+one-command start of the simulated graph.
 
     bringup --ros-args --params-file config/panda.yaml -p panda_sim:scenario:=push_hold
     bringup --record results/bag --ros-args --params-file config/panda.yaml
@@ -21,9 +21,10 @@ from .impedance_controller import ImpedanceControllerNode
 from .panda_sim import PandaSim
 from .recorder import Recorder
 from .runtime import parse_args, run
+from .visualizer import Visualizer
 
 NODES = ("panda_sim", "impedance_controller", "ekf_observer", "momentum_observer",
-         "ekf_commanded_torque_observer", "recorder")
+         "ekf_commanded_torque_observer", "visualizer", "recorder")
 
 
 def sim_time() -> list[Parameter]:
@@ -31,15 +32,16 @@ def sim_time() -> list[Parameter]:
 
 
 def make_graph(*, momentum: bool = True, commanded_torque_ekf: bool = False,
-               record: str | None = None,
+               record: str | None = None, visualize: bool = False,
                overrides: dict[str, dict] | None = None, **kwargs) -> list:
     """The nodes of the simulated graph: [panda_sim, impedance_controller, ekf_observer,
-    (momentum_observer), (recorder)].
+    (momentum_observer), (ekf_commanded_torque_observer), (visualizer), (recorder)].
 
     Args:
         momentum: include the momentum observer.
         commanded_torque_ekf: include the commanded-torque EKF.
         record: bag directory of a recorder to include, or None.
+        visualize: include the visualizer (/robot_description and the 3-D view's markers).
         overrides: node name -> {parameter: value}, over the command line's (for tests).
         kwargs: for every node (e.g. ``context``).
     """
@@ -65,6 +67,8 @@ def make_graph(*, momentum: bool = True, commanded_torque_ekf: bool = False,
     if commanded_torque_ekf:
         name = "ekf_commanded_torque_observer"
         nodes.append(ObserverNode(name, parameter_overrides=params(name), **kwargs))
+    if visualize:
+        nodes.append(Visualizer(parameter_overrides=params("visualizer"), **kwargs))
     if record:
         nodes.append(Recorder(output=record, parameter_overrides=params("recorder"), **kwargs))
     if not plant.params.active.node["publish_clock"]:
@@ -85,6 +89,8 @@ def _arguments(parser) -> None:
                         help="without the momentum observer")
     parser.add_argument("--commanded-torque-ekf", action="store_true",
                         help="also run the commanded-torque EKF")
+    parser.add_argument("--visualize", action="store_true",
+                        help="also run the visualizer (markers for RViz2 and Foxglove)")
 
 
 def main(argv=None) -> int:
@@ -92,7 +98,7 @@ def main(argv=None) -> int:
                       add_arguments=_arguments)
     return run(lambda: make_graph(momentum=not args.no_momentum,
                                   commanded_torque_ekf=args.commanded_torque_ekf,
-                                  record=args.record), argv)
+                                  record=args.record, visualize=args.visualize), argv)
 
 
 if __name__ == "__main__":

@@ -66,6 +66,21 @@ STATUS = QoSProfile(
     reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.TRANSIENT_LOCAL,
 )
+#: The 3-D view (markers at ~30 Hz, the compliance check): reliable, the last few kept for a
+#: viewer or recorder that joins late.
+VISUALIZATION = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=10,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
+#: /robot_description, latched as robot_state_publisher offers it.
+ROBOT_DESCRIPTION = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
 #: /parameter_events, as rclpy publishes it.
 PARAMETER_EVENTS = qos_profile_parameter_events
 
