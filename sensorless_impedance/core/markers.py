@@ -172,7 +172,7 @@ class SceneMarkers:
         pin.forwardKinematics(self.model, self.data, q)
         pin.updateGeometryPlacements(self.model, self.data, self.visuals, self.geom_data)
         out = []
-        for i, (placement, uri) in enumerate(zip(self.geom_data.oMg, self._uris)):
+        for i, (placement, uri) in enumerate(zip(self.geom_data.oMg, self._uris, strict=True)):
             xyzw = pin.Quaternion(placement.rotation).coeffs()
             out.append(Marker("links", i, MESH, tuple(placement.translation), tuple(xyzw),
                               (1.0, 1.0, 1.0), COLORS["links"], mesh_uri=uri))
