@@ -97,6 +97,16 @@ def _clear_previous(out: Path) -> None:
         (out / name).unlink(missing_ok=True)
 
 
+def _rendered_estimate(log, settings: RunSettings):
+    """(N, 6) the wrench estimate the render draws: the closing observer's (the EKF's when the
+    truth or nothing closes the loop), or None when no observer has a wrench."""
+    from ..core.conventions import OBSERVER_PREFIX
+
+    wrenches = {p: w for p, (_, w) in log.estimates.items() if w is not None}
+    prefix = OBSERVER_PREFIX.get(settings.wrench_source, OBSERVER_PREFIX["ekf"])
+    return wrenches.get(prefix, next(iter(wrenches.values()), None))
+
+
 def run_experiment(scenario: str = "paper", *, duration: float | None = None, seed: int = 0,
                    out_dir: str | Path = "results", params_file: str | Path | None = None,
                    wrench_source: str = "ekf", progress: bool = True,
@@ -179,7 +189,10 @@ def run_experiment(scenario: str = "paper", *, duration: float | None = None, se
     if render_dir is not None:
         from ..core.render import render_run
 
-        metrics["render"] = render_run(settings.plant, log.stamp_ns, log.q_true, render_dir)
+        metrics["render"] = render_run(settings.plant, log.stamp_ns, log.q_true, render_dir,
+                                       applied=log.truth_wrench,
+                                       estimated=_rendered_estimate(log, settings),
+                                       stiffness=settings.controller.stiffness)
     metrics["run"] = {
         "scenario": sc.name,
         "initial_configuration": [float(v) for v in sc.initial_configuration],
