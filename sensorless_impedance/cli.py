@@ -83,7 +83,8 @@ def _cmd_experiment(args) -> int:
     run = metrics["run"]
     print(f"\nreal-time factor {run['realtime_factor']:.2f} (loop {run['loop_wall_s']:.1f} s, "
           f"with recording {run['loop_and_recording_wall_s']:.1f} s, {run['messages']} messages)")
-    print(f"wrote {args.out}/bag, {args.out}/metrics.json and the figures in {args.out}/")
+    print(f"wrote {args.out}/bag, {args.out}/metrics.json, {args.out}/report.html and the "
+          f"figures in {args.out}/")
     return 0
 
 
@@ -98,7 +99,13 @@ def _cmd_analyze(args) -> int:
         return EXIT_REFLEX
     print(format_table(metrics))
     if args.out:
-        print(f"wrote {args.out}/metrics.json and the figures")
+        from .analysis.report_html import bag_config_text, write_report_html
+
+        page = write_report_html(
+            args.out, metrics, title=f"sensorless_impedance analyze: {args.bag}",
+            command=["sensorless-impedance", "analyze", args.bag, "--out", args.out],
+            config_text=bag_config_text(args.bag))
+        print(f"wrote {args.out}/metrics.json, the figures and {page}")
     return 0
 
 

@@ -93,7 +93,7 @@ def _clear_previous(out: Path) -> None:
         shutil.rmtree(bag)
     elif bag.exists():
         raise FileExistsError(f"{bag} exists and is not a bag written by this tool; remove it")
-    for name in ("metrics.json", "reflex.json", *FIGURES):
+    for name in ("metrics.json", "reflex.json", "report.html", *FIGURES):
         (out / name).unlink(missing_ok=True)
 
 
@@ -113,7 +113,8 @@ def run_experiment(scenario: str = "paper", *, duration: float | None = None, se
                    calibration: str | Path | None = None, plant_overrides: dict | None = None,
                    render_dir: str | Path | None = None, settings: RunSettings | None = None,
                    initial_configuration=None) -> dict:
-    """Run the closed loop on a scenario, write DIR/bag, DIR/metrics.json and the figures.
+    """Run the closed loop on a scenario, write DIR/bag, DIR/metrics.json, the figures and
+    DIR/report.html (:mod:`..analysis.report_html`).
 
     ``calibration``: a calibration file for every observer; ``plant_overrides``: plant
     parameters (mismatch knobs); ``settings``: use these instead of building them from the
@@ -207,5 +208,38 @@ def run_experiment(scenario: str = "paper", *, duration: float | None = None, se
         "rate_limited_steps": loop.plant.n_rate_limited,
         "torque_limited_steps": loop.plant.n_torque_limited,
     }
+    _write_report(out, metrics, settings, sc.name, reproduce_command(
+        scenario, duration=duration, seed=seed, out_dir=out, params_file=params_file,
+        wrench_source=settings.wrench_source, calibration=calibration, render_dir=render_dir,
+        initial_configuration=initial_configuration), render_dir)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics
+
+
+def reproduce_command(scenario, *, duration: float, seed: int, out_dir, params_file=None,
+                      wrench_source: str = "ekf", calibration=None, render_dir=None,
+                      initial_configuration=None) -> list[str]:
+    """The ``sensorless-impedance experiment`` command line of a run with these arguments
+    (plant overrides and settings given from Python are not options of it: the report's
+    configuration section holds them)."""
+    command = ["sensorless-impedance", "experiment", "--scenario", str(scenario),
+               "--duration", f"{duration:g}", "--seed", str(seed), "--out", str(out_dir),
+               "--wrench-source", wrench_source]
+    for option, value in (("--params-file", params_file), ("--calibration", calibration),
+                          ("--render", render_dir)):
+        if value is not None:
+            command += [option, str(value)]
+    if initial_configuration is not None:
+        command += ["--q", ",".join(f"{float(v):.17g}" for v in initial_configuration)]
+    return command
+
+
+def _write_report(out: Path, metrics: dict, settings: RunSettings, name: str,
+                  command: list[str], render_dir) -> None:
+    from ..analysis.report_html import write_report_html
+
+    gif = metrics.get("render", {}).get("gif") if render_dir is not None else None
+    path = write_report_html(out, metrics, title=f"sensorless_impedance experiment: {name}",
+                             command=command, config_text=config_yaml_text(settings),
+                             animation=gif)
+    metrics.setdefault("files", []).append(str(path))
