@@ -68,7 +68,9 @@ def test_colcon_build_and_ros2_run_lookup(tmp_path, ros_domain):
     prefix, executables = found.stdout.splitlines()
     assert Path(prefix) == prefix_path
     assert set(executables.split()) >= {"panda_sim", "ekf_observer", "impedance_controller",
-                                        "recorder", "bringup"}
+                                        "recorder", "bringup", "visualizer"}
+    viz = prefix_path / "share" / PACKAGE / "config" / "viz"
+    assert {p.suffix for p in viz.iterdir()} == {".rviz", ".json"}  # the viewers' layouts
     # Run one, from the install (its config from the install's share), for a short lockstep run.
     bringup = prefix_path / "lib" / PACKAGE / "bringup"
     run = subprocess.run(

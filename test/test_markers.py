@@ -187,3 +187,58 @@ def test_a_lockstep_runs_bag_holds_the_robot_description_and_the_markers(
     f_over_k = bag[Topics.FORCE_OVER_STIFFNESS][-1].vector
     assert f_over_k.z == pytest.approx(-20.0 / 2000.0)
     assert displacement.z < 0.0  # the TCP yields downwards (settling: not yet F/K)
+
+
+# --------------------------------------------------------------------------------------------
+# The viewers' layouts
+# --------------------------------------------------------------------------------------------
+VIZ = Path(__file__).resolve().parents[1] / "config" / "viz"
+
+
+def _all_namespaces(scene) -> set[str]:
+    from sensorless_impedance.core.conventions import OBSERVER_PREFIX
+
+    wrenches = {markers.TRUTH_NS: None, **dict.fromkeys(OBSERVER_PREFIX.values())}
+    return {m.ns for m in scene.markers(Q_READY, wrenches, np.zeros(3))}
+
+
+def test_the_rviz_config_shows_every_namespace_of_the_markers_topic(scene):
+    import yaml
+
+    from sensorless_impedance.core.conventions import BASE_FRAME
+
+    config = yaml.safe_load((VIZ / "panda.rviz").read_text())["Visualization Manager"]
+    assert config["Global Options"]["Fixed Frame"] == BASE_FRAME
+    (display,) = [d for d in config["Displays"]
+                  if d["Class"] == "rviz_default_plugins/MarkerArray"]
+    assert display["Topic"]["Value"] == Topics.MARKERS
+    # The subscription matches the visualizer's publisher (reliable, transient local).
+    assert display["Topic"]["Reliability Policy"] == "Reliable"
+    assert display["Topic"]["Durability Policy"] == "Transient Local"
+    assert set(display["Namespaces"]) == _all_namespaces(scene)
+    assert all(display["Namespaces"].values())
+
+
+def test_the_foxglove_layout_plots_recorded_fields_of_every_joint_and_the_compliance():
+    import json
+
+    from sensorless_impedance.core.config_file import RECORDED_TOPICS
+
+    layout = json.loads((VIZ / "foxglove_layout.json").read_text())
+    panels = layout["configById"]
+    (view,) = [p for k, p in panels.items() if k.startswith("3D!")]
+    assert view["topics"][Topics.MARKERS]["visible"]
+    paths = [p["value"] for k, cfg in panels.items() if k.startswith("Plot!")
+             for p in cfg["paths"]]
+    topics = {p.split(".")[0] for p in paths}
+    assert topics <= set(RECORDED_TOPICS), topics - set(RECORDED_TOPICS)
+    for j in range(7):
+        assert f"{Topics.TRUTH_TORQUES}.effort[{j}]" in paths
+        assert f"/ekf_observer/external_joint_torques.effort[{j}]" in paths
+    assert {Topics.TCP_DISPLACEMENT, Topics.FORCE_OVER_STIFFNESS} <= topics
+
+    def leaves(node):
+        return [node] if isinstance(node, str) else leaves(node["first"]) + leaves(
+            node["second"])
+
+    assert sorted(leaves(layout["layout"])) == sorted(panels)  # every panel is placed

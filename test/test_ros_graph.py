@@ -32,6 +32,7 @@ from sensorless_impedance.nodes.ekf_observer import ObserverNode
 from sensorless_impedance.nodes.impedance_controller import ImpedanceControllerNode
 from sensorless_impedance.nodes.panda_sim import PandaSim
 from sensorless_impedance.nodes.recorder import Recorder
+from sensorless_impedance.nodes.visualizer import Visualizer
 
 SCENARIO = "push_hold"
 #: The observers of the runner, each as a node.
@@ -305,6 +306,7 @@ def _all_nodes(context, tmp_path, overrides=lambda name: []):
                      parameter_overrides=overrides("ekf_commanded_torque_observer")),
         Recorder(context=context, output=tmp_path / "bag",
                  parameter_overrides=overrides("recorder")),
+        Visualizer(context=context, parameter_overrides=overrides("visualizer")),
     ]
 
 
