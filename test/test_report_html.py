@@ -132,3 +132,17 @@ def test_a_corrupted_figure_is_reported_and_a_page_without_figures_shows_none(ex
     bare = tmp_path / "bare"
     write_report_html(bare, metrics, title="no figures", command=["true"])
     assert len(_coloured_rows(_screenshot(bare / REPORT_NAME, 2400))) < 20
+
+
+def test_analyze_writes_the_report_of_any_bag_with_its_configuration(experiment, tmp_path):
+    from sensorless_impedance import cli
+
+    out, metrics = experiment
+    assert cli.main(["analyze", str(out / "bag"), "--out", str(tmp_path)]) == 0
+    text = (tmp_path / REPORT_NAME).read_text()
+    assert f"sensorless-impedance analyze {out / 'bag'} --out {tmp_path}" in text
+    # The configuration comes from the bag's metadata record: the experiment's, unchanged.
+    experiment_page = (out / REPORT_NAME).read_text()
+    config = experiment_page.split("<h2>Configuration</h2>")[1]
+    assert config and config in text
+    assert text.count("data:image/png;base64,") == len(FIGURES)
