@@ -242,3 +242,45 @@ def test_the_foxglove_layout_plots_recorded_fields_of_every_joint_and_the_compli
             node["second"])
 
     assert sorted(leaves(layout["layout"])) == sorted(panels)  # every panel is placed
+
+
+def test_a_joint_state_without_the_panda_joints_is_refused_and_the_last_view_stays(
+        ros_context, executor, nodes):
+    from sensor_msgs.msg import JointState
+    from visualization_msgs.msg import MarkerArray
+
+    from sensorless_impedance.nodes import qos
+    from sensorless_impedance.nodes.visualizer import Visualizer
+
+    viz = nodes.add(Visualizer(context=ros_context))
+    talker = nodes.add(rclpy_node(ros_context, "talker"))
+    pub = talker.create_publisher(JointState, Topics.JOINT_STATES, qos.stream_qos("lockstep"))
+    views = []
+    talker.create_subscription(MarkerArray, Topics.MARKERS, views.append, qos.VISUALIZATION)
+
+    def send(names, position, sec):
+        msg = JointState(name=list(names), position=[float(v) for v in position])
+        msg.header.stamp.sec = sec
+        before = viz.refused.get(Topics.JOINT_STATES, 0), viz.published[Topics.MARKERS]
+        pub.publish(msg)
+        # Its view (the node's timer, at 30 Hz) or its refusal.
+        assert spin_until(executor, lambda: (viz.refused.get(Topics.JOINT_STATES, 0),
+                                             viz.published[Topics.MARKERS]) != before,
+                          timeout_s=10.0)
+
+    send(JOINT_NAMES, Q_READY, 1)
+    assert spin_until(executor, lambda: len(views) >= 1, timeout_s=10.0)
+    shown = views[-1]
+    send(JOINT_NAMES[:6], Q_READY[:6], 2)  # panda_joint7 missing
+    for _ in range(10):  # a few more timer periods: nothing new is shown
+        executor.spin_once(timeout_sec=0.05)
+    assert viz.refused == {Topics.JOINT_STATES: 1}
+    assert views[-1] is shown and viz.published[Topics.MARKERS] == 1
+    send(JOINT_NAMES, Q_READY + 0.1, 3)  # the next valid one is shown
+    assert spin_until(executor, lambda: viz.published[Topics.MARKERS] == 2, timeout_s=10.0)
+
+
+def rclpy_node(context, name):
+    from rclpy.node import Node
+
+    return Node(name, context=context)
