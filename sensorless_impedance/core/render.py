@@ -171,6 +171,8 @@ TRACE_GAIN = 10.0
 #: The estimated force's arrow starts this far from the TCP along the base y axis [m], beside
 #: the applied force's (which starts at the TCP), so that both show when they agree.
 ESTIMATE_OFFSET = 0.04
+#: Forces below this are not drawn (the caption gives their value) [N].
+MIN_ARROW_FORCE = 1.0
 _TRACE_PERIOD_S = 0.01  # spacing of the trace's points [s]
 _MAX_TRACE = 1500  # most trace segments drawn in a frame
 _ARROW_WIDTH = 0.012  # [m]
@@ -210,7 +212,7 @@ def run_geoms(t_frame: float, t: np.ndarray, p_tcp: np.ndarray, applied: np.ndar
         if wrench is None:
             continue
         f = wrench[i, :3]
-        if np.linalg.norm(f) / FORCE_SCALE > 1e-3:
+        if np.linalg.norm(f) >= MIN_ARROW_FORCE:
             start = p_tcp[i] + (0.0, offset, 0.0)
             out.append(SceneGeom(mujoco.mjtGeom.mjGEOM_ARROW, start, start + f / FORCE_SCALE,
                                  rgba=rgba, width=_ARROW_WIDTH, emission=0.4))
