@@ -179,9 +179,9 @@ _ARROW_WIDTH = 0.012  # [m]
 _AXIS_LENGTH = 0.3  # base frame axes [m]
 
 
-def run_geoms(t_frame: float, t: np.ndarray, p_tcp: np.ndarray, applied: np.ndarray | None,
+def run_geoms(t: np.ndarray, p_tcp: np.ndarray, applied: np.ndarray | None,
               estimated: np.ndarray | None, i: int) -> list[SceneGeom]:
-    """The geoms of the frame at sample ``i`` (time ``t_frame`` [s]): floor, base frame axes,
+    """The geoms of the frame at sample ``i``: floor, base frame axes,
     the TCP trace up to it, the applied and estimated force arrows (:data:`.markers.FORCE_SCALE`
     N per m) from the TCP.
 
@@ -266,8 +266,9 @@ def render_run(plant_config, stamp_ns: np.ndarray, q: np.ndarray, out_dir: str |
 
     Returns:
         ``{"frames": [paths], "gif": path | None, "backend": str | None, "message": str,
-        "times": [s], "tcp": [(3,) m]}`` (each frame's time and TCP); without an OpenGL context
-        nothing is written and ``message`` says why.
+        "strip": path, "times": [s], "tcp": [(3,) m], "tcp_pixels": [(column, row) px]}``
+        (each frame's time, TCP and the TCP's pixel, :meth:`OffscreenRenderer.project`);
+        without an OpenGL context nothing is written and ``message`` says why.
     """
     from PIL import Image
 
@@ -302,7 +303,7 @@ def render_run(plant_config, stamp_ns: np.ndarray, q: np.ndarray, out_dir: str |
         for k, i in enumerate(index):
             data.qpos[:] = q[i]
             mujoco.mj_forward(model, data)
-            rgb = renderer.render(data, run_geoms(times[k], t, p_tcp, applied, estimated, i),
+            rgb = renderer.render(data, run_geoms(t, p_tcp, applied, estimated, i),
                                   caption(times[k], i, p_tcp, applied, estimated, stiffness))
             path = out / f"frame_{k:04d}.png"
             Image.fromarray(rgb).save(path)
