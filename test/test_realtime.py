@@ -43,7 +43,9 @@ def loop(ros_context, executor, tmp_path):
     sim = PandaSim(context=ros_context, parameter_overrides=[
         Parameter("mode", value="realtime"), Parameter("scenario", value="none"),
         Parameter("autostart", value=False), Parameter("max_missed_cycles", value=MAX_MISSED),
-        Parameter("stats_file", value=str(tmp_path / "plant.npz"))])
+        Parameter("stats_file", value=str(tmp_path / "plant.npz")),
+        # the tests command the plant from the controller and from the probe
+        Parameter("commander", value="*")])
     ctrl = ImpedanceControllerNode(context=ros_context, parameter_overrides=[
         Parameter("mode", value="realtime"), Parameter("wrench_topic", value="")])
     ctrl_executor = make_executor(ros_context)

@@ -55,7 +55,8 @@ class JointStateGate:
     Attributes:
         last_stamp_ns: stamp of the last accepted sample (None before one).
         rejected: Counter reason kind -> samples refused ('malformed', 'length', 'finite', 'names',
-            'stamp', 'gap').
+            'stamp', 'gap', 'restart': a stamp more than ``max_gap_samples`` before the last, a
+            source restarted with a new clock origin, handled as a gap).
         last_reason: the reason of the last refusal ('' if none).
         last_kind: the kind (a key of ``rejected``) of the last refusal ('' if none).
         after_gap: the last accepted sample is the first after a gap.
@@ -129,6 +130,15 @@ class JointStateGate:
         tau = np.array(effort, dtype=float) if n_eff else np.zeros(N_JOINTS)
         if not kernels.all_finite3(q, qd, tau):
             self._refuse("finite", "not finite")
+            return None
+        if (self.max_gap_ns is not None and self.last_stamp_ns is not None
+                and stamp_ns < self.last_stamp_ns - self.max_gap_ns):
+            back_ms = (self.last_stamp_ns - stamp_ns) * 1e-6
+            self._refuse("restart", f"stamp {stamp_ns} ns is {back_ms:g} ms before the last "
+                         "one: the source restarted with a new clock origin; this sample is "
+                         "refused, the next ones start afresh")
+            self.last_stamp_ns = stamp_ns  # as after a gap
+            self._gap = True
             return None
         if self.last_stamp_ns is not None and stamp_ns <= self.last_stamp_ns:
             self._refuse("stamp", f"stamp {stamp_ns} ns is not after the last one "

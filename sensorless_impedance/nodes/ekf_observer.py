@@ -50,6 +50,7 @@ from sensorless_impedance.core.conventions import (
     Q_READY,
     Topics,
 )
+from sensorless_impedance.core.joint_map import CommandedTorque, CommandOrder
 from sensorless_impedance.core.observer_pipeline import ObserverPipeline
 from sensorless_impedance.core.observers import REFERENCE, make_observer, observer_entry
 from sensorless_impedance.core.safety import EkfHealth, JointStateGate
@@ -57,6 +58,7 @@ from sensorless_impedance.formats import cdr
 
 from . import qos
 from .controller_gains import ControllerGains
+from .driver_interface import MappedJointStateDecoder, driver_qos, read_driver_params
 from .parameters import ParameterSet, descriptor
 from .reporting import Reporter
 from .runtime import parse_args, run
@@ -97,13 +99,22 @@ class ObserverNode(Node):
         specs = tuple(s for s in node_specs(SECTION[kind]) if s.name != "observer")
         self.params = ParameterSet(self, specs, group=GROUP[kind])
         opts, cfg = self.params.active.node, self.params.active.core
+        #: The driver's interface (core/joint_map.py DRIVER_SPECS): topics, QoS, joint orders,
+        #: which torque is the applied one.
+        self.driver = driver = read_driver_params(self, SECTION[kind])
         self.mode = opts["mode"]
         observer = make_observer(kind, cfg, DT)
         self.model = observer.model
         takes_reference = entry.input == REFERENCE
+        #: The applied torque from the controller's command (applied_torque_input 'command'),
+        #: else None (the joint state's effort, or the reference for the paper's EKF).
+        self.commanded: CommandedTorque | None = None
+        if not takes_reference and driver["applied_torque_input"] == "command":
+            self.commanded = CommandedTorque(self.model, driver["robot_adds_gravity"])
+        need_effort = not takes_reference and self.commanded is None
         kalman = observer.filter is not None
         self.pipeline = ObserverPipeline(
-            observer, gate=JointStateGate(need_effort=not takes_reference,
+            observer, gate=JointStateGate(need_effort=need_effort,
                                           max_gap_samples=opts["max_joint_state_gap"]),
             health=EkfHealth(opts["nis_window"], opts["nis_false_alarm"], opts["nis_scale"])
             if kalman else None, diagnostics_period=opts["diagnostics_period"] if kalman else 0)
@@ -111,6 +122,14 @@ class ObserverNode(Node):
         self._warm_up(cfg)
 
         stream = qos.stream_qos(self.mode)
+        js_topic, robot_qos = driver["joint_states_topic"], driver_qos(driver["driver_qos"],
+                                                                      self.mode)
+        if self.commanded is not None:
+            self._command_order = CommandOrder(driver["command_joints"],
+                                               driver["driver_joint_names"])
+            self._cmd_decoder = cdr.Float64MultiArrayDecoder(self._command_order.size)
+            raw_subscription(self, Float64MultiArray, driver["command_topic"], self._on_command,
+                             robot_qos)
         t_tau, t_wrench = Topics.estimate_torques(self.prefix), Topics.estimate_wrench(self.prefix)
         self._pub_tau = self.create_publisher(JointState, t_tau, stream)
         self._pub_wrench = self.create_publisher(WrenchStamped, t_wrench, stream)
@@ -129,13 +148,14 @@ class ObserverNode(Node):
             self._ref_decoder = cdr.Float64MultiArrayDecoder(3 * N_JOINTS)
             self.gains = ControllerGains(self, opts["controller_node"], observer.set_controller,
                                          lambda: self.scheduler.flush())
-        self._sub_js = raw_subscription(self, JointState, Topics.JOINT_STATES,
-                                        self._on_joint_state, stream)
+        self._sub_js = raw_subscription(self, JointState, js_topic, self._on_joint_state,
+                                        robot_qos)
         self.scheduler = StepScheduler(
             self.mode, takes_reference, opts.get("process_on_reference", "never"), self._process,
             ready=lambda: self.gains is None or self.gains.known,
             waiting=reader(self._sub_js), resubmit=self._on_joint_state)
-        self._js_decoder = cdr.JointStateDecoder(JOINT_NAMES)
+        self._js_decoder = MappedJointStateDecoder(js_topic, driver["driver_joint_names"],
+                                                   need_effort=need_effort)
         self._tau_encoder = cdr.JointStateEncoder(JOINT_NAMES)
         self._wrench_encoder = cdr.WrenchStampedEncoder(BASE_FRAME)
         self._reporter = Reporter(self)
@@ -167,12 +187,29 @@ class ObserverNode(Node):
             return
         self.scheduler.reference(u.copy())
 
+    def _on_command(self, data: bytes) -> None:
+        """The controller's command as published: the applied torque of the next joint state."""
+        try:
+            tau = self._command_order.from_command(self._cmd_decoder.decode(data))
+            if not np.isfinite(tau).all():
+                raise ValueError("not finite")
+        except ValueError as e:
+            self.pipeline.faults.count("command", f"command refused as the applied torque: {e}")
+            return
+        self.commanded.command(tau)
+
     def _on_joint_state(self, data: bytes) -> None:
         if not self.scheduler.decided:
             self._decide()
         sample = self.pipeline.admit_message(self._js_decoder, data)
-        if sample is not None:
-            self.scheduler.joint_state(sample)
+        if sample is None:
+            return
+        if self.commanded is not None:
+            if not self.commanded.received:
+                return  # the applied torque is known from the first command on
+            stamp_ns, q, qd, _, after_gap = sample
+            sample = (stamp_ns, q, qd, self.commanded.applied(q), after_gap)
+        self.scheduler.joint_state(sample)
 
     def _decide(self) -> None:
         """process_on_reference 'auto': on when the controller node is on this node's executor."""

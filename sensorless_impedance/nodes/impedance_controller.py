@@ -1,13 +1,16 @@
 """``impedance_controller``: the sensorless impedance controller as a node (transport only).
 
-Subscribes /joint_states, the external wrench estimate (parameter ``wrench_topic``, default the
+Subscribes the joint states (``joint_states_topic``, default /joint_states; the model's joints
+taken by name, any order, extra joints ignored, with the driver's QoS ``driver_qos``), the external wrench estimate (parameter ``wrench_topic``, default the
 EKF's /ekf_observer/external_wrench_in_base_frame; '' for none) and
 /impedance_controller/equilibrium_pose (geometry_msgs/PoseStamped in the base frame: moves the
 equilibrium x^d; a quaternion that is not of unit norm, or another frame, is refused with a
 logged reason). Publishes, for each joint state k and stamped with its header.stamp where the
 type has one:
 
-- /effort_command (std_msgs/Float64MultiArray, 7 joint torques [Nm]);
+- the command on ``command_topic`` (default /effort_command; std_msgs/Float64MultiArray, one
+  joint torque [Nm] per ``command_joints`` entry, in that order, as a JointGroupEffortController
+  takes it);
 - /impedance_controller/reference (Float64MultiArray, 21 values [qd_d; q_d; int q_d], the EKF's
   input);
 - /impedance_controller/current_pose (PoseStamped, the TCP pose of the measured q, base frame).
@@ -20,7 +23,10 @@ Gains change at a cycle boundary, through the parameters: a change accepted whil
 clock (the plant's, with use_sim_time) reads t applies from the first joint state stamped after t;
 t is the stamp of the /parameter_events message, from which the EKF aligns its model.
 Faults (refused inputs, limited wrenches, refused poses or gains) are counted by the pipeline and
-logged at most once a second, from a wall-clock timer.
+logged at most once a second, from a wall-clock timer, as are a command topic that no node
+subscribes and wrench estimates from a node other than the configured observer (refused). A
+driver that restarts (joint states from a new clock origin) restarts the controller at the
+measured state.
 """
 
 from __future__ import annotations
@@ -42,7 +48,6 @@ from sensorless_impedance.core.controller_pipeline import (
 from sensorless_impedance.core.conventions import (
     BASE_FRAME,
     DT,
-    JOINT_NAMES,
     N_JOINTS,
     Q_READY,
     Topics,
@@ -58,6 +63,14 @@ from sensorless_impedance.core.stability import (
 from sensorless_impedance.formats import cdr
 
 from . import qos
+from .driver_interface import (
+    CommandEncoder,
+    CommanderGuard,
+    MappedJointStateDecoder,
+    UnheardCommands,
+    driver_qos,
+    read_driver_params,
+)
 from .parameters import ParameterSet, Settings
 from .reporting import Reporter
 from .runtime import parse_args, run
@@ -76,6 +89,8 @@ class ImpedanceControllerNode(SavesTiming, Node):
         self.params = ParameterSet(self, node_specs(NODE), group="controller",
                                    check=self._check_settings)
         opts, cfg = self.params.active.node, self.params.active.core
+        #: The driver's interface (core/joint_map.py DRIVER_SPECS): topics, QoS, joint orders.
+        self.driver = driver = read_driver_params(self, NODE)
         self.mode = opts["mode"]
         self.wrench_topic = opts["wrench_topic"]
         self.model = RobotModel(armature=cfg.armature)
@@ -90,17 +105,27 @@ class ImpedanceControllerNode(SavesTiming, Node):
         stream = qos.stream_qos(self.mode)
         self._pub_status = self.create_publisher(DiagnosticStatus, Topics.CONTROLLER_STATUS,
                                                  qos.LOW_RATE)
-        self._pub_cmd = self.create_publisher(Float64MultiArray, Topics.EFFORT_COMMAND, stream)
+        js_topic, robot_qos = driver["joint_states_topic"], driver_qos(driver["driver_qos"],
+                                                                      self.mode)
+        self.command_topic = driver["command_topic"]
+        self._pub_cmd = self.create_publisher(Float64MultiArray, self.command_topic, robot_qos)
+        #: The command in the driver's order (command_joints).
+        self._cmd_encoder = CommandEncoder(driver["command_joints"], driver["driver_joint_names"])
+        self._unheard = UnheardCommands(self._pub_cmd, self.command_topic)
         self._pub_ref = self.create_publisher(Float64MultiArray, Topics.REFERENCE, stream)
         self._pub_pose = self.create_publisher(PoseStamped, Topics.CURRENT_POSE, stream)
-        raw_subscription(self, JointState, Topics.JOINT_STATES, self._on_joint_state, stream)
+        raw_subscription(self, JointState, js_topic, self._on_joint_state, robot_qos)
+        #: Wrench estimates taken only from the configured observer's node.
+        self.wrench_guard: CommanderGuard | None = None
         if self.wrench_topic:
+            self.wrench_guard = CommanderGuard(
+                self, self.wrench_topic, driver["wrench_publisher"]
+                or "/" + self.wrench_topic.strip("/").split("/")[0], "wrench estimates")
             raw_subscription(self, WrenchStamped, self.wrench_topic, self._on_wrench, stream)
         self.create_subscription(PoseStamped, Topics.EQUILIBRIUM_POSE, self._on_equilibrium,
                                  qos.LOW_RATE)
-        self._js_decoder = cdr.JointStateDecoder(JOINT_NAMES)
+        self._js_decoder = MappedJointStateDecoder(js_topic, driver["driver_joint_names"])
         self._wrench_decoder = cdr.WrenchStampedDecoder(BASE_FRAME)
-        self._cmd_encoder = cdr.Float64MultiArrayEncoder(N_JOINTS)
         self._ref_encoder = cdr.Float64MultiArrayEncoder(3 * N_JOINTS)
         self._pose_encoder = cdr.PoseStampedEncoder(BASE_FRAME)
         self._wrenches = WrenchBuffer()
@@ -121,8 +146,8 @@ class ImpedanceControllerNode(SavesTiming, Node):
         self.stale = StaleWatch(self, int(round(opts["stale_joint_state_samples"] * DT * 1e9)),
                                 _STALE_CHECK_S)
         self.create_timer(1.0, self._status_tick)
+        self.published = {self.command_topic: 0, Topics.REFERENCE: 0, Topics.CURRENT_POSE: 0}
         self._reporter = self._make_reporter()
-        self.published = {Topics.EFFORT_COMMAND: 0, Topics.REFERENCE: 0, Topics.CURRENT_POSE: 0}
         #: Per-cycle times for the graph benchmark (None without ``stats_file``), keyed by stamp.
         self.timing = timing_log(opts["stats_file"], ("js_recv", "cmd_pub", "wrench_recv"))
 
@@ -139,6 +164,8 @@ class ImpedanceControllerNode(SavesTiming, Node):
 
     # --- inputs ---------------------------------------------------------------------------
     def _on_wrench(self, data: bytes) -> None:
+        if not self.wrench_guard.accept():
+            return  # another node's estimate: counted, reported once a second
         try:
             msg = self._wrench_decoder.decode(data)
         except ValueError as e:  # the WrenchGate sees no new estimate: stale -> position hold
@@ -157,6 +184,9 @@ class ImpedanceControllerNode(SavesTiming, Node):
     def _on_joint_state(self, data: bytes) -> None:
         sample = self.gate.check_message(self._js_decoder, data)
         if sample is None:
+            if self.gate.last_kind == "restart":  # the driver restarted: start afresh
+                self.pipeline.restart()
+                self._wrenches = WrenchBuffer()
             return  # counted in gate.rejected, reported by _report
         stamp_ns = self.gate.last_stamp_ns
         if self.timing is not None:
@@ -197,7 +227,7 @@ class ImpedanceControllerNode(SavesTiming, Node):
             # preempted), and a receipt must not precede its publication.
             self.timing.add("cmd_pub", stamp_ns)
         self._pub_cmd.publish(command)
-        self.published[Topics.EFFORT_COMMAND] += 1
+        self.published[self.command_topic] += 1
         self.scheduler.records(self._ref_encoder.encode(pipeline.reference),
                                self._pose_encoder.encode(stamp_ns, *pipeline.tcp_pose()))
 
@@ -220,6 +250,10 @@ class ImpedanceControllerNode(SavesTiming, Node):
             "info", "wrench estimate back: compliant again"))
         r.watch(lambda: pipeline.compliance_reduced, lambda old, new: (
             ("warning", pipeline.compliance_status()) if new else ("info", "full compliance")))
+        published = self.published
+        r.watch(lambda: self._unheard(published[self.command_topic]), self._unheard.say)
+        if self.wrench_guard is not None:
+            r.watch(lambda: self.wrench_guard.refused, self.wrench_guard.say)
         r.watch(lambda: self.stop_reason, lambda old, new: (
             ("error", new) if new else ("info", "joint states are back: commanding again")))
         return r

@@ -1,6 +1,8 @@
 """``panda_sim``: the MuJoCo Panda as "hardware" with a franka-like joint torque interface.
 
-Subscribes /effort_command (std_msgs/Float64MultiArray, 7 torques [Nm]) and
+Subscribes /effort_command (std_msgs/Float64MultiArray, 7 torques [Nm], from one publisher at a
+time: the first to send, or the node ``commander`` names; another's are refused, named, until
+the commander leaves the topic or a reflex ends its session) and
 /panda_sim/apply_wrench (geometry_msgs/WrenchStamped, base frame, at the TCP; added to the
 scenario's wrench; one in another frame, not finite, or with a force above
 ``max_applied_force`` or a torque above ``max_applied_torque`` is refused with a throttled
@@ -47,9 +49,10 @@ from sensorless_impedance.core.sim_loop import SUCCESS_WINDOW, plant_config
 from sensorless_impedance.formats import cdr
 
 from . import qos
+from .driver_interface import CommanderGuard, read_driver_params
 from .parameters import ParameterSet
-from .runtime import Throttle, parse_args, run
-from .scheduling import TickScheduler, reader
+from .runtime import Throttle, parse_args, run, take_waiting
+from .scheduling import TickScheduler
 from .sim_services import ErrorRecovery, Starter, build_loop, check_clock, make_reporter
 from .streams import raw_subscription
 from .timing import SavesTiming, timing_log
@@ -78,8 +81,12 @@ class PandaSim(SavesTiming, Node):
         self._pub_js = self.create_publisher(JointState, Topics.JOINT_STATES, stream)
         self._pub_truth_tau = self.create_publisher(JointState, Topics.TRUTH_TORQUES, stream)
         self._pub_truth_wrench = self.create_publisher(WrenchStamped, Topics.TRUTH_WRENCH, stream)
+        #: Commands from one publisher at a time (``commander``).
+        self.commander = CommanderGuard(self, Topics.EFFORT_COMMAND,
+                                        read_driver_params(self, NODE)["commander"])
+        # (The EventsExecutor passes no message info: a callback gets the message alone.)
         self._sub_cmd = raw_subscription(self, Float64MultiArray, Topics.EFFORT_COMMAND,
-                                         self._on_command, stream)
+                                         lambda data: self._on_command(data, None), stream)
         self.create_subscription(WrenchStamped, Topics.APPLY_WRENCH, self._on_apply_wrench,
                                  qos.LOW_RATE)
         self._obs_subs = [raw_subscription(self, JointState, Topics.estimate_torques(o),
@@ -93,8 +100,10 @@ class PandaSim(SavesTiming, Node):
         self.published = {t: 0 for t in (Topics.CLOCK, Topics.JOINT_STATES, Topics.TRUTH_TORQUES,
                                          Topics.TRUTH_WRENCH)}
         #: The commands taken at the tick, and when the ground truth goes out (.scheduling).
-        self.scheduler = TickScheduler(self.mode, reader(self._sub_cmd), self._on_command,
-                                       self._publish_truth)
+        sub = self._sub_cmd
+        self.scheduler = TickScheduler(
+            self.mode, lambda: list(take_waiting(sub.handle, sub.msg_type)),
+            lambda taken: self._on_command(*taken), self._publish_truth)
         #: Per-cycle times for the graph benchmark (None without ``stats_file``).
         self.timing = timing_log(opts["stats_file"],
                                  ("js_pub", "tick", "commands", "cmd_recv", "reflex"),
@@ -106,10 +115,11 @@ class PandaSim(SavesTiming, Node):
             self._rt_timer = self.create_timer(DT, self._on_tick, autostart=False,
                                                clock=Clock(clock_type=ClockType.STEADY_TIME))
         #: The reflexes' status and its recovery (joint limits, simulation, the deadline).
-        self.recovery = ErrorRecovery(self, self.loop.recover)
+        self.recovery = ErrorRecovery(self, self._recover)
         self.starter = Starter(self, self.start, self._connected, opts["autostart"],
                                lambda: self.params.active.node["autostart_delay"])
         self._reporter = make_reporter(self, self.loop)
+        self._reporter.watch(lambda: self.commander.refused, self.commander.say)
         self.get_logger().info(
             f"{self.mode}, scenario {opts['scenario']}, "
             f"{'until stopped' if n_steps is None else f'{n_steps} samples'}"
@@ -134,7 +144,15 @@ class PandaSim(SavesTiming, Node):
         return True
 
     # --- inputs ---------------------------------------------------------------------------
-    def _on_command(self, data: bytes) -> None:
+    def _recover(self) -> str:
+        """Error recovery ends the control session, as the FCI's: the next publisher to send
+        commands."""
+        self.commander.release()
+        return self.loop.recover()
+
+    def _on_command(self, data: bytes, info=None) -> None:
+        if not self.commander.accept(info):
+            return  # another publisher's: counted, reported once a second
         tau, reason = None, None
         try:
             tau = self._cmd_decoder.decode(data)
@@ -207,6 +225,7 @@ class PandaSim(SavesTiming, Node):
     def _publish_reflex(self, k: int) -> None:
         """A reflex raised since the last call (at sample k): its status now."""
         if self.recovery.raised(self.loop.reflexes.counts["reflex"]):
+            self.commander.release()  # the control session ends with the reflex
             if self.timing is not None:
                 self.timing.add("reflex", k)
             self.recovery.publish(self.loop.reflex)
