@@ -29,6 +29,7 @@ from geometry_msgs.msg import WrenchStamped
 from rclpy.clock import Clock, ClockType
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
+from rclpy.type_support import check_is_valid_msg_type
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
@@ -89,6 +90,7 @@ class FrankaStandin(Node):
         self.commander = CommanderGuard(self, self.command_topic, opts["commander"])
         # A reader the 1 kHz loop takes from (with each message's info, which names its
         # publisher's numbering), outside the executor: a robot reads its command at its cycle.
+        check_is_valid_msg_type(Float64MultiArray)  # imports its type support
         with self.handle:
             self._cmd_reader = _rclpy.Subscription(self.handle, Float64MultiArray,
                                                    self.command_topic,
