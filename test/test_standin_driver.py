@@ -1,0 +1,238 @@
+"""The stand-in Franka (nodes/franka_standin.py) behind franka_ros2's interface, and the nodes
+run against it with the franka_ros2 profile only (config/franka_ros2.yaml): its joint states in
+the interface order with the fingers, reliable and volatile, no /clock; one commander at a time;
+and, in realtime, the controller and the commanded-torque EKF holding a 20 N push and returning
+when it is released.
+
+The realtime test's tolerances are physical, not timed: the impedance (M = 10 kg, K = 2000 N/m, critically damped) settles to 2 % in
+4 / (zeta omega) = 4 / sqrt(K / M) = 0.28 s, and each window is read from 1.5 s after a step;
+10 % of F / K = 1 mm is also the displacement a 2 N error of the estimate makes at K.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from geometry_msgs.msg import PoseStamped, WrenchStamped
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
+from rosgraph_utils import spin_until
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from sensorless_impedance.core.conventions import JOINT_NAMES
+from sensorless_impedance.core.joint_map import STANDIN_JOINT_STATE_NAMES
+from sensorless_impedance.core.resources import config_dir
+from sensorless_impedance.nodes import qos
+from sensorless_impedance.nodes.driver_interface import RELIABLE_DRIVER
+
+PROFILE = config_dir() / "franka_ros2.yaml"
+COMMANDS = "/effort_controller/commands"
+PUSH = 20.0  # [N], downwards
+STIFFNESS = 2000.0  # [N/m], the controller's default translational stiffness
+SETTLE_S, WINDOW_S = 1.5, 1.0  # a window [s] starts SETTLE_S after a step and lasts WINDOW_S
+
+
+def _standin(context, **overrides):
+    from sensorless_impedance.nodes.franka_standin import FrankaStandin
+
+    return FrankaStandin(context=context, parameter_overrides=[
+        Parameter(k, value=v) for k, v in overrides.items()])
+
+
+def test_the_standin_offers_franka_ros2s_interface(ros_context, nodes, executor):
+    standin = nodes.add(_standin(ros_context))
+    probe = nodes.add(__import__("rclpy").create_node("interface_probe", context=ros_context))
+    states = []
+    probe.create_subscription(JointState, "/joint_states", states.append, RELIABLE_DRIVER)
+    assert spin_until(executor, lambda: len(states) >= 5, timeout_s=30.0)
+    m = states[-1]
+    assert tuple(m.name) == STANDIN_JOINT_STATE_NAMES and tuple(m.name) != JOINT_NAMES
+    assert {"panda_finger_joint1", "panda_finger_joint2"} <= set(m.name)
+    assert len(m.position) == len(m.velocity) == len(m.effort) == len(m.name)
+    # effort = the measured link-side torque: with no command, the gravity the robot adds
+    arm = [m.name.index(j) for j in JOINT_NAMES]
+    from sensorless_impedance.core.robot_model import RobotModel
+
+    g = RobotModel().gravity(np.array(m.position)[arm])
+    assert np.abs(g).max() > 1.0  # [Nm]: a gravity torque worth telling apart
+    np.testing.assert_allclose(np.array(m.effort)[arm], g, atol=0.5)
+    (info,) = probe.get_publishers_info_by_topic("/joint_states")
+    assert info.qos_profile.reliability == ReliabilityPolicy.RELIABLE
+    assert info.qos_profile.durability == DurabilityPolicy.VOLATILE
+    assert probe.get_publishers_info_by_topic("/clock") == []  # no /clock: a robot's own time
+    (sub,) = probe.get_subscriptions_info_by_topic(COMMANDS)
+    assert sub.qos_profile.reliability == ReliabilityPolicy.RELIABLE  # as the effort controller
+    stamps = [s.header.stamp.sec + 1e-9 * s.header.stamp.nanosec for s in states]
+    assert abs(stamps[-1] - time.time()) < 60.0  # stamped with the wall clock, not from 0
+
+
+class _Commander:
+    """Publishes ``tau`` (7,) [Nm] on the command topic every ``period_s`` of the wall clock."""
+
+    def __init__(self, node, tau, period_s=0.002):
+        self.pub = node.create_publisher(Float64MultiArray, COMMANDS, RELIABLE_DRIVER)
+        self.msg = Float64MultiArray()
+        self.msg.data = [float(v) for v in tau]
+        node.create_timer(period_s, lambda: self.pub.publish(self.msg))
+
+
+def _q2_moved_with_an_intruder(ros_context, nodes, executor, commander: str):
+    """The stand-in commanded by one node holding 0 Nm, and a second one publishing 30 Nm on
+    joint 2 (what moved a Panda's joint 2 0.11 rad within 3 s next to the controller): how far
+    joint 2 went in 1 s of the second, and the stand-in."""
+    import rclpy
+
+    standin = nodes.add(_standin(ros_context, commander=commander, max_missed_cycles=100000))
+    first = nodes.add(rclpy.create_node("first_commander", context=ros_context))
+    _Commander(first, np.zeros(7))
+    assert spin_until(executor, lambda: standin.loop.k - standin.loop.missing_commands > 10,
+                      timeout_s=30.0)  # fresh cycles: the first commands
+    q2 = standin.plant.q[1]
+    intruder = nodes.add(rclpy.create_node("intruder", context=ros_context))
+    bad = _Commander(intruder, [0.0, 30.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    assert spin_until(executor, lambda: bad.pub.get_subscription_count() > 0, timeout_s=30.0)
+    k = standin.loop.k
+    spin_until(executor, lambda: standin.loop.k >= k + 1000, timeout_s=60.0, step_s=0.001)
+    return abs(standin.plant.q[1] - q2), standin
+
+
+def test_the_standin_takes_commands_from_one_publisher_and_names_another(ros_context, nodes,
+                                                                         executor):
+    moved, standin = _q2_moved_with_an_intruder(ros_context, nodes, executor, commander="")
+    assert standin.commander.refused > 0
+    assert "/intruder" in standin.commander.last_refusal
+    assert standin.commander.commander == "/first_commander"
+    assert moved < 0.01, moved  # [rad]
+    assert standin.loop.reflex is None
+
+
+def test_without_the_guard_the_intruder_moves_the_arm(ros_context, nodes, executor):
+    """Negative control of the test above: every publisher's commands taken."""
+    moved, standin = _q2_moved_with_an_intruder(ros_context, nodes, executor, commander="*")
+    assert standin.commander.refused == 0
+    assert moved > 0.05 or standin.loop.reflex is not None, moved
+
+
+# --- realtime, with the profile only ----------------------------------------------------------
+@pytest.fixture
+def profile_context(ros_domain):
+    """A Context whose nodes take their parameters from the franka_ros2 profile only, as
+    ``--ros-args --params-file config/franka_ros2.yaml`` gives them."""
+    import rclpy
+
+    context = rclpy.Context()
+    rclpy.init(args=["--ros-args", "--params-file", str(PROFILE)], context=context,
+               domain_id=ros_domain)
+    yield context
+    context.try_shutdown()
+
+
+@pytest.fixture
+def robot_graph(profile_context):
+    """franka_standin, impedance_controller and the commanded-torque EKF on one executor."""
+    from sensorless_impedance.nodes.ekf_observer import ObserverNode
+    from sensorless_impedance.nodes.impedance_controller import ImpedanceControllerNode
+    from sensorless_impedance.nodes.runtime import make_executor
+
+    executor = make_executor(profile_context)
+    created = [_standin(profile_context), ImpedanceControllerNode(context=profile_context),
+               ObserverNode("ekf_commanded_torque_observer", context=profile_context)]
+    for node in created:
+        executor.add_node(node)
+    yield executor, created
+    for node in reversed(created):
+        executor.remove_node(node)
+        node.destroy_node()
+    executor.shutdown()
+
+
+def _spin_for(executor, seconds: float) -> None:
+    """Spin ``seconds`` of wall time (the executor dispatches in C++ meanwhile)."""
+    from rclpy.task import Future
+
+    executor.spin_until_future_complete(Future(), timeout_sec=seconds)
+
+
+def _stamp_s(msg) -> float:
+    return msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+
+
+def test_controller_and_ekf_hold_a_push_on_the_standin_with_the_profile_only(
+        robot_graph, profile_context):
+    """The realtime loop runs in one process: a stall of this shared machine then stalls the
+    stand-in with the nodes, as a robot's own deadline (the FCI's 1 ms, enforced by its
+    communication reflex) never lets it happen on a robot; nothing waits for anything."""
+    import rclpy
+
+    executor, (standin, controller, ekf) = robot_graph
+    assert controller.command_topic == COMMANDS and not controller.controller.config \
+        .compensate_gravity  # the profile is in force
+    assert ekf.driver["applied_torque_input"] == "effort"
+    probe = rclpy.create_node("push_probe", context=profile_context)
+    executor.add_node(probe)
+    pose, est, truth = [], [], []
+    stream = qos.REALTIME_STREAM
+    probe.create_subscription(PoseStamped, "/impedance_controller/current_pose", lambda m: pose
+                              .append((_stamp_s(m), m.pose.position.z, m.pose.position.x,
+                                       m.pose.position.y)), stream)
+    probe.create_subscription(WrenchStamped,
+                              "/ekf_commanded_torque_observer/external_wrench_in_base_frame",
+                              lambda m: est.append((_stamp_s(m), m.wrench.force.x,
+                                                    m.wrench.force.y, m.wrench.force.z)), stream)
+    probe.create_subscription(WrenchStamped, "/franka_standin/external_wrench_in_base_frame",
+                              lambda m: truth.append((_stamp_s(m), m.wrench.force.x,
+                                                      m.wrench.force.y, m.wrench.force.z)),
+                              stream)
+    push = probe.create_publisher(WrenchStamped, "/franka_standin/apply_wrench", qos.LOW_RATE)
+    try:
+        def window(series, t0, column):
+            a = np.array(series)
+            sel = (a[:, 0] >= t0 + SETTLE_S) & (a[:, 0] < t0 + SETTLE_S + WINDOW_S)
+            assert sel.sum() > 50, f"{sel.sum()} samples in the window"  # not a timing check
+            return a[sel, column].mean()
+
+        def step(force_z):
+            t = time.time()  # the stand-in stamps with the wall clock
+            msg = WrenchStamped()
+            msg.header.frame_id = "panda_link0"
+            msg.wrench.force.z = force_z
+            push.publish(msg)
+            deadline = time.monotonic() + 120.0
+            while not (pose and pose[-1][0] >= t + SETTLE_S + WINDOW_S) \
+                    and time.monotonic() < deadline:
+                _spin_for(executor, 0.5)
+            return t
+
+        while len(pose) < 10 or pose[-1][0] - pose[0][0] < SETTLE_S + WINDOW_S:
+            _spin_for(executor, 0.5)
+            assert standin.loop.k < 600_000, "no poses from the controller"
+        assert push.get_subscription_count() > 0
+        t_base = pose[-1][0] - SETTLE_S - WINDOW_S  # the window that ends now
+        z0, x0, y0 = (window(pose, t_base, c) for c in (1, 2, 3))
+        t_push = step(-PUSH)
+        t_release = step(0.0)
+        loop = standin.loop
+        report = (f"reflex {loop.reflex}; {loop.k} cycles, {loop.missing_commands} without a "
+                  f"command; controller refused {dict(controller.gate.rejected)}")
+        assert loop.reflex is None, report
+
+        # The push acted (the test's own check of the stand-in's truth).
+        assert window(truth, t_push, 3) == pytest.approx(-PUSH, abs=0.1), report
+        # The TCP yields F/K within 10 % and only along the push.
+        dz = window(pose, t_push, 1) - z0
+        assert dz == pytest.approx(-PUSH / STIFFNESS, rel=0.10), report
+        assert np.hypot(window(pose, t_push, 2) - x0, window(pose, t_push, 3) - y0) \
+            < 0.1 * PUSH / STIFFNESS, report
+        # The EKF's wrench within 2 N of the truth, on every axis.
+        for c in (1, 2, 3):
+            assert window(est, t_push, c) == pytest.approx(window(truth, t_push, c), abs=2.0), \
+                (c, report)
+        # Released: back at the equilibrium within 10 % of the displacement, no force left.
+        assert abs(window(pose, t_release, 1) - z0) < 0.1 * PUSH / STIFFNESS, report
+        assert abs(window(est, t_release, 3)) < 2.0, report
+    finally:
+        executor.remove_node(probe)
+        probe.destroy_node()
