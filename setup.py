@@ -29,6 +29,7 @@ setup(
             f"impedance_controller = {PACKAGE}.nodes.impedance_controller:main",
             f"recorder = {PACKAGE}.nodes.recorder:main",
             f"bringup = {PACKAGE}.nodes.bringup:main",
+            f"franka_standin = {PACKAGE}.nodes.franka_standin:main",
         ],
     },
 )

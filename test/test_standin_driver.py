@@ -4,8 +4,8 @@ the interface order with the fingers, reliable and volatile, no /clock; one comm
 and, in realtime, the controller and the commanded-torque EKF holding a 20 N push and returning
 when it is released.
 
-The realtime test's tolerances are physical, not timed: the impedance (M = 10 kg, K = 2000 N/m, critically damped) settles to 2 % in
-4 / (zeta omega) = 4 / sqrt(K / M) = 0.28 s, and each window is read from 1.5 s after a step;
+The realtime test's tolerances are physical, not timed: the impedance (M = 10 kg, K = 2000 N/m,
+critically damped) settles to 2 % in 4 / (zeta omega) = 4 / sqrt(K / M) = 0.28 s, and each window is read from 1.5 s after a step;
 10 % of F / K = 1 mm is also the displacement a 2 N error of the estimate makes at K.
 """
 
@@ -15,7 +15,8 @@ import time
 
 import numpy as np
 import pytest
-from geometry_msgs.msg import PoseStamped, WrenchStamped
+from geometry_msgs.msg import WrenchStamped
+from rclpy.clock import Clock, ClockType
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 from rosgraph_utils import spin_until
@@ -43,7 +44,7 @@ def _standin(context, **overrides):
 
 
 def test_the_standin_offers_franka_ros2s_interface(ros_context, nodes, executor):
-    standin = nodes.add(_standin(ros_context))
+    nodes.add(_standin(ros_context))
     probe = nodes.add(__import__("rclpy").create_node("interface_probe", context=ros_context))
     states = []
     probe.create_subscription(JointState, "/joint_states", states.append, RELIABLE_DRIVER)
@@ -117,15 +118,20 @@ def test_without_the_guard_the_intruder_moves_the_arm(ros_context, nodes, execut
 
 
 # --- realtime, with the profile only ----------------------------------------------------------
-@pytest.fixture
-def profile_context(ros_domain):
+@pytest.fixture(params=["effort", "command"])
+def profile_context(ros_domain, request):
     """A Context whose nodes take their parameters from the franka_ros2 profile only, as
-    ``--ros-args --params-file config/franka_ros2.yaml`` gives them."""
+    ``--ros-args --params-file config/franka_ros2.yaml`` gives them; with 'command', the
+    observers take the controller's command as published (plus the gravity the robot adds) as
+    the applied torque instead of the joint state's effort
+    (``-p applied_torque_input:=command``)."""
     import rclpy
 
+    extra = [] if request.param == "effort" else ["-p", "applied_torque_input:=command"]
     context = rclpy.Context()
-    rclpy.init(args=["--ros-args", "--params-file", str(PROFILE)], context=context,
+    rclpy.init(args=["--ros-args", "--params-file", str(PROFILE), *extra], context=context,
                domain_id=ros_domain)
+    context.applied_torque_input = request.param
     yield context
     context.try_shutdown()
 
@@ -156,10 +162,6 @@ def _spin_for(executor, seconds: float) -> None:
     executor.spin_until_future_complete(Future(), timeout_sec=seconds)
 
 
-def _stamp_s(msg) -> float:
-    return msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
-
-
 def test_controller_and_ekf_hold_a_push_on_the_standin_with_the_profile_only(
         robot_graph, profile_context):
     """The realtime loop runs in one process: a stall of this shared machine then stalls the
@@ -170,29 +172,28 @@ def test_controller_and_ekf_hold_a_push_on_the_standin_with_the_profile_only(
     executor, (standin, controller, ekf) = robot_graph
     assert controller.command_topic == COMMANDS and not controller.controller.config \
         .compensate_gravity  # the profile is in force
-    assert ekf.driver["applied_torque_input"] == "effort"
+    assert ekf.driver["applied_torque_input"] == profile_context.applied_torque_input
+    assert (ekf.commanded is not None) == (profile_context.applied_torque_input == "command")
     probe = rclpy.create_node("push_probe", context=profile_context)
     executor.add_node(probe)
-    pose, est, truth = [], [], []
-    stream = qos.REALTIME_STREAM
-    probe.create_subscription(PoseStamped, "/impedance_controller/current_pose", lambda m: pose
-                              .append((_stamp_s(m), m.pose.position.z, m.pose.position.x,
-                                       m.pose.position.y)), stream)
-    probe.create_subscription(WrenchStamped,
-                              "/ekf_commanded_torque_observer/external_wrench_in_base_frame",
-                              lambda m: est.append((_stamp_s(m), m.wrench.force.x,
-                                                    m.wrench.force.y, m.wrench.force.z)), stream)
-    probe.create_subscription(WrenchStamped, "/franka_standin/external_wrench_in_base_frame",
-                              lambda m: truth.append((_stamp_s(m), m.wrench.force.x,
-                                                      m.wrench.force.y, m.wrench.force.z)),
-                              stream)
+    # Read in process at 100 Hz (a probe subscribed to the 1 kHz streams would take a share of
+    # the loop's interpreter): the actual TCP, the EKF's wrench (the controller's input) and
+    # the truth, each row [wall time [s], x, y, z [m], estimate f (3,), true f (3,) [N]].
+    rows = []
+
+    def sample():
+        p = standin.plant.tcp_pose()[0]
+        rows.append((time.time(), *p, *ekf.pipeline.estimate.wrench[:3],
+                     *standin.plant.truth_wrench[:3]))
+
+    probe.create_timer(0.01, sample, clock=Clock(clock_type=ClockType.STEADY_TIME))
     push = probe.create_publisher(WrenchStamped, "/franka_standin/apply_wrench", qos.LOW_RATE)
     try:
-        def window(series, t0, column):
-            a = np.array(series)
+        def window(t0, columns):
+            a = np.array(rows)
             sel = (a[:, 0] >= t0 + SETTLE_S) & (a[:, 0] < t0 + SETTLE_S + WINDOW_S)
-            assert sel.sum() > 50, f"{sel.sum()} samples in the window"  # not a timing check
-            return a[sel, column].mean()
+            assert sel.sum() >= 10, f"{sel.sum()} samples in the window"  # not a timing check
+            return a[sel][:, columns].mean(axis=0)
 
         def step(force_z):
             t = time.time()  # the stand-in stamps with the wall clock
@@ -201,17 +202,16 @@ def test_controller_and_ekf_hold_a_push_on_the_standin_with_the_profile_only(
             msg.wrench.force.z = force_z
             push.publish(msg)
             deadline = time.monotonic() + 120.0
-            while not (pose and pose[-1][0] >= t + SETTLE_S + WINDOW_S) \
+            while not (rows and rows[-1][0] >= t + SETTLE_S + WINDOW_S) \
                     and time.monotonic() < deadline:
                 _spin_for(executor, 0.5)
             return t
 
-        while len(pose) < 10 or pose[-1][0] - pose[0][0] < SETTLE_S + WINDOW_S:
+        while len(rows) < 10 or rows[-1][0] - rows[0][0] < SETTLE_S + WINDOW_S:
             _spin_for(executor, 0.5)
-            assert standin.loop.k < 600_000, "no poses from the controller"
         assert push.get_subscription_count() > 0
-        t_base = pose[-1][0] - SETTLE_S - WINDOW_S  # the window that ends now
-        z0, x0, y0 = (window(pose, t_base, c) for c in (1, 2, 3))
+        tcp, est, truth = [1, 2, 3], [4, 5, 6], [7, 8, 9]
+        p0 = window(rows[-1][0] - SETTLE_S - WINDOW_S, tcp)  # the window that ends now
         t_push = step(-PUSH)
         t_release = step(0.0)
         loop = standin.loop
@@ -220,19 +220,68 @@ def test_controller_and_ekf_hold_a_push_on_the_standin_with_the_profile_only(
         assert loop.reflex is None, report
 
         # The push acted (the test's own check of the stand-in's truth).
-        assert window(truth, t_push, 3) == pytest.approx(-PUSH, abs=0.1), report
-        # The TCP yields F/K within 10 % and only along the push.
-        dz = window(pose, t_push, 1) - z0
-        assert dz == pytest.approx(-PUSH / STIFFNESS, rel=0.10), report
-        assert np.hypot(window(pose, t_push, 2) - x0, window(pose, t_push, 3) - y0) \
-            < 0.1 * PUSH / STIFFNESS, report
+        np.testing.assert_allclose(window(t_push, truth), [0.0, 0.0, -PUSH], atol=0.1)
+        # The TCP yields F/K within 10 % along the push, and less than that across it.
+        d = window(t_push, tcp) - p0
+        assert d[2] == pytest.approx(-PUSH / STIFFNESS, rel=0.10), (d, report)
+        assert np.hypot(d[0], d[1]) < 0.1 * PUSH / STIFFNESS, (d, report)
         # The EKF's wrench within 2 N of the truth, on every axis.
-        for c in (1, 2, 3):
-            assert window(est, t_push, c) == pytest.approx(window(truth, t_push, c), abs=2.0), \
-                (c, report)
+        np.testing.assert_allclose(window(t_push, est), window(t_push, truth), atol=2.0,
+                                   err_msg=report)
         # Released: back at the equilibrium within 10 % of the displacement, no force left.
-        assert abs(window(pose, t_release, 1) - z0) < 0.1 * PUSH / STIFFNESS, report
-        assert abs(window(est, t_release, 3)) < 2.0, report
+        d = window(t_release, tcp) - p0
+        assert np.linalg.norm(d) < 0.1 * PUSH / STIFFNESS, (d, report)
+        np.testing.assert_allclose(window(t_release, est), 0.0, atol=2.0, err_msg=report)
     finally:
         executor.remove_node(probe)
         probe.destroy_node()
+
+
+# --- faults a real driver brings ---------------------------------------------------------------
+def test_a_command_topic_without_subscriber_is_said_once_and_the_controller_runs_on(
+        ros_context, nodes, executor):
+    import rclpy
+    from rcl_interfaces.msg import Log
+
+    from sensorless_impedance.nodes.impedance_controller import ImpedanceControllerNode
+
+    standin = nodes.add(_standin(ros_context))
+    controller = nodes.add(ImpedanceControllerNode(context=ros_context, parameter_overrides=[
+        Parameter(k, value=v) for k, v in dict(
+            mode="realtime", driver_qos="reliable", compensate_gravity=False, wrench_topic="",
+            command_topic="/unloaded_controller/commands").items()]))
+    probe = nodes.add(rclpy.create_node("log_probe", context=ros_context))
+    logs = []
+    probe.create_subscription(Log, "/rosout", logs.append, 100)
+    assert spin_until(executor, lambda: controller.pipeline.cycles > 100, timeout_s=60.0)
+    cycles = controller.pipeline.cycles
+    deadline = time.monotonic() + 3.5  # three reports of the controller's reporter
+    spin_until(executor, lambda: time.monotonic() > deadline, timeout_s=10.0)
+    said = [m.msg for m in logs if "no node subscribes" in m.msg]
+    assert len(said) == 1 and "/unloaded_controller/commands" in said[0], said
+    assert controller.pipeline.cycles > cycles  # still running
+    assert standin.loop.k > 0
+
+
+def test_the_controller_takes_wrench_estimates_only_from_its_observer(ros_context, nodes,
+                                                                      executor):
+    import rclpy
+
+    from sensorless_impedance.nodes.impedance_controller import ImpedanceControllerNode
+
+    controller = nodes.add(ImpedanceControllerNode(context=ros_context, parameter_overrides=[
+        Parameter("mode", value="realtime")]))
+    impostor = nodes.add(rclpy.create_node("impostor", context=ros_context))
+    pub = impostor.create_publisher(WrenchStamped, controller.wrench_topic, qos.REALTIME_STREAM)
+    msg = WrenchStamped()
+    msg.header.frame_id = "panda_link0"
+    msg.wrench.force.z = -50.0
+
+    def sent():
+        pub.publish(msg)
+        return controller.wrench_guard.refused > 0
+
+    assert spin_until(executor, sent, timeout_s=30.0)
+    assert "/impostor" in controller.wrench_guard.last_refusal
+    assert "/ekf_observer" in controller.wrench_guard.last_refusal
+    assert controller._wrenches.newest_stamp_ns is None  # none taken

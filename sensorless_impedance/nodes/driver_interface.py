@@ -204,9 +204,12 @@ class CommanderGuard:
 
     def poll(self) -> None:
         """Read the topic's publishers: the commander leaves when its publisher has gone."""
-        self._publishers = self._names()
-        if self._gid is not None and self._gid not in self._publishers:
+        pubs = self._publishers = self._names()
+        if self._gid is not None and self._gid not in pubs:
             self.release()
+        elif self._bound and self._gid is None and len(pubs) == 1:
+            # bound before the graph named it (or among others who have left): the one left
+            ((self._gid, self.commander),) = pubs.items()
 
     def release(self) -> None:
         """The commander leaves: the next publisher to send commands."""
@@ -221,6 +224,8 @@ class CommanderGuard:
         if self.named == "*":
             return True
         pubs = self._publishers
+        if not pubs:  # none seen yet: the graph now, not at the next poll
+            pubs = self._publishers = self._names()
         if info is None:
             if len(pubs) <= 1 and not (self.named and self._others(pubs)):
                 return True

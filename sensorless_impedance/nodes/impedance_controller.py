@@ -1,8 +1,10 @@
 """``impedance_controller``: the sensorless impedance controller as a node (transport only).
 
 Subscribes the joint states (``joint_states_topic``, default /joint_states; the model's joints
-taken by name, any order, extra joints ignored, with the driver's QoS ``driver_qos``), the external wrench estimate (parameter ``wrench_topic``, default the
-EKF's /ekf_observer/external_wrench_in_base_frame; '' for none) and
+taken by name, any order, extra joints ignored, with the driver's QoS ``driver_qos``), the
+external wrench estimate (parameter ``wrench_topic``, default the EKF's
+/ekf_observer/external_wrench_in_base_frame, taken only from the node ``wrench_publisher``
+names; '' for none) and
 /impedance_controller/equilibrium_pose (geometry_msgs/PoseStamped in the base frame: moves the
 equilibrium x^d; a quaternion that is not of unit norm, or another frame, is refused with a
 logged reason). Publishes, for each joint state k and stamped with its header.stamp where the
