@@ -5,8 +5,9 @@ and, in realtime, the controller and the commanded-torque EKF holding a 20 N pus
 when it is released.
 
 The realtime test's tolerances are physical, not timed: the impedance (M = 10 kg, K = 2000 N/m,
-critically damped) settles to 2 % in 4 / (zeta omega) = 4 / sqrt(K / M) = 0.28 s, and each window is read from 1.5 s after a step;
-10 % of F / K = 1 mm is also the displacement a 2 N error of the estimate makes at K.
+critically damped) settles to 2 % in 4 / (zeta omega) = 4 / sqrt(K / M) = 0.28 s, and each
+window is read from 1.5 s after a step; 10 % of F / K = 1 mm is also the displacement a 2 N error
+of the estimate makes at K.
 """
 
 from __future__ import annotations

@@ -8,7 +8,9 @@ Run it once per observer, side by side::
     ros2 run sensorless_impedance ekf_observer --ros-args -r __node:=momentum_observer
 
 (a node named after an observer's prefix, e.g. ``momentum_observer``, defaults to that observer
-and reads that section of config/panda.yaml). Subscribes /joint_states and, for the EKF,
+and reads that section of config/panda.yaml). Subscribes the joint states
+(``joint_states_topic``, default /joint_states, with the driver's QoS ``driver_qos``; the
+model's joints taken by name, any order, extra joints ignored) and, for the EKF,
 /impedance_controller/reference (the position controller's [qd_d; q_d; int q_d], its input) and
 /parameter_events (the controller's kp, kd, ki are in the EKF's model: :mod:`.controller_gains`
 reads them from the controller at start and follows their changes, at its next cycle boundary,
@@ -23,6 +25,13 @@ keeping its state, so the estimate does not jump). Publishes under /ekf_observer
   |innovation of q| [rad], NIS [-]] of one filter step, labelled in layout.dim), published right
   after the estimate of the first step and then of every ``diagnostics_period``-th (default 10);
 - health (EKFs only; diagnostic_msgs/DiagnosticStatus, one message per recovery of the filter).
+
+The observers that take the applied torque take the joint state's effort
+(``applied_torque_input: effort``; joint states without effort are refused naming the topic and
+that key) or the controller's command on ``command_topic`` as published, in ``command_joints``
+order, plus g(q) where the robot adds it (``applied_torque_input: command``,
+``robot_adds_gravity``): joint state k+1 is processed with the newest command, the one applied
+over the period before it; joint states before the first command are not processed.
 
 Each joint state goes through the core's :class:`.core.observer_pipeline.ObserverPipeline`
 (joint-state gate, observer, health monitor, restart after a gap keeping tau_ext, wrench); which
