@@ -136,7 +136,7 @@ def test_a_restarted_driver_is_a_gap_then_its_new_clock_is_followed():
     t0 = 10_000 * NS
     for k in range(3):
         assert gate.check(JOINT_NAMES, q, z, z, t0 + k * NS) is not None
-    assert gate.check(JOINT_NAMES, q, z, z, 2 * NS) is None and gate.last_kind == "restart"
+    assert gate.check(JOINT_NAMES, q, z, z, 2 * NS) is None and gate.last_kind == "new_origin"
     assert "new clock origin" in gate.last_reason
     assert gate.check(JOINT_NAMES, q, z, z, 3 * NS) is not None and gate.after_gap
     assert gate.check(JOINT_NAMES, q, z, z, 4 * NS) is not None and not gate.after_gap

@@ -286,3 +286,70 @@ def test_the_controller_takes_wrench_estimates_only_from_its_observer(ros_contex
     assert "/impostor" in controller.wrench_guard.last_refusal
     assert "/ekf_observer" in controller.wrench_guard.last_refusal
     assert controller._wrenches.newest_stamp_ns is None  # none taken
+
+
+class _FakeDriver:
+    """Publishes joint states as a driver does (the stand-in's names and order, reliable), each
+    stamped as given: at rest at the ready pose, effort = g(q)."""
+
+    def __init__(self, node):
+        from sensorless_impedance.core.conventions import Q_READY
+        from sensorless_impedance.core.robot_model import RobotModel
+
+        self.pub = node.create_publisher(JointState, "/joint_states", RELIABLE_DRIVER)
+        names = STANDIN_JOINT_STATE_NAMES
+        arm = [names.index(j) for j in JOINT_NAMES]
+        self.msg = JointState()
+        self.msg.name = list(names)
+        q, tau = np.zeros(len(names)), np.zeros(len(names))
+        q[arm], tau[arm] = Q_READY, RobotModel().gravity(np.array(Q_READY))
+        self.msg.position, self.msg.velocity = q.tolist(), [0.0] * len(names)
+        self.msg.effort = tau.tolist()
+
+    def publish(self, stamp_ns: int) -> None:
+        self.msg.header.stamp.sec, self.msg.header.stamp.nanosec = divmod(stamp_ns, 10**9)
+        self.pub.publish(self.msg)
+
+
+def test_a_restarted_driver_restarts_the_controller_and_the_observer(ros_context, nodes,
+                                                                     executor):
+    """A burst of joint states, a pause, then the driver back with a new clock origin: the
+    bursts are taken in order, the first state of the new origin is refused as such, and both
+    nodes go on from the next (the controller reset at the measured state, the observer
+    restarted)."""
+    import rclpy
+
+    from sensorless_impedance.nodes.ekf_observer import ObserverNode
+    from sensorless_impedance.nodes.impedance_controller import ImpedanceControllerNode
+
+    realtime = [Parameter("mode", value="realtime"), Parameter("driver_qos", value="reliable")]
+    controller = nodes.add(ImpedanceControllerNode(context=ros_context, parameter_overrides=[
+        *realtime, Parameter("wrench_topic", value=""),
+        Parameter("compensate_gravity", value=False)]))
+    observer = nodes.add(ObserverNode("momentum_observer", context=ros_context,
+                                      parameter_overrides=realtime))
+    driver_node = nodes.add(rclpy.create_node("fake_driver", context=ros_context))
+    driver = _FakeDriver(driver_node)
+    assert spin_until(executor, lambda: driver.pub.get_subscription_count() == 2,
+                      timeout_s=30.0)
+    t0 = 5_000 * 10**9
+
+    def send(stamps, n_after):
+        for s in stamps:  # a burst: published back to back
+            driver.publish(s)
+        assert spin_until(executor, lambda: controller.pipeline.cycles >= n_after
+                          and observer.cycles >= n_after, timeout_s=30.0), (
+            controller.pipeline.cycles, observer.cycles, dict(controller.gate.rejected))
+
+    send([t0 + k * 10**6 for k in range(5)], 5)
+    send([t0 + k * 10**6 for k in range(5, 10)], 10)
+    restart = [(k + 1) * 10**6 for k in range(5)]  # the new origin: 1 ms on
+    send(restart, 14)  # the first of the new origin refused, the next four taken
+    assert controller.gate.rejected == {"new_origin": 1}, dict(controller.gate.rejected)
+    assert observer.pipeline.gate.rejected == {"new_origin": 1}
+    assert observer.pipeline.faults.counts["restart"] == 1  # restarted at the next one
+    assert controller.pipeline.prev_stamp_ns == restart[-1]
+    # Negative control: a state stamped in the past by less than a gap is only refused.
+    send([restart[-1] - 10**6], 14)
+    spin_until(executor, lambda: controller.gate.rejected["stamp"] == 1, timeout_s=10.0)
+    assert controller.gate.rejected["stamp"] == 1 and controller.pipeline.cycles == 14

@@ -55,7 +55,7 @@ class JointStateGate:
     Attributes:
         last_stamp_ns: stamp of the last accepted sample (None before one).
         rejected: Counter reason kind -> samples refused ('malformed', 'length', 'finite', 'names',
-            'stamp', 'gap', 'restart': a stamp more than ``max_gap_samples`` before the last, a
+            'stamp', 'gap', 'new_origin': a stamp more than ``max_gap_samples`` before the last, a
             source restarted with a new clock origin, handled as a gap).
         last_reason: the reason of the last refusal ('' if none).
         last_kind: the kind (a key of ``rejected``) of the last refusal ('' if none).
@@ -134,7 +134,7 @@ class JointStateGate:
         if (self.max_gap_ns is not None and self.last_stamp_ns is not None
                 and stamp_ns < self.last_stamp_ns - self.max_gap_ns):
             back_ms = (self.last_stamp_ns - stamp_ns) * 1e-6
-            self._refuse("restart", f"stamp {stamp_ns} ns is {back_ms:g} ms before the last "
+            self._refuse("new_origin", f"stamp {stamp_ns} ns is {back_ms:g} ms before the last "
                          "one: the source restarted with a new clock origin; this sample is "
                          "refused, the next ones start afresh")
             self.last_stamp_ns = stamp_ns  # as after a gap

@@ -186,7 +186,7 @@ class ImpedanceControllerNode(SavesTiming, Node):
     def _on_joint_state(self, data: bytes) -> None:
         sample = self.gate.check_message(self._js_decoder, data)
         if sample is None:
-            if self.gate.last_kind == "restart":  # the driver restarted: start afresh
+            if self.gate.last_kind == "new_origin":  # the driver restarted: start afresh
                 self.pipeline.restart()
                 self._wrenches = WrenchBuffer()
             return  # counted in gate.rejected, reported by _report
