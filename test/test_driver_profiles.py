@@ -122,8 +122,9 @@ def test_a_missing_joint_or_effort_is_a_refusal_naming_the_topic_and_the_key(dec
     dec = decoder("/franka/joint_states", need_effort=True)
     assert gate.check_message(dec, _driver_state(JOINT_NAMES[1:])) is None
     assert "panda_joint1" in gate.last_reason and "/franka/joint_states" in gate.last_reason
+    assert gate.last_kind == "names"
     assert gate.check_message(dec, _driver_state(JOINT_NAMES, effort=False)) is None
-    assert "/franka/joint_states" in gate.last_reason
+    assert gate.last_kind == "no_effort" and "/franka/joint_states" in gate.last_reason
     assert "applied_torque_input" in gate.last_reason and "no effort" in gate.last_reason
     # Negative control: the same state is taken by a node that does not need the effort.
     assert JointStateGate().check_message(decoder("/franka/joint_states"),

@@ -34,6 +34,15 @@ APPLIED_TORQUE_INPUTS = ("effort", "command")
 DRIVER_QOS = ("stream", "reliable", "best_effort")
 
 
+class DriverRefusal(ValueError):
+    """Why a driver's message cannot be taken, with the kind of the refusal (``kind``, e.g.
+    'names': a model joint missing; :meth:`.safety.JointStateGate.check_message` counts it so)."""
+
+    def __init__(self, kind: str, reason: str):
+        super().__init__(reason)
+        self.kind = kind
+
+
 class JointMap:
     """Where each model joint sits in a driver's joint list, by name.
 
@@ -55,19 +64,20 @@ class JointMap:
         """(n_model,) positions in ``names`` of the model's joints, in the model's order.
 
         Raises:
-            ValueError: a model joint is not in ``names`` (named, with the list and the source),
-                or is there twice.
+            DriverRefusal: ('names') a model joint is not in ``names`` (named, with the list and
+                the source), or is there twice.
         """
         if names is self._names or (self._names is not None and tuple(names) == self._names):
             return self._index
         names = tuple(names)
         missing = [j for j in self.model_joints if j not in names]
         if missing:
-            raise ValueError(f"{self.source}: no {', '.join(missing)} among the joints "
+            raise DriverRefusal("names", f"{self.source}: no {', '.join(missing)} among the joints "
                              f"{list(names)} (the model's joints are {list(self.model_joints)})")
         twice = [j for j in self.model_joints if names.count(j) > 1]
         if twice:
-            raise ValueError(f"{self.source}: {', '.join(twice)} more than once in {list(names)}")
+            raise DriverRefusal("names", f"{self.source}: {', '.join(twice)} more than once in "
+                                f"{list(names)}")
         self._index = np.array([names.index(j) for j in self.model_joints])
         self._names = names
         return self._index

@@ -55,8 +55,9 @@ class JointStateGate:
     Attributes:
         last_stamp_ns: stamp of the last accepted sample (None before one).
         rejected: Counter reason kind -> samples refused ('malformed', 'length', 'finite', 'names',
-            'stamp', 'gap', 'new_origin': a stamp more than ``max_gap_samples`` before the last, a
-            source restarted with a new clock origin, handled as a gap).
+            'stamp', 'gap', 'new_origin': a stamp more than ``max_gap_samples`` before the last,
+            a source restarted with a new clock origin, handled as a gap; or the kind a
+            decoder's error carries, e.g. 'no_effort').
         last_reason: the reason of the last refusal ('' if none).
         last_kind: the kind (a key of ``rejected``) of the last refusal ('' if none).
         after_gap: the last accepted sample is the first after a gap.
@@ -91,11 +92,13 @@ class JointStateGate:
     def check_message(self, decoder, data: bytes):
         """:meth:`check` of a serialized JointState (CDR bytes), decoded by ``decoder`` (a
         :class:`~.cdr.JointStateDecoder`); a message that does not decode is refused as
-        'malformed' with the decoder's reason."""
+        'malformed' with the decoder's reason, or as the kind its error carries (a ``kind``
+        attribute: a decoder that maps a driver's joints refuses a missing joint as 'names')."""
         try:
             m = decoder.decode(data)
         except ValueError as e:
-            self._refuse("malformed", f"malformed message: {e}")
+            kind = getattr(e, "kind", "malformed")
+            self._refuse(kind, f"malformed message: {e}" if kind == "malformed" else str(e))
             return None
         return self.check(m.names, m.position, m.velocity, m.effort, m.stamp_ns)
 

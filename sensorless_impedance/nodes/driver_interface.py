@@ -21,7 +21,12 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from sensorless_impedance.core.conventions import JOINT_NAMES
-from sensorless_impedance.core.joint_map import CommandOrder, JointMap, driver_specs
+from sensorless_impedance.core.joint_map import (
+    CommandOrder,
+    DriverRefusal,
+    JointMap,
+    driver_specs,
+)
 from sensorless_impedance.formats import cdr
 
 from . import qos
@@ -91,10 +96,10 @@ class MappedJointStateDecoder:
             self._fast = cdr.JointStateDecoder(m.names, m.frame_id, arrays)
             self._identity = m.names == JOINT_NAMES
         if self.need_effort and len(m.effort) == 0:
-            raise ValueError(f"joint states on {self.topic} carry no effort values, and this "
-                             f"observer takes the effort as its applied torque: set "
-                             f"{self.effort_key}: command (the controller's command), or use a "
-                             "driver that publishes the effort")
+            raise DriverRefusal("no_effort", f"joint states on {self.topic} carry no effort "
+                                "values, and this observer takes the effort as its applied "
+                                f"torque: set {self.effort_key}: command (the controller's "
+                                "command), or use a driver that publishes the effort")
         if self._identity:
             return m
         n = len(m.names)
