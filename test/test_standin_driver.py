@@ -16,8 +16,7 @@ import time
 
 import numpy as np
 import pytest
-from geometry_msgs.msg import WrenchStamped
-from rclpy.clock import Clock, ClockType
+from geometry_msgs.msg import PoseStamped, WrenchStamped
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 from rosgraph_utils import spin_until
@@ -92,6 +91,9 @@ def _q2_moved_with_an_intruder(ros_context, nodes, executor, commander: str):
     _Commander(first, np.zeros(7))
     assert spin_until(executor, lambda: standin.loop.k - standin.loop.missing_commands > 10,
                       timeout_s=30.0)  # fresh cycles: the first commands
+    if commander != "*":  # named once the graph has it
+        assert spin_until(executor, lambda: standin.commander.commander == "/first_commander",
+                          timeout_s=10.0)
     q2 = standin.plant.q[1]
     intruder = nodes.add(rclpy.create_node("intruder", context=ros_context))
     bad = _Commander(intruder, [0.0, 30.0, 0.0, 0.0, 0.0, 0.0, 0.0])
@@ -156,6 +158,10 @@ def robot_graph(profile_context):
     executor.shutdown()
 
 
+def _stamp_s(msg) -> float:
+    return msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+
+
 def _spin_for(executor, seconds: float) -> None:
     """Spin ``seconds`` of wall time (the executor dispatches in C++ meanwhile)."""
     from rclpy.task import Future
@@ -177,24 +183,31 @@ def test_controller_and_ekf_hold_a_push_on_the_standin_with_the_profile_only(
     assert (ekf.commanded is not None) == (profile_context.applied_torque_input == "command")
     probe = rclpy.create_node("push_probe", context=profile_context)
     executor.add_node(probe)
-    # Read in process at 100 Hz (a probe subscribed to the 1 kHz streams would take a share of
-    # the loop's interpreter): the actual TCP, the EKF's wrench (the controller's input) and
-    # the truth, each row [wall time [s], x, y, z [m], estimate f (3,), true f (3,) [N]].
-    rows = []
+    # Every sample, by its stamp (the stand-in's wall clock): the TCP of the measured q (the
+    # controller's current pose), the EKF's wrench (the controller's input) and the truth.
+    # Rows [stamp [s], x, y, z [m]] and [stamp [s], fx, fy, fz [N]].
+    tcp, est, truth = [], [], []
+    stream = qos.REALTIME_STREAM
 
-    def sample():
-        p = standin.plant.tcp_pose()[0]
-        rows.append((time.time(), *p, *ekf.pipeline.estimate.wrench[:3],
-                     *standin.plant.truth_wrench[:3]))
+    def force(rows):
+        return lambda m: rows.append((_stamp_s(m), m.wrench.force.x, m.wrench.force.y,
+                                      m.wrench.force.z))
 
-    probe.create_timer(0.01, sample, clock=Clock(clock_type=ClockType.STEADY_TIME))
+    probe.create_subscription(PoseStamped, "/impedance_controller/current_pose", lambda m: tcp
+                              .append((_stamp_s(m), m.pose.position.x, m.pose.position.y,
+                                       m.pose.position.z)), stream)
+    probe.create_subscription(WrenchStamped,
+                              "/ekf_commanded_torque_observer/external_wrench_in_base_frame",
+                              force(est), stream)
+    probe.create_subscription(WrenchStamped, "/franka_standin/external_wrench_in_base_frame",
+                              force(truth), stream)
     push = probe.create_publisher(WrenchStamped, "/franka_standin/apply_wrench", qos.LOW_RATE)
     try:
-        def window(t0, columns):
+        def window(t0, rows):
             a = np.array(rows)
             sel = (a[:, 0] >= t0 + SETTLE_S) & (a[:, 0] < t0 + SETTLE_S + WINDOW_S)
             assert sel.sum() >= 10, f"{sel.sum()} samples in the window"  # not a timing check
-            return a[sel][:, columns].mean(axis=0)
+            return a[sel, 1:].mean(axis=0)
 
         def step(force_z):
             t = time.time()  # the stand-in stamps with the wall clock
@@ -203,16 +216,15 @@ def test_controller_and_ekf_hold_a_push_on_the_standin_with_the_profile_only(
             msg.wrench.force.z = force_z
             push.publish(msg)
             deadline = time.monotonic() + 120.0
-            while not (rows and rows[-1][0] >= t + SETTLE_S + WINDOW_S) \
+            while not (tcp and tcp[-1][0] >= t + SETTLE_S + WINDOW_S) \
                     and time.monotonic() < deadline:
                 _spin_for(executor, 0.5)
             return t
 
-        while len(rows) < 10 or rows[-1][0] - rows[0][0] < SETTLE_S + WINDOW_S:
+        while len(tcp) < 10 or tcp[-1][0] - tcp[0][0] < SETTLE_S + WINDOW_S:
             _spin_for(executor, 0.5)
         assert push.get_subscription_count() > 0
-        tcp, est, truth = [1, 2, 3], [4, 5, 6], [7, 8, 9]
-        p0 = window(rows[-1][0] - SETTLE_S - WINDOW_S, tcp)  # the window that ends now
+        p0 = window(tcp[-1][0] - SETTLE_S - WINDOW_S, tcp)  # the window that ends now
         t_push = step(-PUSH)
         t_release = step(0.0)
         loop = standin.loop
