@@ -36,6 +36,7 @@ from std_msgs.msg import Float64MultiArray
 from sensorless_impedance.core.conventions import BASE_FRAME, DT, JOINT_NAMES
 from sensorless_impedance.core.joint_map import DRIVER_SPECS, CommandOrder, JointMap
 from sensorless_impedance.core.params import PLANT_SPECS, make_config
+from sensorless_impedance.core.sim_loop import plant_config
 from sensorless_impedance.formats import cdr
 
 from . import qos
@@ -142,6 +143,10 @@ class FrankaStandin(Node):
     def _on_tick(self) -> None:
         """The newest command (those waiting in the reader first), one step of the plant, the
         truth of the step, the next joint state."""
+        settings = self.params.take_pending()
+        if settings is not None:  # live plant options (noise, torque limits), gravity still added
+            self.plant.config = plant_config(make_config(
+                "plant", {"gravity_compensation": True}, base=settings.core), self.scenario)
         for data, info in take_waiting(self._cmd_reader, Float64MultiArray):
             self._on_command(data, info)
         loop = self.loop
