@@ -66,8 +66,10 @@ def test_the_standin_offers_franka_ros2s_interface(ros_context, nodes, executor)
     assert probe.get_publishers_info_by_topic("/clock") == []  # no /clock: a robot's own time
     (sub,) = probe.get_subscriptions_info_by_topic(COMMANDS)
     assert sub.qos_profile.reliability == ReliabilityPolicy.RELIABLE  # as the effort controller
-    stamps = [s.header.stamp.sec + 1e-9 * s.header.stamp.nanosec for s in states]
-    assert abs(stamps[-1] - time.time()) < 60.0  # stamped with the wall clock, not from 0
+    stamps = np.array([s.header.stamp.sec + 1e-9 * s.header.stamp.nanosec for s in states])
+    assert abs(stamps[0] - time.time()) < 60.0  # the wall clock's origin, not 0
+    cycles = np.diff(stamps) * 1e3  # a robot's clock: whole 1 ms cycles (a slow reader drops)
+    assert np.all(cycles > 0.5) and np.allclose(cycles, np.round(cycles), atol=1e-3), cycles
 
 
 class _Commander:
@@ -210,12 +212,16 @@ def test_controller_and_ekf_hold_a_push_on_the_standin_with_the_profile_only(
             return a[sel, 1:].mean(axis=0)
 
         def step(force_z):
-            t = time.time()  # the stand-in stamps with the wall clock
+            """Apply a push; the stamp [s] of the sample it acts from (the stand-in's clock)."""
+            applied_from = standin.loop.applied_from
             msg = WrenchStamped()
             msg.header.frame_id = "panda_link0"
             msg.wrench.force.z = force_z
             push.publish(msg)
             deadline = time.monotonic() + 120.0
+            while standin.loop.applied_from == applied_from and time.monotonic() < deadline:
+                _spin_for(executor, 0.05)
+            t = standin.stamp_origin_ns * 1e-9 + standin.loop.applied_from
             while not (tcp and tcp[-1][0] >= t + SETTLE_S + WINDOW_S) \
                     and time.monotonic() < deadline:
                 _spin_for(executor, 0.5)

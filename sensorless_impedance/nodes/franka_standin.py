@@ -7,7 +7,8 @@ What a Franka under ros2_control offers, and nothing else:
   ``joint_state_names`` in that order (the finger joints first, then the arm's: not the URDF's
   order; the fingers at 0), position q [rad], velocity qd [rad/s], effort = the measured
   link-side torque [Nm] (the command after Franka's limits plus the gravity the robot adds),
-  stamped with the wall clock (no /clock), RELIABLE, VOLATILE, keep-last 10;
+  stamped as a robot's clock runs, with its cycles: the wall clock at the start plus k dt for
+  sample k (no /clock), RELIABLE, VOLATILE, keep-last 10;
 - ``command_topic`` (default /effort_controller/commands; std_msgs/Float64MultiArray, one torque
   [Nm] per ``command_joints`` entry in that order), as a JointGroupEffortController takes it
   (RELIABLE, VOLATILE, keep-last 10), from one publisher at a time (``commander``); gravity is
@@ -23,6 +24,8 @@ step's start). The loop is :class:`~sensorless_impedance.core.sim_loop.SimLoop`'
 """
 
 from __future__ import annotations
+
+import time
 
 import numpy as np
 from geometry_msgs.msg import WrenchStamped
@@ -103,7 +106,10 @@ class FrankaStandin(Node):
         self._reporter.watch(lambda: self.commander.refused, self.commander.say)
         self._say_wrench_refused = Throttle()
         self.published = 0
-        self._stamp_ns = 0  # of the joint state published last [ns]
+        #: The stamps' origin [ns]: the wall clock (the ROS system clock) at the start; joint
+        #: state k is stamped origin + k dt, the robot's clock advancing with its cycles.
+        self.stamp_origin_ns = time.time_ns()
+        self._stamp_ns = self.stamp_origin_ns  # of the joint state published last [ns]
         self.loop.started = True  # a robot runs whether or not anyone commands it
         self._publish_state()
         self.create_timer(DT, self._on_tick, clock=Clock(clock_type=ClockType.STEADY_TIME))
@@ -164,12 +170,11 @@ class FrankaStandin(Node):
             self._pub_truth_wrench.publish(self._wrench_encoder.encode(stamp_ns, tw[:3], tw[3:]))
 
     def _publish_state(self) -> None:
-        """The joint state of now, in the interface order, stamped with the wall clock."""
+        """The joint state of now, in the interface order, stamped origin + t_k."""
         q, qd, effort = self.plant.measure()
         i = self._index
         self._q[i], self._qd[i], self._effort[i] = q, qd, effort
-        stamp_ns = self.get_clock().now().nanoseconds
-        self._stamp_ns = max(stamp_ns, self._stamp_ns + 1)  # strictly increasing
+        self._stamp_ns = self.stamp_origin_ns + self.loop.stamp_ns
         self._pub_js.publish(self._js_encoder.encode(self._stamp_ns, self._q, self._qd,
                                                      self._effort))
         self.published += 1
