@@ -32,6 +32,7 @@ setup(
             f"recorder = {PACKAGE}.nodes.recorder:main",
             f"bringup = {PACKAGE}.nodes.bringup:main",
             f"visualizer = {PACKAGE}.nodes.visualizer:main",
+            f"franka_standin = {PACKAGE}.nodes.franka_standin:main",
         ],
     },
 )

@@ -55,7 +55,9 @@ class JointStateGate:
     Attributes:
         last_stamp_ns: stamp of the last accepted sample (None before one).
         rejected: Counter reason kind -> samples refused ('malformed', 'length', 'finite', 'names',
-            'stamp', 'gap').
+            'stamp', 'gap', 'new_origin': a stamp more than ``max_gap_samples`` before the last,
+            a source restarted with a new clock origin, handled as a gap; or the kind a
+            decoder's error carries, e.g. 'no_effort').
         last_reason: the reason of the last refusal ('' if none).
         last_kind: the kind (a key of ``rejected``) of the last refusal ('' if none).
         after_gap: the last accepted sample is the first after a gap.
@@ -90,11 +92,13 @@ class JointStateGate:
     def check_message(self, decoder, data: bytes):
         """:meth:`check` of a serialized JointState (CDR bytes), decoded by ``decoder`` (a
         :class:`~.cdr.JointStateDecoder`); a message that does not decode is refused as
-        'malformed' with the decoder's reason."""
+        'malformed' with the decoder's reason, or as the kind its error carries (a ``kind``
+        attribute: a decoder that maps a driver's joints refuses a missing joint as 'names')."""
         try:
             m = decoder.decode(data)
         except ValueError as e:
-            self._refuse("malformed", f"malformed message: {e}")
+            kind = getattr(e, "kind", "malformed")
+            self._refuse(kind, f"malformed message: {e}" if kind == "malformed" else str(e))
             return None
         return self.check(m.names, m.position, m.velocity, m.effort, m.stamp_ns)
 
@@ -129,6 +133,15 @@ class JointStateGate:
         tau = np.array(effort, dtype=float) if n_eff else np.zeros(N_JOINTS)
         if not kernels.all_finite3(q, qd, tau):
             self._refuse("finite", "not finite")
+            return None
+        if (self.max_gap_ns is not None and self.last_stamp_ns is not None
+                and stamp_ns < self.last_stamp_ns - self.max_gap_ns):
+            back_ms = (self.last_stamp_ns - stamp_ns) * 1e-6
+            self._refuse("new_origin", f"stamp {stamp_ns} ns is {back_ms:g} ms before the last "
+                         "one: the source restarted with a new clock origin; this sample is "
+                         "refused, the next ones start afresh")
+            self.last_stamp_ns = stamp_ns  # as after a gap
+            self._gap = True
             return None
         if self.last_stamp_ns is not None and stamp_ns <= self.last_stamp_ns:
             self._refuse("stamp", f"stamp {stamp_ns} ns is not after the last one "

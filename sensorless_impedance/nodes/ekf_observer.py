@@ -8,7 +8,9 @@ Run it once per observer, side by side::
     ros2 run sensorless_impedance ekf_observer --ros-args -r __node:=momentum_observer
 
 (a node named after an observer's prefix, e.g. ``momentum_observer``, defaults to that observer
-and reads that section of config/panda.yaml). Subscribes /joint_states and, for the EKF,
+and reads that section of config/panda.yaml). Subscribes the joint states
+(``joint_states_topic``, default /joint_states, with the driver's QoS ``driver_qos``; the
+model's joints taken by name, any order, extra joints ignored) and, for the EKF,
 /impedance_controller/reference (the position controller's [qd_d; q_d; int q_d], its input) and
 /parameter_events (the controller's kp, kd, ki are in the EKF's model: :mod:`.controller_gains`
 reads them from the controller at start and follows their changes, at its next cycle boundary,
@@ -23,6 +25,13 @@ keeping its state, so the estimate does not jump). Publishes under /ekf_observer
   |innovation of q| [rad], NIS [-]] of one filter step, labelled in layout.dim), published right
   after the estimate of the first step and then of every ``diagnostics_period``-th (default 10);
 - health (EKFs only; diagnostic_msgs/DiagnosticStatus, one message per recovery of the filter).
+
+The observers that take the applied torque take the joint state's effort
+(``applied_torque_input: effort``; joint states without effort are refused naming the topic and
+that key) or the controller's command on ``command_topic`` as published, in ``command_joints``
+order, plus g(q) where the robot adds it (``applied_torque_input: command``,
+``robot_adds_gravity``): joint state k+1 is processed with the newest command, the one applied
+over the period before it; joint states before the first command are not processed.
 
 Each joint state goes through the core's :class:`.core.observer_pipeline.ObserverPipeline`
 (joint-state gate, observer, health monitor, restart after a gap keeping tau_ext, wrench); which
@@ -50,6 +59,7 @@ from sensorless_impedance.core.conventions import (
     Q_READY,
     Topics,
 )
+from sensorless_impedance.core.joint_map import CommandedTorque, CommandOrder
 from sensorless_impedance.core.observer_pipeline import ObserverPipeline
 from sensorless_impedance.core.observers import REFERENCE, make_observer, observer_entry
 from sensorless_impedance.core.safety import EkfHealth, JointStateGate
@@ -57,6 +67,7 @@ from sensorless_impedance.formats import cdr
 
 from . import qos
 from .controller_gains import ControllerGains
+from .driver_interface import MappedJointStateDecoder, driver_qos, read_driver_params
 from .parameters import ParameterSet, descriptor
 from .reporting import Reporter
 from .runtime import parse_args, run
@@ -97,13 +108,22 @@ class ObserverNode(Node):
         specs = tuple(s for s in node_specs(SECTION[kind]) if s.name != "observer")
         self.params = ParameterSet(self, specs, group=GROUP[kind])
         opts, cfg = self.params.active.node, self.params.active.core
+        #: The driver's interface (core/joint_map.py DRIVER_SPECS): topics, QoS, joint orders,
+        #: which torque is the applied one.
+        self.driver = driver = read_driver_params(self, SECTION[kind])
         self.mode = opts["mode"]
         observer = make_observer(kind, cfg, DT)
         self.model = observer.model
         takes_reference = entry.input == REFERENCE
+        #: The applied torque from the controller's command (applied_torque_input 'command'),
+        #: else None (the joint state's effort, or the reference for the paper's EKF).
+        self.commanded: CommandedTorque | None = None
+        if not takes_reference and driver["applied_torque_input"] == "command":
+            self.commanded = CommandedTorque(self.model, driver["robot_adds_gravity"])
+        need_effort = not takes_reference and self.commanded is None
         kalman = observer.filter is not None
         self.pipeline = ObserverPipeline(
-            observer, gate=JointStateGate(need_effort=not takes_reference,
+            observer, gate=JointStateGate(need_effort=need_effort,
                                           max_gap_samples=opts["max_joint_state_gap"]),
             health=EkfHealth(opts["nis_window"], opts["nis_false_alarm"], opts["nis_scale"])
             if kalman else None, diagnostics_period=opts["diagnostics_period"] if kalman else 0)
@@ -111,6 +131,14 @@ class ObserverNode(Node):
         self._warm_up(cfg)
 
         stream = qos.stream_qos(self.mode)
+        js_topic, robot_qos = driver["joint_states_topic"], driver_qos(driver["driver_qos"],
+                                                                      self.mode)
+        if self.commanded is not None:
+            self._command_order = CommandOrder(driver["command_joints"],
+                                               driver["driver_joint_names"])
+            self._cmd_decoder = cdr.Float64MultiArrayDecoder(self._command_order.size)
+            raw_subscription(self, Float64MultiArray, driver["command_topic"], self._on_command,
+                             robot_qos)
         t_tau, t_wrench = Topics.estimate_torques(self.prefix), Topics.estimate_wrench(self.prefix)
         self._pub_tau = self.create_publisher(JointState, t_tau, stream)
         self._pub_wrench = self.create_publisher(WrenchStamped, t_wrench, stream)
@@ -129,13 +157,14 @@ class ObserverNode(Node):
             self._ref_decoder = cdr.Float64MultiArrayDecoder(3 * N_JOINTS)
             self.gains = ControllerGains(self, opts["controller_node"], observer.set_controller,
                                          lambda: self.scheduler.flush())
-        self._sub_js = raw_subscription(self, JointState, Topics.JOINT_STATES,
-                                        self._on_joint_state, stream)
+        self._sub_js = raw_subscription(self, JointState, js_topic, self._on_joint_state,
+                                        robot_qos)
         self.scheduler = StepScheduler(
             self.mode, takes_reference, opts.get("process_on_reference", "never"), self._process,
             ready=lambda: self.gains is None or self.gains.known,
             waiting=reader(self._sub_js), resubmit=self._on_joint_state)
-        self._js_decoder = cdr.JointStateDecoder(JOINT_NAMES)
+        self._js_decoder = MappedJointStateDecoder(js_topic, driver["driver_joint_names"],
+                                                   need_effort=need_effort)
         self._tau_encoder = cdr.JointStateEncoder(JOINT_NAMES)
         self._wrench_encoder = cdr.WrenchStampedEncoder(BASE_FRAME)
         self._reporter = Reporter(self)
@@ -167,12 +196,29 @@ class ObserverNode(Node):
             return
         self.scheduler.reference(u.copy())
 
+    def _on_command(self, data: bytes) -> None:
+        """The controller's command as published: the applied torque of the next joint state."""
+        try:
+            tau = self._command_order.from_command(self._cmd_decoder.decode(data))
+            if not np.isfinite(tau).all():
+                raise ValueError("not finite")
+        except ValueError as e:
+            self.pipeline.faults.count("command", f"command refused as the applied torque: {e}")
+            return
+        self.commanded.command(tau)
+
     def _on_joint_state(self, data: bytes) -> None:
         if not self.scheduler.decided:
             self._decide()
         sample = self.pipeline.admit_message(self._js_decoder, data)
-        if sample is not None:
-            self.scheduler.joint_state(sample)
+        if sample is None:
+            return
+        if self.commanded is not None:
+            if not self.commanded.received:
+                return  # the applied torque is known from the first command on
+            stamp_ns, q, qd, _, after_gap = sample
+            sample = (stamp_ns, q, qd, self.commanded.applied(q), after_gap)
+        self.scheduler.joint_state(sample)
 
     def _decide(self) -> None:
         """process_on_reference 'auto': on when the controller node is on this node's executor."""
