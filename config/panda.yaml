@@ -63,6 +63,18 @@ impedance_controller:
     equilibrium_speed: 0.05
     # angular speed of the equilibrium approaching a far target [rad/s] (read-only)
     equilibrium_angular_speed: 0.25
+    # sensor_msgs/JointState topic of the driver (ros2_control's joint_state_broadcaster: /joint_states); the joints are taken by name, in any order, extra joints ignored (read-only)
+    joint_states_topic: "/joint_states"
+    # QoS of the joint states and the commands: 'stream' (the mode's 1 kHz profile: lockstep reliable transient-local, realtime best-effort keep-last 1), 'reliable' (RELIABLE, VOLATILE, keep-last 10: what ros2_control's joint_state_broadcaster publishes and a JointGroupEffortController subscribes) or 'best_effort' (BEST_EFFORT, VOLATILE, keep-last 1) (read-only)
+    driver_qos: "stream"
+    # the driver's name of each model joint, in URDF order (panda_joint1 .. panda_joint7; an FR3's driver says fr3_joint1 .. fr3_joint7); joint states and command_joints use these names (read-only)
+    driver_joint_names: ["panda_joint1", "panda_joint2", "panda_joint3", "panda_joint4", "panda_joint5", "panda_joint6", "panda_joint7"]
+    # std_msgs/Float64MultiArray topic of the effort commands [Nm], one value per command_joints entry (a JointGroupEffortController's /<name>/commands) (read-only)
+    command_topic: "/effort_command"
+    # joints of the effort command, in its order (the effort controller's 'joints' list): each model joint once; extra joints get 0 Nm (read-only)
+    command_joints: ["panda_joint1", "panda_joint2", "panda_joint3", "panda_joint4", "panda_joint5", "panda_joint6", "panda_joint7"]
+    # fully qualified name of the node whose estimates on wrench_topic are taken; '' for the node named by the topic's first segment (e.g. /ekf_observer for /ekf_observer/external_wrench_in_base_frame). Another publisher's are refused, naming it (read-only)
+    wrench_publisher: ""
 
 ekf_observer:
   ros__parameters:
@@ -106,6 +118,20 @@ ekf_observer:
     nis_false_alarm: 1.0e-06
     # allowance for model mismatch: divergence is declared above this times the chi-square bound [-] (read-only)
     nis_scale: 3.0
+    # sensor_msgs/JointState topic of the driver (ros2_control's joint_state_broadcaster: /joint_states); the joints are taken by name, in any order, extra joints ignored (read-only)
+    joint_states_topic: "/joint_states"
+    # QoS of the joint states and the commands: 'stream' (the mode's 1 kHz profile: lockstep reliable transient-local, realtime best-effort keep-last 1), 'reliable' (RELIABLE, VOLATILE, keep-last 10: what ros2_control's joint_state_broadcaster publishes and a JointGroupEffortController subscribes) or 'best_effort' (BEST_EFFORT, VOLATILE, keep-last 1) (read-only)
+    driver_qos: "stream"
+    # the driver's name of each model joint, in URDF order (panda_joint1 .. panda_joint7; an FR3's driver says fr3_joint1 .. fr3_joint7); joint states and command_joints use these names (read-only)
+    driver_joint_names: ["panda_joint1", "panda_joint2", "panda_joint3", "panda_joint4", "panda_joint5", "panda_joint6", "panda_joint7"]
+    # observers that take the applied torque (momentum, ekf_commanded_torque): 'effort', the joint state's effort (a Franka's measured link-side torque), or 'command', the controller's command on command_topic as published (plus g(q) with robot_adds_gravity), for a driver whose effort is absent or not the applied torque. Ignored by the paper's EKF (read-only)
+    applied_torque_input: "effort"
+    # std_msgs/Float64MultiArray topic of the effort commands [Nm], one value per command_joints entry (a JointGroupEffortController's /<name>/commands) (read-only)
+    command_topic: "/effort_command"
+    # joints of the effort command, in its order (the effort controller's 'joints' list): each model joint once; extra joints get 0 Nm (read-only)
+    command_joints: ["panda_joint1", "panda_joint2", "panda_joint3", "panda_joint4", "panda_joint5", "panda_joint6", "panda_joint7"]
+    # with applied_torque_input 'command': the robot adds g(q) to each command (a Franka does; the controller then has compensate_gravity false) (read-only)
+    robot_adds_gravity: false
 
 ekf_commanded_torque_observer:
   ros__parameters:
@@ -143,6 +169,20 @@ ekf_commanded_torque_observer:
     nis_false_alarm: 1.0e-06
     # allowance for model mismatch: divergence is declared above this times the chi-square bound [-] (read-only)
     nis_scale: 3.0
+    # sensor_msgs/JointState topic of the driver (ros2_control's joint_state_broadcaster: /joint_states); the joints are taken by name, in any order, extra joints ignored (read-only)
+    joint_states_topic: "/joint_states"
+    # QoS of the joint states and the commands: 'stream' (the mode's 1 kHz profile: lockstep reliable transient-local, realtime best-effort keep-last 1), 'reliable' (RELIABLE, VOLATILE, keep-last 10: what ros2_control's joint_state_broadcaster publishes and a JointGroupEffortController subscribes) or 'best_effort' (BEST_EFFORT, VOLATILE, keep-last 1) (read-only)
+    driver_qos: "stream"
+    # the driver's name of each model joint, in URDF order (panda_joint1 .. panda_joint7; an FR3's driver says fr3_joint1 .. fr3_joint7); joint states and command_joints use these names (read-only)
+    driver_joint_names: ["panda_joint1", "panda_joint2", "panda_joint3", "panda_joint4", "panda_joint5", "panda_joint6", "panda_joint7"]
+    # observers that take the applied torque (momentum, ekf_commanded_torque): 'effort', the joint state's effort (a Franka's measured link-side torque), or 'command', the controller's command on command_topic as published (plus g(q) with robot_adds_gravity), for a driver whose effort is absent or not the applied torque. Ignored by the paper's EKF (read-only)
+    applied_torque_input: "effort"
+    # std_msgs/Float64MultiArray topic of the effort commands [Nm], one value per command_joints entry (a JointGroupEffortController's /<name>/commands) (read-only)
+    command_topic: "/effort_command"
+    # joints of the effort command, in its order (the effort controller's 'joints' list): each model joint once; extra joints get 0 Nm (read-only)
+    command_joints: ["panda_joint1", "panda_joint2", "panda_joint3", "panda_joint4", "panda_joint5", "panda_joint6", "panda_joint7"]
+    # with applied_torque_input 'command': the robot adds g(q) to each command (a Franka does; the controller then has compensate_gravity false) (read-only)
+    robot_adds_gravity: false
 
 momentum_observer:
   ros__parameters:
@@ -160,6 +200,20 @@ momentum_observer:
     mode: "lockstep"
     # a joint state stamped more than this many samples (1 ms each) after the last valid one is refused as a gap (a filter restarts at the next one; a single lost best-effort sample is not a gap) [samples] (read-only)
     max_joint_state_gap: 5
+    # sensor_msgs/JointState topic of the driver (ros2_control's joint_state_broadcaster: /joint_states); the joints are taken by name, in any order, extra joints ignored (read-only)
+    joint_states_topic: "/joint_states"
+    # QoS of the joint states and the commands: 'stream' (the mode's 1 kHz profile: lockstep reliable transient-local, realtime best-effort keep-last 1), 'reliable' (RELIABLE, VOLATILE, keep-last 10: what ros2_control's joint_state_broadcaster publishes and a JointGroupEffortController subscribes) or 'best_effort' (BEST_EFFORT, VOLATILE, keep-last 1) (read-only)
+    driver_qos: "stream"
+    # the driver's name of each model joint, in URDF order (panda_joint1 .. panda_joint7; an FR3's driver says fr3_joint1 .. fr3_joint7); joint states and command_joints use these names (read-only)
+    driver_joint_names: ["panda_joint1", "panda_joint2", "panda_joint3", "panda_joint4", "panda_joint5", "panda_joint6", "panda_joint7"]
+    # observers that take the applied torque (momentum, ekf_commanded_torque): 'effort', the joint state's effort (a Franka's measured link-side torque), or 'command', the controller's command on command_topic as published (plus g(q) with robot_adds_gravity), for a driver whose effort is absent or not the applied torque. Ignored by the paper's EKF (read-only)
+    applied_torque_input: "effort"
+    # std_msgs/Float64MultiArray topic of the effort commands [Nm], one value per command_joints entry (a JointGroupEffortController's /<name>/commands) (read-only)
+    command_topic: "/effort_command"
+    # joints of the effort command, in its order (the effort controller's 'joints' list): each model joint once; extra joints get 0 Nm (read-only)
+    command_joints: ["panda_joint1", "panda_joint2", "panda_joint3", "panda_joint4", "panda_joint5", "panda_joint6", "panda_joint7"]
+    # with applied_torque_input 'command': the robot adds g(q) to each command (a Franka does; the controller then has compensate_gravity false) (read-only)
+    robot_adds_gravity: false
 
 panda_sim:
   ros__parameters:
@@ -219,6 +273,8 @@ panda_sim:
     autostart_delay: 0.0
     # end the process when the run's duration is reached (read-only)
     exit_when_done: false
+    # fully qualified name of the one node whose commands on /effort_command are taken (e.g. '/impedance_controller'); '' for the first publisher that matched. Another publisher's are refused, naming it, until the commander leaves (read-only)
+    commander: ""
 
 recorder:
   ros__parameters:

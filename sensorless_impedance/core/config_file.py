@@ -304,6 +304,17 @@ def node_specs(node: str) -> tuple[ParamSpec, ...]:
     return (SPECS[group] if group is not None else ()) + NODE_ONLY_PARAMS[node]
 
 
+def section_specs(node: str) -> tuple[ParamSpec, ...]:
+    """Every parameter a params file's section may set: :func:`node_specs` and the node's
+    driver parameters (:data:`.joint_map.DRIVER_SPECS`), or the stand-in driver's
+    (``franka_standin``)."""
+    from .joint_map import STANDIN_SPECS, driver_specs  # joint_map imports this module
+
+    if node == "franka_standin":
+        return STANDIN_SPECS
+    return node_specs(node) + driver_specs(node)
+
+
 def _format_value(v: Any) -> str:
     if isinstance(v, tuple):
         return "[" + ", ".join(_format_value(x) for x in v) + "]"
@@ -339,7 +350,7 @@ def params_file_text() -> str:
         if node in SIM_TIME_NODES:
             lines.append("    # take the time from the plant's /clock (rclpy's default: false)")
             lines.append("    use_sim_time: true")
-        for spec in node_specs(node):
+        for spec in section_specs(node):
             ro = " (read-only)" if spec.read_only else ""
             lines.append(f"    # {spec.description}{ro}")
             lines.append(f"    {spec.name}: {_format_value(spec.default)}")
@@ -389,14 +400,16 @@ def load_params_file(path: str | Path) -> dict[str, dict[str, Any]]:
         raise ValueError(f"{path}: expected a mapping of node names, got {type(data).__name__}")
     out: dict[str, dict[str, Any]] = {}
     for node, section in data.items():
-        if node not in NODE_ONLY_PARAMS:
-            raise ValueError(f"{path}: unknown node {node!r} (known: {sorted(NODE_ONLY_PARAMS)})")
+        known = [*NODE_ONLY_PARAMS, "franka_standin"]
+        if node not in known:
+            raise ValueError(f"{path}: unknown node {node!r} (known: {sorted(known)})")
         if not isinstance(section, dict) or not isinstance(section.get("ros__parameters"), dict):
             raise ValueError(f"{path}: {node}: expected a 'ros__parameters' mapping")
         values = dict(section["ros__parameters"])
         values.pop("use_sim_time", None)
-        extras = {spec.name: spec for spec in NODE_ONLY_PARAMS[node]}
         group = NODE_GROUPS.get(node)
+        extras = {spec.name: spec for spec in section_specs(node)
+                  if group is None or spec not in SPECS[group]}
         for key, value in values.items():  # one by one, to name the line of a bad value
             line = lines.get((node, key))
             where = f"{path}:{line}: {node}" if line else f"{path}: {node}"

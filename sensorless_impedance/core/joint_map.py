@@ -26,7 +26,7 @@ import numpy as np
 
 from .config_file import StringListSpec
 from .conventions import JOINT_NAMES, N_JOINTS, Topics
-from .params import ParamSpec
+from .params import PLANT_SPECS, ParamSpec
 
 #: Applied-torque inputs of an observer that takes the applied torque ('applied_torque_input').
 APPLIED_TORQUE_INPUTS = ("effort", "command")
@@ -262,6 +262,12 @@ DRIVER_SPECS: dict[str, tuple[ParamSpec, ...]] = {
                   "as a Panda does [cycles]", 1, 1000000, read_only=True),
     ),
 }
+
+
+#: Every parameter of the stand-in driver: the plant's (gravity always added inside, as a Franka
+#: does: not a parameter) and its driver's.
+STANDIN_SPECS: tuple[ParamSpec, ...] = tuple(
+    s for s in PLANT_SPECS if s.name != "gravity_compensation") + DRIVER_SPECS["franka_standin"]
 
 
 def driver_specs(node: str) -> tuple[ParamSpec, ...]:

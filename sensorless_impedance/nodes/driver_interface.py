@@ -85,15 +85,16 @@ class MappedJointStateDecoder:
         self.need_effort = need_effort
         self.effort_key = effort_key
         self.map = JointMap(f"joint states on {topic}", driver_joint_names)
+        # It takes each new layout onto its fast path (its names then one tuple per layout).
         self._fast = cdr.JointStateDecoder(tuple(driver_joint_names))
-        self._identity = tuple(driver_joint_names) == JOINT_NAMES
+        self._names = self._fast.names  # the name list mapped last
+        self._identity = self._names == JOINT_NAMES
 
     def decode(self, data: bytes) -> cdr.JointStateMsg:
         m = self._fast.decode(data)
-        if m.names is not self._fast.names:  # a new layout: the fast path for the next ones
-            arrays = (len(m.position) > 0, len(m.velocity) > 0, len(m.effort) > 0)
-            self.map.indices(m.names)  # refuses a missing joint before the layout is kept
-            self._fast = cdr.JointStateDecoder(m.names, m.frame_id, arrays)
+        if m.names is not self._names:  # a new layout
+            self.map.indices(m.names)  # refuses a missing joint (again at each message)
+            self._names = m.names
             self._identity = m.names == JOINT_NAMES
         if self.need_effort and len(m.effort) == 0:
             raise DriverRefusal("no_effort", f"joint states on {self.topic} carry no effort "

@@ -37,8 +37,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from sensorless_impedance.core.conventions import BASE_FRAME, DT, JOINT_NAMES
-from sensorless_impedance.core.joint_map import DRIVER_SPECS, CommandOrder, JointMap
-from sensorless_impedance.core.params import PLANT_SPECS, make_config
+from sensorless_impedance.core.joint_map import STANDIN_SPECS, CommandOrder, JointMap
+from sensorless_impedance.core.params import make_config
 from sensorless_impedance.core.sim_loop import plant_config
 from sensorless_impedance.formats import cdr
 
@@ -49,10 +49,7 @@ from .runtime import Throttle, parse_args, run, take_waiting
 from .sim_services import ErrorRecovery, build_loop, make_reporter
 
 NODE = "franka_standin"
-#: The stand-in's parameters: the plant's (gravity always added inside: not a parameter) and
-#: its driver's.
-SPECS = tuple(s for s in PLANT_SPECS if s.name != "gravity_compensation") \
-    + DRIVER_SPECS[NODE]
+SPECS = STANDIN_SPECS
 
 
 class FrankaStandin(Node):

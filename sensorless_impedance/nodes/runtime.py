@@ -32,7 +32,7 @@ from rclpy.node import Node
 from rclpy.task import Future
 from rclpy.utilities import remove_ros_args
 
-from sensorless_impedance.core.config_file import node_specs
+from sensorless_impedance.core.config_file import section_specs
 
 EXECUTOR_ENV = "SENSORLESS_IMPEDANCE_EXECUTOR"
 REALTIME_ENV = "SENSORLESS_IMPEDANCE_REALTIME"
@@ -105,7 +105,7 @@ class Throttle:
 def parameters_help(node: str) -> str:
     """The parameters of a node's section of config/panda.yaml, for ``--help``."""
     lines = [f"parameters of {node} (defaults; see config/panda.yaml):"]
-    for spec in node_specs(node):
+    for spec in section_specs(node):
         default = list(spec.default) if isinstance(spec.default, tuple) else spec.default
         ro = ", read-only" if spec.read_only else ""
         lines.append(f"  {spec.name} = {default!r}{ro}")
