@@ -41,8 +41,10 @@ from types import MappingProxyType
 import numpy as np
 import yaml
 from mcap.exceptions import McapError
+from mcap.data_stream import ReadDataStream
 from mcap.reader import make_reader
-from mcap.records import Channel, Schema
+from mcap.records import Chunk, ChunkIndex, Channel, Schema
+from mcap.stream_reader import get_chunk_data_stream
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType
 from mcap.writer import Writer as McapWriter
 from rosbags.interfaces import (
@@ -70,6 +72,7 @@ from sensorless_impedance.formats.interfaces import InstalledTypes, normalise_ty
 __all__ = [
     "CONFIG_KEY", "CONFIG_RECORD", "DEFAULT_CHUNK_SIZE", "METADATA_VERSION", "REFLEX_RECORD",
     "ROSBAG2_RECORD", "BagWriter", "OfferedQos", "mcap_files", "normalise_type", "read_bag",
+    "topic_types",
 ]
 
 #: rosbag2 metadata version that Jazzy writes (QoS profiles as YAML lists with named policies).
@@ -429,9 +432,12 @@ def mcap_files(path: str | Path) -> list[Path]:
 
 
 class _Accumulator:
-    """Messages of one topic collected while reading: log times and CDR bytes."""
+    """Messages of one topic collected while reading: log times and CDR bytes, either one
+    ``bytes`` per message (``log_times``, ``payloads``) or, from the indexed reader, blocks of
+    messages per chunk (``blocks``: (log times (n,) int64, payloads: (n, length) uint8 when they
+    have one length, else a list of bytes), in file order)."""
 
-    __slots__ = ("msg_type", "encoding", "schema", "count", "log_times", "payloads")
+    __slots__ = ("msg_type", "encoding", "schema", "count", "log_times", "payloads", "blocks")
 
     def __init__(self, msg_type: str, encoding: str, schema: str) -> None:
         self.msg_type = msg_type
@@ -440,6 +446,25 @@ class _Accumulator:
         self.count = 0
         self.log_times: list[int] = []
         self.payloads: list[bytes] = []
+        self.blocks: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def rows(self) -> tuple[np.ndarray, np.ndarray | None, list[bytes] | None]:
+        """(log times (N,) int64 in log-time order (ties in file order), payloads as one
+        (N, length) uint8 array if every message has the same length else None, payloads as a
+        list of bytes if not)."""
+        if self.blocks and not self.log_times:
+            log_times = np.concatenate([t for t, _ in self.blocks])
+            order = np.argsort(log_times, kind="stable")
+            widths = {b.shape[1] if isinstance(b, np.ndarray) else -1 for _, b in self.blocks}
+            if len(widths) == 1 and -1 not in widths:
+                matrix = np.concatenate([b for _, b in self.blocks])
+                return log_times[order], matrix[order], None
+            rows = [row.tobytes() if isinstance(b, np.ndarray) else row
+                    for _, b in self.blocks for row in b]
+            return log_times[order], None, [rows[i] for i in order]
+        log_times = np.asarray(self.log_times, dtype=np.int64)
+        order = np.argsort(log_times, kind="stable")
+        return log_times[order], None, [self.payloads[i] for i in order]
 
 
 def read_bag(
@@ -471,7 +496,8 @@ def read_bag(
     acc: dict[str, _Accumulator] = {}
     metadata: dict[str, dict[str, str]] = {}
     for file in files:
-        _read_mcap(file, wanted, acc, metadata)
+        if not _read_indexed(file, wanted, acc, metadata):
+            _read_mcap(file, wanted, acc, metadata)
     if wanted is not None and not wanted <= acc.keys():
         raise ValueError(
             f"{path}: no topic {sorted(wanted - acc.keys())} in the bag; topics: {sorted(acc)}"
@@ -485,10 +511,7 @@ def read_bag(
             continue
         if a.encoding != MESSAGE_ENCODING or a.msg_type not in _SERIES_BUILDERS:
             continue
-        log_times = np.asarray(a.log_times, dtype=np.int64)
-        order = np.argsort(log_times, kind="stable")
-        log_time_ns = log_times[order]
-        payloads = [a.payloads[i] for i in order]
+        log_time_ns, matrix, payloads = a.rows()
         # Layouts the fast decoders do not take are read with the bag's own definition.
         key = (a.msg_type, a.schema)
         types = stores.get(key)
@@ -497,8 +520,14 @@ def read_bag(
                 lambda t, a=a: a.schema if a.schema and t == a.msg_type
                 else interfaces.ros2msg_schema(t))
         try:
-            bag.topics[topic] = _SERIES_BUILDERS[a.msg_type](payloads, log_time_ns, strict,
-                                                             types)
+            series = None
+            if matrix is not None and a.msg_type in _BULK_BUILDERS:
+                series = _BULK_BUILDERS[a.msg_type](matrix, log_time_ns, types)
+            if series is None:  # not every message of the one fixed layout
+                if payloads is None:
+                    payloads = [row.tobytes() for row in matrix]
+                series = _SERIES_BUILDERS[a.msg_type](payloads, log_time_ns, strict, types)
+            bag.topics[topic] = series
         except ValueError as err:
             raise ValueError(f"{path}: topic {topic!r}: {err}") from err
     return bag
@@ -549,6 +578,195 @@ def _read_mcap(
                 metadata[record.name] = dict(record.metadata)
         except (McapError, OSError, struct.error) as err:  # e.g. truncated: no footer
             raise ValueError(f"{file}: unreadable MCAP ({err})") from err
+
+
+# MCAP Message record: opcode (1), record length (8), channel id (2), sequence (4), log time
+# (8), publish time (8), then the payload; the MessageIndex of a channel in a chunk lists
+# (log time, offset of the record in the uncompressed chunk) (mcap specification).
+_MESSAGE_OPCODE = 0x05
+_MESSAGE_HEAD = 1 + 8 + 2 + 4 + 8 + 8
+_INDEX_HEAD = struct.Struct("<BQHI")  # MessageIndex: opcode, length, channel id, records length
+
+
+def _gather_u64(buf: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """Little-endian uint64 at each byte offset of ``buf`` (N,)."""
+    return np.ascontiguousarray(buf[offsets[:, None] + np.arange(8)]).view("<u8")[:, 0]
+
+
+def _read_indexed(
+    file: Path,
+    wanted: set[str] | None,
+    acc: dict[str, _Accumulator],
+    metadata: dict[str, dict[str, str]],
+) -> bool:
+    """Add the channels, messages and metadata records of one MCAP file through its summary:
+    the counts from its statistics, the messages of the wanted topics from each chunk's message
+    index, their payloads gathered in bulk (one array per chunk and topic where the messages
+    have one length). False (nothing added) if the file has no summary, statistics, chunk
+    indexes or message indexes to read it so; :func:`_read_mcap` then reads it record by
+    record."""
+    with open(file, "rb") as stream:
+        if stream.read(len(_MCAP_MAGIC)) != _MCAP_MAGIC:
+            raise ValueError(f"{file} is not an MCAP file (bad magic)")
+        stream.seek(0)
+        try:
+            reader = make_reader(stream)
+            summary = reader.get_summary()
+            if (summary is None or summary.statistics is None or not summary.chunk_indexes
+                    or any(not c.message_index_offsets for c in summary.chunk_indexes)):
+                return False
+            counts = summary.statistics.channel_message_counts
+            picked: dict[int, _Accumulator] = {}
+            added: list[tuple[str, _Accumulator | None]] = []
+            for cid, channel in summary.channels.items():
+                schema = summary.schemas.get(channel.schema_id)
+                msg_type = normalise_type(schema.name) if schema is not None else ""
+                a = acc.get(channel.topic)
+                if a is None:
+                    text = schema.data.decode("utf-8", "replace") if schema is not None else ""
+                    a = _Accumulator(msg_type, channel.message_encoding, text)
+                    added.append((channel.topic, a))
+                elif a.msg_type != msg_type:
+                    raise ValueError(f"{file}: topic {channel.topic!r} has type {msg_type!r} "
+                                     f"here, {a.msg_type!r} before")
+                if wanted is None or channel.topic in wanted:
+                    picked[cid] = a
+            blocks: list[tuple[_Accumulator, np.ndarray, np.ndarray]] = []
+            for chunk_index in summary.chunk_indexes:
+                found = _chunk_blocks(stream, chunk_index, picked)
+                if found is None:
+                    return False
+                blocks.extend(found)
+            records = {r.name: dict(r.metadata) for r in reader.iter_metadata()}
+        except (McapError, OSError, struct.error, IndexError) as err:
+            raise ValueError(f"{file}: unreadable MCAP ({err})") from err
+    for topic, a in added:
+        acc[topic] = a
+    for cid, channel in summary.channels.items():
+        acc[channel.topic].count += int(counts.get(cid, 0))
+    for a, log_times, payloads in blocks:
+        a.blocks.append((log_times, payloads))
+    metadata.update(records)
+    return True
+
+
+def _chunk_blocks(stream, chunk_index: ChunkIndex, picked: dict[int, _Accumulator]):
+    """The messages of the picked channels in one chunk: [(accumulator, log times (n,), payloads
+    (n, length) uint8, or a list of bytes where their lengths differ)] in file order, one entry
+    per channel; None if a message index does not match the chunk."""
+    wanted = [cid for cid in picked if cid in chunk_index.message_index_offsets]
+    if not wanted:
+        return []
+    stream.seek(chunk_index.chunk_start_offset + 1 + 8)
+    chunk = Chunk.read(ReadDataStream(stream))
+    data_stream, size = get_chunk_data_stream(chunk)
+    buf = np.frombuffer(data_stream.read(size), np.uint8)
+    out = []
+    for cid in wanted:
+        stream.seek(chunk_index.message_index_offsets[cid])
+        opcode, _, channel_id, length = _INDEX_HEAD.unpack(stream.read(_INDEX_HEAD.size))
+        if channel_id != cid or length % 16:
+            return None
+        offsets = np.frombuffer(stream.read(length), "<u8").reshape(-1, 2)[:, 1].astype(np.int64)
+        if offsets.size == 0:
+            continue
+        offsets.sort(kind="stable")  # file order
+        if offsets[-1] + _MESSAGE_HEAD > buf.size or np.any(buf[offsets] != _MESSAGE_OPCODE):
+            return None
+        sizes = _gather_u64(buf, offsets + 1).astype(np.int64) - (_MESSAGE_HEAD - 9)
+        log_times = _gather_u64(buf, offsets + 15).astype(np.int64)
+        if np.any(sizes < 0) or np.any(offsets + _MESSAGE_HEAD + sizes > buf.size):
+            return None
+        start = offsets + _MESSAGE_HEAD
+        if np.all(sizes == sizes[0]):
+            payloads = buf[start[:, None] + np.arange(int(sizes[0]))]
+        else:
+            payloads = [buf[b:b + k].tobytes() for b, k in zip(start, sizes, strict=True)]
+        out.append((picked[cid], log_times, payloads))
+    return out
+
+
+def topic_types(path: str | Path) -> dict[str, str]:
+    """Topic -> message type name of a bag (from the MCAP summaries, else by reading it)."""
+    out: dict[str, str] = {}
+    for file in mcap_files(path):
+        with open(file, "rb") as stream:
+            try:
+                summary = make_reader(stream).get_summary()
+            except (McapError, OSError, struct.error) as err:
+                raise ValueError(f"{file}: unreadable MCAP ({err})") from err
+        if summary is None:
+            return dict(read_bag(path, topics=()).types)
+        for channel in summary.channels.values():
+            schema = summary.schemas.get(channel.schema_id)
+            out[channel.topic] = normalise_type(schema.name) if schema is not None else ""
+    return out
+
+
+def _layout_rows(matrix: np.ndarray, checks) -> bool:
+    """Whether every row of ``matrix`` (N, length) has the CDR little-endian encapsulation and
+    the constant bytes ``checks`` [(start, end, bytes)] of a fixed layout."""
+    if not np.all(matrix[:, 1] == cdr.ENCAPSULATION[1]) or not np.all(matrix[:, 0] == 0):
+        return False
+    return all(np.array_equal(matrix[:, start:end],
+                              np.broadcast_to(np.frombuffer(seg, np.uint8), (len(matrix),
+                                                                              end - start)))
+               for start, end, seg in checks)
+
+
+def _stamp_column(matrix: np.ndarray) -> np.ndarray:
+    """(N,) int64 header stamps [ns] at the head of each CDR row (int32 sec, uint32 nanosec)."""
+    head = len(cdr.ENCAPSULATION)
+    sec = np.ascontiguousarray(matrix[:, head:head + 4]).view("<i4")[:, 0].astype(np.int64)
+    nsec = np.ascontiguousarray(matrix[:, head + 4:head + 8]).view("<u4")[:, 0].astype(np.int64)
+    return sec * 1_000_000_000 + nsec
+
+
+def _f64_columns(matrix: np.ndarray, start: int, n: int) -> np.ndarray:
+    """(N, n) float64 at byte ``start`` of each row."""
+    return np.ascontiguousarray(matrix[:, start:start + 8 * n]).view("<f8")
+
+
+def _bulk_joint_state(matrix, log_time_ns, types) -> JointStateSeries | None:
+    """The series of JointState rows that all have the first message's fixed layout (the
+    decoder's byte checks applied to every row at once), else None."""
+    first = _first([matrix[0].tobytes()], MsgType.JOINT_STATE, types, False)
+    names = tuple(first.name)
+    n = len(names)
+    present = tuple(len(a) > 0 for a in (first.position, first.velocity, first.effort))
+    decoder = cdr.JointStateDecoder(names, first.header.frame_id, present, types=types)
+    if matrix.shape[1] != decoder._length or not _layout_rows(matrix, decoder._checks):
+        return None
+    arrays = [np.full((len(matrix), n), np.nan) if start is None
+              else _f64_columns(matrix, start, n) for start in decoder._offsets]
+    return JointStateSeries(stamp_ns=_stamp_column(matrix), log_time_ns=log_time_ns,
+                            names=names, position=arrays[0], velocity=arrays[1],
+                            effort=arrays[2])
+
+
+def _bulk_wrench(matrix, log_time_ns, types) -> WrenchSeries | None:
+    """The series of WrenchStamped rows that all have the first message's frame, else None."""
+    first = _first([matrix[0].tobytes()], MsgType.WRENCH_STAMPED, types, False)
+    decoder = cdr.WrenchStampedDecoder(first.header.frame_id, types=types)
+    if matrix.shape[1] != decoder._length or not _layout_rows(
+            matrix, [(decoder._head, decoder._data, decoder._tail)]):
+        return None
+    values = _f64_columns(matrix, decoder._data, 6)
+    return WrenchSeries(stamp_ns=_stamp_column(matrix), log_time_ns=log_time_ns,
+                        frame_id=decoder.frame_id, force=values[:, :3].copy(),
+                        torque=values[:, 3:].copy())
+
+
+def _bulk_array(matrix, log_time_ns, types) -> ArraySeries | None:
+    """The series of Float64MultiArray rows that all have the first message's length and no
+    dims, else None."""
+    first = _first([matrix[0].tobytes()], MsgType.FLOAT64_MULTI_ARRAY, types, False)
+    decoder = cdr.Float64MultiArrayDecoder(len(first.data), types=types)
+    head = decoder._head
+    if matrix.shape[1] != decoder._length or not _layout_rows(matrix, [(0, len(head), head)]):
+        return None
+    return ArraySeries(log_time_ns=log_time_ns,
+                       data=_f64_columns(matrix, len(head), decoder.length))
 
 
 def _decode_all(decode, payloads: list[bytes], strict: bool) -> list:
@@ -682,5 +900,16 @@ _SERIES_BUILDERS = MappingProxyType(
         MsgType.WRENCH_STAMPED: _wrench_series,
         MsgType.POSE_STAMPED: _pose_series,
         MsgType.FLOAT64_MULTI_ARRAY: _array_series,
+    }
+)
+
+#: Builders of the series of a topic whose messages all have one fixed layout, from the
+#: (N, length) payload array in one pass (None: not that layout; the per-message builders of
+#: :data:`_SERIES_BUILDERS` then read them, with the same numbers).
+_BULK_BUILDERS = MappingProxyType(
+    {
+        MsgType.JOINT_STATE: _bulk_joint_state,
+        MsgType.WRENCH_STAMPED: _bulk_wrench,
+        MsgType.FLOAT64_MULTI_ARRAY: _bulk_array,
     }
 )
