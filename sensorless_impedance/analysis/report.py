@@ -59,6 +59,25 @@ def discover_observers(topics) -> list[str]:
     return sorted(prefixes)
 
 
+def analysed_topics(types) -> list[str]:
+    """The topics of a bag (names, or topic -> type) that :func:`analyze_bag` reads: the ground
+    truth, the joint states and every observer's estimate topics."""
+    wanted = {Topics.TRUTH_TORQUES, Topics.TRUTH_WRENCH, Topics.JOINT_STATES}
+    for topic in types:
+        match = _ESTIMATE_TOPIC.match(topic)
+        if match and match.group(1) != _TRUTH_PREFIX:
+            wanted.update((topic, Topics.estimate_wrench(match.group(1))))
+    return sorted(t for t in types if t in wanted)
+
+
+def read_analysed_topics(path) -> Bag:
+    """The bag at ``path`` with only :func:`analysed_topics` decoded (every topic is still
+    listed in its ``types`` and ``counts``)."""
+    from ..formats.bag import read_bag, topic_types
+
+    return read_bag(path, topics=analysed_topics(topic_types(path)))
+
+
 def stiffness_from_metadata(metadata: dict) -> tuple[np.ndarray, str]:
     """The impedance stiffness (6,) of a run and where it came from.
 
@@ -312,9 +331,7 @@ def analyze_bag(
             ``reflex`` metadata record): its samples end where the run diverged.
     """
     if isinstance(bag, (str, os.PathLike)):
-        from ..formats.bag import read_bag
-
-        bag = read_bag(bag)
+        bag = read_analysed_topics(bag)
     if not isinstance(bag, Bag):
         raise ValueError(f"bag: expected a series.Bag or a path, got {type(bag).__name__}")
     if REFLEX_RECORD in bag.metadata:  # the experiment stopped early: no metrics to give

@@ -94,6 +94,8 @@ REFLEX_RECORD = "reflex"
 DEFAULT_CHUNK_SIZE = 768 * 1024
 
 _MCAP_MAGIC = b"\x89MCAP0\r\n"
+#: libyaml's safe loader where PyYAML has it (metadata.yaml is read on every open).
+_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 _COMPRESSION = MappingProxyType(
     {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 )
@@ -404,7 +406,7 @@ def mcap_files(path: str | Path) -> list[Path]:
             raise FileNotFoundError(f"{path}: no metadata.yaml and no .mcap file in the directory")
         return files
     try:
-        document = yaml.safe_load(meta_path.read_text(encoding="utf-8"))
+        document = yaml.load(meta_path.read_text(encoding="utf-8"), Loader=_YAML_LOADER)
         info = document["rosbag2_bagfile_information"]
         storage = info.get("storage_identifier", "")
         compression_mode = info.get("compression_mode", "") or ""
@@ -590,7 +592,7 @@ _INDEX_HEAD = struct.Struct("<BQHI")  # MessageIndex: opcode, length, channel id
 
 def _gather_u64(buf: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     """Little-endian uint64 at each byte offset of ``buf`` (N,)."""
-    return np.ascontiguousarray(buf[offsets[:, None] + np.arange(8)]).view("<u8")[:, 0]
+    return np.lib.stride_tricks.sliding_window_view(buf, 8)[offsets].view("<u8")[:, 0]
 
 
 def _read_indexed(
@@ -678,8 +680,11 @@ def _chunk_blocks(stream, chunk_index: ChunkIndex, picked: dict[int, _Accumulato
         if np.any(sizes < 0) or np.any(offsets + _MESSAGE_HEAD + sizes > buf.size):
             return None
         start = offsets + _MESSAGE_HEAD
-        if np.all(sizes == sizes[0]):
-            payloads = buf[start[:, None] + np.arange(int(sizes[0]))]
+        if np.all(sizes == sizes[0]):  # rows of a read-only sliding window: one copy a row
+            width = int(sizes[0])
+            window = np.lib.stride_tricks.sliding_window_view(buf, width) if width else \
+                np.empty((buf.size, 0), np.uint8)
+            payloads = window[start]
         else:
             payloads = [buf[b:b + k].tobytes() for b, k in zip(start, sizes, strict=True)]
         out.append((picked[cid], log_times, payloads))
