@@ -165,3 +165,54 @@ class ObserverPipeline:
                 est.diagnostics = obs.diagnostics()
         self.samples += 1
         return est
+
+    # --- a whole recording ------------------------------------------------------------------
+    def run(self, q: np.ndarray, qd: np.ndarray, effort: np.ndarray | None,
+            reference: np.ndarray | None = None, *, wrench: bool = True
+            ) -> tuple[np.ndarray, np.ndarray | None]:
+        """:meth:`step` over a recording of valid, gap-free samples, the loop in one place (the
+        replay of a bag and the tuner call it; the numbers are those of :meth:`step` one sample
+        at a time).
+
+        Args:
+            q, qd: (N, 7) [rad], [rad/s]; effort: (N, 7) [Nm] or None (as in :meth:`step`).
+            reference: (N, 21) the controller's reference logged WITH each sample; sample k
+                takes row k - 1 (the reference of the previous sample), sample 0 none.
+            wrench: also compute the wrench of each sample (False: only tau_ext).
+
+        Returns:
+            tau_ext (N, 7) [Nm] and the wrench (N, 6) [N, Nm] (None without ``wrench``).
+        """
+        n = len(q)
+        tau = np.empty((n, 7))
+        out = np.empty((n, 6)) if wrench else None
+        obs, health, faults = self.observer, self.health, self.faults
+        none = np.zeros((0, 0))
+        u_rows = reference if self._takes_reference else effort
+        if u_rows is None:
+            u_rows = none
+        for k in range(n):
+            qk, qdk = q[k], qd[k]
+            if self._takes_reference:
+                u = u_rows[k - 1] if k > 0 and len(u_rows) else None
+            else:
+                u = u_rows[k] if len(u_rows) else None
+            if obs.initialized:
+                te = obs.step(qdk, qk, u)
+            else:
+                te = obs.reset(qdk, qk, u)
+            if health is not None:
+                reason = health.check(obs.filter, qdk, qk)
+                if reason is not None:
+                    faults.count(health.kind, reason)
+                    te = obs.current(qk, qdk)
+            tau[k] = te
+            if out is not None:
+                wrench_from_joint_torques(self.kinematics.jacobian(qk), te, out=out[k])
+        self.samples += n
+        if n:
+            est = self.estimate
+            est.tau_ext, est.restarted, est.health, est.diagnostics = tau[-1], False, None, None
+            if out is not None:
+                est.wrench[:] = out[-1]
+        return tau, out

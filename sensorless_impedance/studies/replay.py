@@ -127,7 +127,7 @@ def estimate(bag, observer: str, *, calibration: str | None = None,
 
     entry = observer_entry(observer)  # ValueError naming the choices
     if isinstance(bag, (str, Path)):
-        bag = read_bag(bag)
+        bag = read_inputs(bag, observer)
     js, q, qd, effort, stamp, dt = _joint_state_input(bag, "to replay")
     notes = []
     jitter = np.abs(np.diff(stamp) * 1e-9 - dt).max()
@@ -151,17 +151,28 @@ def estimate(bag, observer: str, *, calibration: str | None = None,
         ctrl = make_config("controller",
                            _stored(config.get("controller"), params.get("controller")))
     pipeline = ObserverPipeline(make_observer(observer, cfg, dt, controller=ctrl))
-    n = len(stamp)
-    tau = np.zeros((n, 7))
-    wrench = np.empty((n, 6))
-    for k in range(n):
-        est = pipeline.step(q[k], qd[k], effort[k], u[k - 1] if u is not None and k > 0 else None)
-        tau[k] = est.tau_ext
-        wrench[k] = est.wrench
+    tau, wrench = pipeline.run(q, qd, effort, u)
     if pipeline.faults:
         notes.append(f"observer faults {pipeline.faults.summary()}")
     return {"prefix": prefix, "stamp_ns": stamp, "log_time_ns": np.asarray(js.log_time_ns),
             "tau": tau, "wrench": wrench, "dt": dt, "notes": notes}
+
+
+def input_topics(observer: str) -> tuple[str, ...]:
+    """The topics ``observer`` replays: the joint states, and the reference for the observers
+    whose input it is."""
+    entry = observer_entry(observer)
+    return (Topics.JOINT_STATES, *((Topics.REFERENCE,) if entry.input == REFERENCE else ()))
+
+
+def read_inputs(path: str | Path, observer: str):
+    """The bag at ``path`` with only :func:`input_topics` decoded (those it has; the others are
+    listed in its ``types``), plus the ground truth's torques if present (for the tuner)."""
+    from ..formats.bag import topic_types
+
+    types = topic_types(path)
+    wanted = [t for t in (*input_topics(observer), Topics.TRUTH_TORQUES) if t in types]
+    return read_bag(path, topics=wanted)
 
 
 def _references(bag, js: JointStateSeries, observer: str) -> np.ndarray:
