@@ -5,10 +5,13 @@ and the generated tables of the documents.
     sensorless-impedance analyze BAG [--out DIR]
     sensorless-impedance benchmark [--json]
     sensorless-impedance benchmark --graph [--seconds 60] [--json]
+    sensorless-impedance benchmark --replay [--bag BAG] [--json]
     sensorless-impedance stability [--q Q] [--sample N] [--params-file F] [--json]
     sensorless-impedance params-file
     sensorless-impedance observe BAG --observer NAME [--calibration FILE] --out BAG2
     sensorless-impedance calibrate BAG --out FILE.yaml [--level LEVEL]
+    sensorless-impedance tune BAG --observer NAME [--trials N] [--workers N] [--no-truth]
+                              --out FILE.yaml [--json]
     sensorless-impedance mismatch-report [--out DIR] [--readme README.md]
     sensorless-impedance docs-tables [--check] [--root DIR]
 
@@ -103,6 +106,12 @@ def _cmd_analyze(args) -> int:
 
 
 def _cmd_benchmark(args) -> int:
+    if args.replay:
+        from .benchmarks.replay import format_replay_benchmark, run_replay_benchmark
+
+        result = run_replay_benchmark(bag=args.bag, seconds=args.seconds)
+        print(json.dumps(result, indent=2) if args.json else format_replay_benchmark(result))
+        return 0
     if args.graph:
         from .benchmarks.graph import format_graph_benchmark, run_graph_benchmark
 
@@ -133,6 +142,23 @@ def _cmd_observe(args) -> int:
           + ", ".join(f"{v:.4f}" for v in result["rms"]))
     for note in result["notes"]:
         print(f"note: {note}")
+    return 0
+
+
+def _cmd_tune(args) -> int:
+    from .studies.tune import format_result, summary, tune, write_outputs
+
+    result = tune(args.bag, args.observer, trials=args.trials, workers=args.workers,
+                  use_truth=not args.no_truth, seed=args.seed, max_delay_ms=args.max_delay_ms,
+                  params_file=args.params_file, progress=not args.no_progress and not args.json)
+    files = write_outputs(result, args.out)
+    if args.json:
+        from .studies.tune import _jsonable
+
+        print(json.dumps(_jsonable(summary(result) | {"files": files}), indent=2))
+    else:
+        print(format_result(result))
+        print("wrote " + ", ".join(files))
     return 0
 
 
@@ -244,6 +270,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --graph: without the recorder (what recording costs)")
     b.add_argument("--keep", default=None, metavar="DIR",
                    help="with --graph: keep each run's timing files (.npz), logs and bag in DIR")
+    b.add_argument("--replay", action="store_true",
+                   help="real-time factors of `observe` (each observer) and `analyze` on a bag "
+                        "(--bag, default a paper-scenario run of --seconds recorded first)")
+    b.add_argument("--bag", default=None, help="with --replay: the bag to replay")
     b.set_defaults(func=_cmd_benchmark)
     st = sub.add_parser("stability", help="margin of the linearised 1 kHz loop at a configuration "
                                           "or over a sample of the workspace")
@@ -275,6 +305,29 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default config/panda.yaml)")
     o.add_argument("--k-o", type=float, default=None, help="momentum observer gain [1/s]")
     o.set_defaults(func=_cmd_observe)
+    t = sub.add_parser("tune", help="tune an observer's parameters on a bag (Optuna, RMSE "
+                                    "against delay; without truth, injected torque steps)")
+    t.add_argument("bag", help="bag directory or .mcap file")
+    t.add_argument("--observer", required=True, choices=list(OBSERVERS))
+    t.add_argument("--trials", type=int, default=60, help="trials of the study (default 60)")
+    t.add_argument("--workers", type=int, default=1,
+                   help="trials run at once in a local process pool (default 1)")
+    t.add_argument("--no-truth", action="store_true",
+                   help="ignore the bag's ground truth: residual on free motion and injected "
+                        "torque steps")
+    t.add_argument("--max-delay-ms", type=float, default=15.0,
+                   help="the chosen point: lowest RMSE on the front with at most this delay "
+                        "[ms] (default 15)")
+    t.add_argument("--seed", type=int, default=0, help="seed of the sampler")
+    t.add_argument("--params-file", default=None,
+                   help="parameters where the bag has no run configuration "
+                        "(default config/panda.yaml)")
+    t.add_argument("--out", required=True,
+                   help="params file of the chosen point (YAML); FILE.png (the Pareto front) "
+                        "and FILE.json (every trial) are written next to it")
+    t.add_argument("--json", action="store_true", help="print the result as JSON")
+    t.add_argument("--no-progress", action="store_true", help="no progress bar")
+    t.set_defaults(func=_cmd_tune)
     c = sub.add_parser("calibrate", help="fit the observers' model on a free-motion bag")
     c.add_argument("bag", help="bag directory or .mcap file recorded without contact")
     c.add_argument("--out", required=True, help="calibration file to write (YAML)")

@@ -71,8 +71,8 @@ from sensorless_impedance.formats.interfaces import InstalledTypes, normalise_ty
 
 __all__ = [
     "CONFIG_KEY", "CONFIG_RECORD", "DEFAULT_CHUNK_SIZE", "METADATA_VERSION", "REFLEX_RECORD",
-    "ROSBAG2_RECORD", "BagWriter", "OfferedQos", "mcap_files", "normalise_type", "read_bag",
-    "topic_types",
+    "ROSBAG2_RECORD", "BagWriter", "OfferedQos", "mcap_files", "normalise_type", "raw_messages",
+    "read_bag", "topic_types",
 ]
 
 #: rosbag2 metadata version that Jazzy writes (QoS profiles as YAML lists with named policies).
@@ -646,16 +646,17 @@ def _read_indexed(
         acc[topic] = a
     for cid, channel in summary.channels.items():
         acc[channel.topic].count += int(counts.get(cid, 0))
-    for a, log_times, payloads in blocks:
+    for a, log_times, _, payloads in blocks:
         a.blocks.append((log_times, payloads))
     metadata.update(records)
     return True
 
 
-def _chunk_blocks(stream, chunk_index: ChunkIndex, picked: dict[int, _Accumulator]):
-    """The messages of the picked channels in one chunk: [(accumulator, log times (n,), payloads
-    (n, length) uint8, or a list of bytes where their lengths differ)] in file order, one entry
-    per channel; None if a message index does not match the chunk."""
+def _chunk_blocks(stream, chunk_index: ChunkIndex, picked: dict):
+    """The messages of the picked channels (channel id -> key) in one chunk: [(key, log times
+    (n,), publish times (n,), payloads (n, length) uint8, or a list of bytes where their lengths
+    differ)] in file order, one entry per channel; None if a message index does not match the
+    chunk."""
     wanted = [cid for cid in picked if cid in chunk_index.message_index_offsets]
     if not wanted:
         return []
@@ -677,6 +678,7 @@ def _chunk_blocks(stream, chunk_index: ChunkIndex, picked: dict[int, _Accumulato
             return None
         sizes = _gather_u64(buf, offsets + 1).astype(np.int64) - (_MESSAGE_HEAD - 9)
         log_times = _gather_u64(buf, offsets + 15).astype(np.int64)
+        publish_times = _gather_u64(buf, offsets + 23)
         if np.any(sizes < 0) or np.any(offsets + _MESSAGE_HEAD + sizes > buf.size):
             return None
         start = offsets + _MESSAGE_HEAD
@@ -687,7 +689,48 @@ def _chunk_blocks(stream, chunk_index: ChunkIndex, picked: dict[int, _Accumulato
             payloads = window[start]
         else:
             payloads = [buf[b:b + k].tobytes() for b, k in zip(start, sizes, strict=True)]
-        out.append((picked[cid], log_times, payloads))
+        out.append((picked[cid], log_times, publish_times, payloads))
+    return out
+
+
+def raw_messages(path: str | Path, topics: Iterable[str]) -> list[tuple[str, int, int, bytes]]:
+    """The messages of ``topics`` undecoded: ``(topic, log_time_ns, publish_time_ns, CDR
+    bytes)`` in log-time order (ties in file order), read through the files' message indexes
+    where they have them, else record by record."""
+    wanted = set(topics)
+    out: list[tuple[str, int, int, bytes]] = []
+    for file in mcap_files(path):
+        with open(file, "rb") as stream:
+            try:
+                reader = make_reader(stream)
+                summary = reader.get_summary()
+                blocks = None
+                if summary is not None and summary.chunk_indexes and all(
+                        c.message_index_offsets for c in summary.chunk_indexes):
+                    picked = {cid: c.topic for cid, c in summary.channels.items()
+                              if c.topic in wanted}
+                    blocks = []
+                    for chunk_index in summary.chunk_indexes:
+                        found = _chunk_blocks(stream, chunk_index, picked)
+                        if found is None:
+                            blocks = None
+                            break
+                        blocks.extend(found)
+                if blocks is not None:
+                    for topic, log_times, publish_times, payloads in blocks:
+                        rows = (payloads if isinstance(payloads, list)
+                                else [row.tobytes() for row in payloads])
+                        out.extend(zip([topic] * len(rows), log_times.tolist(),
+                                       publish_times.tolist(), rows, strict=True))
+                else:
+                    stream.seek(0)
+                    for _, channel, message in make_reader(stream).iter_messages(
+                            topics=list(wanted), log_time_order=False):
+                        out.append((channel.topic, message.log_time, message.publish_time,
+                                    message.data))
+            except (McapError, OSError, struct.error, IndexError) as err:
+                raise ValueError(f"{file}: unreadable MCAP ({err})") from err
+    out.sort(key=lambda m: m[1])
     return out
 
 

@@ -36,7 +36,7 @@ from ..core.observers import OBSERVERS as REGISTRY
 from ..core.observers import REFERENCE, make_observer, observer_entry
 from ..core.params import make_config
 from ..core.series import ArraySeries, JointStateSeries
-from ..formats.bag import CONFIG_KEY, CONFIG_RECORD, BagWriter, mcap_files, normalise_type, read_bag
+from ..formats.bag import CONFIG_KEY, CONFIG_RECORD, BagWriter, raw_messages, read_bag
 from ..formats.cdr import JointStateEncoder, MsgType, WrenchStampedEncoder
 from ..formats.interfaces import is_installed
 
@@ -105,6 +105,30 @@ def _observer_config(group: str, config: dict, params: dict, calibration: str | 
     if calibration is not None:
         values["calibration"] = str(calibration)
     return make_config(group, values, where=f"{group} (bag configuration / params file)")
+
+
+def replay_arrays(bag):
+    """(series, q, qd, effort (N, 7), stamp_ns (N,), median period [s]) of a bag's joint states
+    (:func:`joint_arrays`); ValueError naming what is missing."""
+    return _joint_state_input(bag, "to replay")
+
+
+def observer_values(bag, group: str, params_file: str | Path | None = None,
+                    calibration: str | None = None) -> dict:
+    """The configured values of ``group`` (an observer group or 'controller') for a replay of
+    ``bag``: the bag's run configuration where it has them, else the params file's (default
+    config/panda.yaml), validated; vectors as tuples."""
+    from ..core.config_file import load_params_file
+    from ..core.params import to_dict
+    from ..core.resources import default_params_file
+
+    config = run_config(bag.metadata)
+    path = Path(params_file) if params_file is not None else default_params_file()
+    params = load_params_file(path) if path is not None else {}
+    if group == "controller":
+        return to_dict(make_config("controller", _stored(config.get("controller"),
+                                                         params.get("controller"))))
+    return to_dict(_observer_config(group, config, params, calibration))
 
 
 def estimate(bag, observer: str, *, calibration: str | None = None,
@@ -198,30 +222,13 @@ def _stored(stored, fallback) -> dict:
     return values
 
 
-def _raw_messages(path: Path, topics):
-    """(topic, msg_type, log_time, publish_time, data) of the wanted topics, in log-time order."""
-    from mcap.reader import make_reader
-
-    out = []
-    for file in mcap_files(path):
-        with open(file, "rb") as stream:
-            reader = make_reader(stream)
-            for schema, channel, message in reader.iter_messages(topics=list(topics),
-                                                                 log_time_order=True):
-                msg_type = normalise_type(schema.name) if schema is not None else ""
-                out.append((channel.topic, msg_type, message.log_time, message.publish_time,
-                            message.data))
-    out.sort(key=lambda m: m[2])
-    return out
-
-
 def observe_bag(bag_path: str | Path, observer: str, out: str | Path, *,
                 calibration: str | None = None, params_file: str | Path | None = None,
                 k_o: float | None = None) -> dict:
     """Replay ``bag_path`` through ``observer`` and write the bag ``out`` (see the module
     docstring). Returns ``{"prefix", "samples", "counts": {topic: n}, "notes": [...]}``."""
     bag_path = Path(bag_path)
-    bag = read_bag(bag_path)
+    bag = read_inputs(bag_path, observer)
     result = estimate(bag, observer, calibration=calibration, params_file=params_file, k_o=k_o)
     prefix = result["prefix"]
     out = Path(out)
@@ -233,7 +240,7 @@ def observe_bag(bag_path: str | Path, observer: str, out: str | Path, *,
                                         "prefix": prefix}, sort_keys=False)
     metadata[CONFIG_RECORD] = record
     present = [t for t in COPIED_TOPICS if t in bag.types]
-    raw = _raw_messages(bag_path, present)
+    raw = raw_messages(bag_path, present)
     notes = list(result["notes"])
     with BagWriter(out, metadata=metadata) as writer:
         types = {}
@@ -253,8 +260,8 @@ def observe_bag(bag_path: str | Path, observer: str, out: str | Path, *,
         # Merge the copied messages and the estimates in log-time order.
         i = 0
         for log_time, k in estimates:
-            while i < len(raw) and raw[i][2] <= log_time:
-                topic, _, lt, pt, data = raw[i]
+            while i < len(raw) and raw[i][1] <= log_time:
+                topic, lt, pt, data = raw[i]
                 if topic in types:
                     writer.write(topic, data, lt, pt)
                 i += 1
@@ -262,7 +269,7 @@ def observe_bag(bag_path: str | Path, observer: str, out: str | Path, *,
             writer.write(t_tau, js_enc.encode(stamp, None, None, result["tau"][k]), log_time)
             w = result["wrench"][k]
             writer.write(t_w, w_enc.encode(stamp, w[:3], w[3:]), log_time)
-        for topic, _, lt, pt, data in raw[i:]:
+        for topic, lt, pt, data in raw[i:]:
             if topic in types:
                 writer.write(topic, data, lt, pt)
     counts = writer.counts
