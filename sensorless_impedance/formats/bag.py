@@ -40,10 +40,10 @@ from types import MappingProxyType
 
 import numpy as np
 import yaml
-from mcap.exceptions import McapError
 from mcap.data_stream import ReadDataStream
+from mcap.exceptions import McapError
 from mcap.reader import make_reader
-from mcap.records import Chunk, ChunkIndex, Channel, Schema
+from mcap.records import Channel, Chunk, ChunkIndex, Schema
 from mcap.stream_reader import get_chunk_data_stream
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType
 from mcap.writer import Writer as McapWriter

@@ -62,7 +62,7 @@ from ..core.config_file import NODE_GROUPS
 from ..core.conventions import N_JOINTS, Topics
 from ..core.observer_pipeline import ObserverPipeline
 from ..core.observers import REFERENCE, make_observer, observer_entry
-from ..core.params import SPECS, make_config, to_dict
+from ..core.params import SPECS, make_config
 from ..core.series import JointStateSeries
 
 #: Largest lag searched for a delay [s] (as ``analyze``).
@@ -269,8 +269,8 @@ def _score_steps(series: BagSeries, observer: str, cfg) -> dict:
         settled = np.concatenate([np.arange(s + on // 2, s + on) for s in starts])
         gain[j] = float(np.mean(response[settled, j]) / np.mean(expected[settled, j]))
     gain_error = np.abs(gain[stepped] - 1.0)
-    feasible = bool(np.all(gain_error <= STEP_GAIN_TOLERANCE)) and np.all(np.isfinite(
-        delay[stepped]))
+    feasible = bool(np.all(gain_error <= STEP_GAIN_TOLERANCE)
+                    and np.all(np.isfinite(delay[stepped])))
     return {"rmse": float(np.mean(residual)), "delay_ms": _max(delay), "feasible": feasible,
             "objective": "injected_steps", "faults": faults0 + faults1,
             "step_gain": gain.tolist(), "step_gain_error": float(np.max(gain_error)),
@@ -314,10 +314,6 @@ def _params(space: dict, factors: dict) -> dict:
     return {name: (tuple(float(x) * factors[name] for x in base) if isinstance(base, tuple)
                    else float(base) * factors[name])
             for name, (base, _, _) in space.items()}
-
-
-def _constraint(trial) -> tuple[float]:
-    return (trial.user_attrs.get("constraint", 1.0),)
 
 
 def pareto_front(trials: list[dict]) -> list[dict]:
@@ -367,8 +363,7 @@ def tune(bag: str | Path, observer: str, *, trials: int = 60, workers: int = 1,
     if not space:
         raise ValueError(f"observer {observer!r} has no tunable parameter")
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    sampler = optuna.samplers.TPESampler(seed=seed, multivariate=True,
-                                         constraints_func=_constraint)
+    sampler = optuna.samplers.TPESampler(seed=seed, multivariate=True)
     study = optuna.create_study(directions=["minimize", "minimize"], sampler=sampler)
     study.enqueue_trial({name: 1.0 for name in space})  # the configured parameters first
     distributions = {name: optuna.distributions.FloatDistribution(lo, hi, log=True)
@@ -380,7 +375,11 @@ def tune(bag: str | Path, observer: str, *, trials: int = 60, workers: int = 1,
         factors = dict(trial.params)
         row = {"number": trial.number, "factors": factors,
                "params": _params(space, factors), **result}
-        trial.set_user_attr("constraint", 0.0 if result["feasible"] else 1.0)
+        # <= 0 feasible; by how much the step gain's error exceeds its tolerance
+        excess = result.get("step_gain_error", 0.0) - STEP_GAIN_TOLERANCE
+        excess = excess if math.isfinite(excess) else 1.0
+        trial.set_constraint("reports_injected_steps", min(excess, 0.0) if result["feasible"]
+                             else max(excess, 1e-3))
         values = [result["rmse"], result["delay_ms"]]
         if all(math.isfinite(v) for v in values):
             study.tell(trial, values)
@@ -486,7 +485,8 @@ def plot_front(result: dict, path: str | Path) -> None:
     bank, with truth) in rmse against delay."""
     from ..analysis.report import new_figure
 
-    fig, ax = new_figure((7.0, 4.5))
+    fig = new_figure((7.0, 4.5))
+    ax = fig.add_subplot()
     ok = [t for t in result["trials"] if math.isfinite(t["rmse"]) and math.isfinite(t["delay_ms"])]
     ax.scatter([t["delay_ms"] for t in ok], [t["rmse"] for t in ok], s=10, c="0.7",
                label="trials")
@@ -515,7 +515,6 @@ def plot_front(result: dict, path: str | Path) -> None:
     ax.legend(fontsize=8)
     ax.set_title(f"tune {result['observer']} on {Path(result['bag']).name} "
                  f"({len(result['trials'])} trials)", fontsize=9)
-    fig.tight_layout()
     fig.savefig(path)
 
 
@@ -550,9 +549,10 @@ def format_result(result: dict) -> str:
     if "dominates_bank" in result:
         lines.append("the front dominates every K_O of the bank (lower RMSE at equal or lower "
                      f"delay): {'yes' if result['dominates_bank'] else 'no'}")
-    lines.append(f"the chosen point lowers the {'RMSE' if result['objective'] == 'truth' else 'residual'}"
-                 f" against the configured parameters with delay <= {result['max_delay_ms']:g} "
-                 f"ms: {'yes' if result['improves_default'] else 'no'}")
+    what = "RMSE" if result["objective"] == "truth" else "residual"
+    lines.append(f"the chosen point lowers the {what} against the configured parameters with "
+                 f"delay <= {result['max_delay_ms']:g} ms: "
+                 f"{'yes' if result['improves_default'] else 'no'}")
     return "\n".join(lines)
 
 
@@ -563,8 +563,8 @@ def write_outputs(result: dict, out: str | Path) -> list[str]:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(params_file_text(result), encoding="utf-8")
     png, js = out.with_suffix(".png"), out.with_suffix(".json")
-    plot_front(result, png)
     js.write_text(json.dumps(_jsonable(result), indent=2) + "\n", encoding="utf-8")
+    plot_front(result, png)
     return [str(out), str(png), str(js)]
 
 
