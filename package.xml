@@ -38,6 +38,8 @@
        (requirements.txt); the Python MCAP library has no rosdep key on every platform either. -->
   <!-- rosbags (pip, requirements.txt) writes the rosbag2 metadata and reads messages of any
        installed type; it has no rosdep key. -->
+  <!-- Optuna (pip, requirements.txt) is the optimiser of `sensorless-impedance tune`; it has
+       no rosdep key on every platform, so it is not declared here either. -->
 
   <test_depend>python3-pytest</test_depend>
 
