@@ -153,9 +153,9 @@ def _cmd_tune(args) -> int:
                   params_file=args.params_file, progress=not args.no_progress and not args.json)
     files = write_outputs(result, args.out)
     if args.json:
-        from .studies.tune import _jsonable
+        from .studies.tune import jsonable
 
-        print(json.dumps(_jsonable(summary(result) | {"files": files}), indent=2))
+        print(json.dumps(jsonable(summary(result) | {"files": files}), indent=2))
     else:
         print(format_result(result))
         print("wrote " + ", ".join(files))

@@ -125,13 +125,13 @@ def test_the_pipelines_run_equals_its_step_one_sample_at_a_time(run_bag, observe
     fast = estimate(bag, observer)
     # The per-sample loop the replay ran before: one ObserverPipeline.step a sample.
     from sensorless_impedance.core.observers import make_observer, observer_entry
-    from sensorless_impedance.studies.replay import _references
+    from sensorless_impedance.studies.replay import references
 
     entry = observer_entry(observer)
     js, q, qd, effort, _, dt = replay_arrays(bag)
     cfg = make_config(entry.group, observer_values(bag, entry.group))
     ctrl = make_config("controller", observer_values(bag, "controller"))
-    u = _references(bag, js, observer) if entry.input == "reference" else None
+    u = references(bag, js, observer) if entry.input == "reference" else None
     pipeline = ObserverPipeline(make_observer(observer, cfg, dt, controller=ctrl))
     tau, wrench = np.empty((len(q), 7)), np.empty((len(q), 6))
     for k in range(len(q)):

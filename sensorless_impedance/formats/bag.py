@@ -782,11 +782,11 @@ def _bulk_joint_state(matrix, log_time_ns, types) -> JointStateSeries | None:
     names = tuple(first.name)
     n = len(names)
     present = tuple(len(a) > 0 for a in (first.position, first.velocity, first.effort))
-    decoder = cdr.JointStateDecoder(names, first.header.frame_id, present, types=types)
-    if matrix.shape[1] != decoder._length or not _layout_rows(matrix, decoder._checks):
+    layout = cdr.JointStateDecoder(names, first.header.frame_id, present, types=types).layout
+    if matrix.shape[1] != layout.length or not _layout_rows(matrix, layout.checks):
         return None
     arrays = [np.full((len(matrix), n), np.nan) if start is None
-              else _f64_columns(matrix, start, n) for start in decoder._offsets]
+              else _f64_columns(matrix, start, n) for start in layout.starts]
     return JointStateSeries(stamp_ns=_stamp_column(matrix), log_time_ns=log_time_ns,
                             names=names, position=arrays[0], velocity=arrays[1],
                             effort=arrays[2])
@@ -796,10 +796,10 @@ def _bulk_wrench(matrix, log_time_ns, types) -> WrenchSeries | None:
     """The series of WrenchStamped rows that all have the first message's frame, else None."""
     first = _first([matrix[0].tobytes()], MsgType.WRENCH_STAMPED, types, False)
     decoder = cdr.WrenchStampedDecoder(first.header.frame_id, types=types)
-    if matrix.shape[1] != decoder._length or not _layout_rows(
-            matrix, [(decoder._head, decoder._data, decoder._tail)]):
+    layout = decoder.layout
+    if matrix.shape[1] != layout.length or not _layout_rows(matrix, layout.checks):
         return None
-    values = _f64_columns(matrix, decoder._data, 6)
+    values = _f64_columns(matrix, layout.starts[0], 6)
     return WrenchSeries(stamp_ns=_stamp_column(matrix), log_time_ns=log_time_ns,
                         frame_id=decoder.frame_id, force=values[:, :3].copy(),
                         torque=values[:, 3:].copy())
@@ -810,11 +810,11 @@ def _bulk_array(matrix, log_time_ns, types) -> ArraySeries | None:
     dims, else None."""
     first = _first([matrix[0].tobytes()], MsgType.FLOAT64_MULTI_ARRAY, types, False)
     decoder = cdr.Float64MultiArrayDecoder(len(first.data), types=types)
-    head = decoder._head
-    if matrix.shape[1] != decoder._length or not _layout_rows(matrix, [(0, len(head), head)]):
+    layout = decoder.layout
+    if matrix.shape[1] != layout.length or not _layout_rows(matrix, layout.checks):
         return None
     return ArraySeries(log_time_ns=log_time_ns,
-                       data=_f64_columns(matrix, len(head), decoder.length))
+                       data=_f64_columns(matrix, layout.starts[0], decoder.length))
 
 
 def _decode_all(decode, payloads: list[bytes], strict: bool) -> list:

@@ -347,6 +347,17 @@ def _f64_array(values) -> np.ndarray:
     return np.asarray(values, dtype=_F64).reshape(-1)
 
 
+class FixedLayout(NamedTuple):
+    """The fixed layout a decoder reads fast, for decoding many messages at once: messages of
+    ``length`` bytes whose bytes ``[start, end)`` equal ``constant`` for each of ``checks``
+    (after the CDR little-endian encapsulation and the stamp at bytes 4..12), with float64
+    arrays starting at ``starts`` (None: an array this layout has empty)."""
+
+    length: int
+    checks: tuple[tuple[int, int, bytes], ...]
+    starts: tuple[int | None, ...]
+
+
 class JointStateDecoder:
     """Decodes sensor_msgs/msg/JointState, fast for the layout a given encoder writes.
 
@@ -393,6 +404,12 @@ class JointStateDecoder:
         self._offsets = tuple(next(it) if present else None for present in pattern)
         self._empty = np.empty(0, _F64)
 
+    @property
+    def layout(self) -> FixedLayout:
+        """The fast layout: its length, constant bytes and where position, velocity and
+        effort start (None: empty in this layout)."""
+        return FixedLayout(self._length, self._checks, self._offsets)
+
     def decode(self, data: bytes, *, strict: bool = False) -> JointStateMsg:
         """The message (arrays of the fast path are read-only views into ``data``).
 
@@ -437,6 +454,12 @@ class WrenchStampedDecoder:
         self._data = self._head + len(self._tail)
         self._length = self._data + 48
 
+    @property
+    def layout(self) -> FixedLayout:
+        """The fast layout: its length, constant bytes and where force, torque (6 float64)
+        start."""
+        return FixedLayout(self._length, ((self._head, self._data, self._tail),), (self._data,))
+
     def decode(self, data: bytes, *, strict: bool = False) -> WrenchStampedMsg:
         """The message: force (3,) [N], torque (3,) [Nm] (read-only views on the fast path)."""
         size = len(data)
@@ -468,6 +491,11 @@ class Float64MultiArrayDecoder:
         self._types = types
         self._head = Float64MultiArrayEncoder(length)._head
         self._length = len(self._head) + 8 * length
+
+    @property
+    def layout(self) -> FixedLayout:
+        """The fast layout: its length, constant bytes and where the ``length`` values start."""
+        return FixedLayout(self._length, ((0, len(self._head), self._head),), (len(self._head),))
 
     def decode(self, data: bytes, *, strict: bool = False) -> np.ndarray:
         """The values (a read-only view into ``data`` on the fast path)."""

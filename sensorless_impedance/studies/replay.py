@@ -171,7 +171,7 @@ def estimate(bag, observer: str, *, calibration: str | None = None,
         prefix = f"{prefix}_ko{k_o:g}"
     u = ctrl = None
     if entry.input == REFERENCE:
-        u = _references(bag, js, observer)
+        u = references(bag, js, observer)
         ctrl = make_config("controller",
                            _stored(config.get("controller"), params.get("controller")))
     pipeline = ObserverPipeline(make_observer(observer, cfg, dt, controller=ctrl))
@@ -199,7 +199,7 @@ def read_inputs(path: str | Path, observer: str):
     return read_bag(path, topics=wanted)
 
 
-def _references(bag, js: JointStateSeries, observer: str) -> np.ndarray:
+def references(bag, js: JointStateSeries, observer: str) -> np.ndarray:
     """The reference (N, 21) logged with each joint-state sample; ValueError if there is none."""
     ref = bag.topics.get(Topics.REFERENCE)
     if not isinstance(ref, ArraySeries) or ref.data.shape[1:] != (21,):

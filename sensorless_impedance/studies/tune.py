@@ -131,9 +131,9 @@ def load_bag_series(path: str | Path, observer: str, *, use_truth: bool = True,
                                                                   "momentum", "controller")}
     reference = None
     if entry.input == REFERENCE:
-        from .replay import _references
+        from .replay import references
 
-        reference = np.ascontiguousarray(_references(bag, js, observer))
+        reference = np.ascontiguousarray(references(bag, js, observer))
     truth = None
     series = bag.topics.get(Topics.TRUTH_TORQUES)
     if use_truth and isinstance(series, JointStateSeries) and len(series.stamp_ns):
@@ -563,16 +563,17 @@ def write_outputs(result: dict, out: str | Path) -> list[str]:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(params_file_text(result), encoding="utf-8")
     png, js = out.with_suffix(".png"), out.with_suffix(".json")
-    js.write_text(json.dumps(_jsonable(result), indent=2) + "\n", encoding="utf-8")
+    js.write_text(json.dumps(jsonable(result), indent=2) + "\n", encoding="utf-8")
     plot_front(result, png)
     return [str(out), str(png), str(js)]
 
 
-def _jsonable(value):
+def jsonable(value):
+    """Plain JSON types: numpy scalars to float/int/bool, non-finite floats to None."""
     if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
+        return {str(k): jsonable(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
+        return [jsonable(v) for v in value]
     if isinstance(value, (np.floating, float)):
         return float(value) if math.isfinite(value) else None
     if isinstance(value, (np.integer,)):
