@@ -17,10 +17,17 @@ and any number of further metadata records; this package stores its run configur
 ``sensorless_impedance``, key ``config_yaml``. (rosbags' own MCAP storage writes neither
 metadata records nor ``topic_type_hash``, and has a fixed chunk size.)
 
-Reading goes through the ``mcap`` reader (a bag directory, or one .mcap file alone, with its
-metadata records) and decodes the four series types with the hand-written decoders of
-:mod:`.cdr`, whose fallback for any other layout is rosbags' deserialiser built from the bag's
-own schema.
+Reading goes through the ``mcap`` library (a bag directory, or one .mcap file alone, with its
+metadata records). Where a file has its summary (statistics, chunk indexes and message
+indexes, as this writer and rosbag2 write them), the counts come from the statistics and only
+the chunks holding a wanted topic are read: each is decompressed once and the wanted
+messages' payloads are gathered from it in one numpy pass through the message index; the
+fixed-layout series (JointState, WrenchStamped, Float64MultiArray) are then decoded for all
+rows at once with the layout of the hand-written decoders of :mod:`.cdr`
+(:class:`.cdr.FixedLayout`). A topic not all of whose messages have that layout, and a file
+without the indexes, are read message by message with those decoders, whose fallback for any
+other layout is rosbags' deserialiser built from the bag's own schema; both paths give the same
+arrays.
 
 Time stamps are integer nanoseconds: ``log_time_ns`` is the time a message was recorded (the
 rosbag2 ``recv_timestamp``), ``publish_time_ns`` when it was published (``send_timestamp``;

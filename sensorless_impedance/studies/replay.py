@@ -19,6 +19,12 @@ config/panda.yaml); ``calibration`` overrides theirs. The output bag holds the i
 and the ground truth copied message for message (when present), and the estimate under the
 observer's topic prefix (:data:`.core.conventions.OBSERVER_PREFIX`), each estimate stamped with
 its joint-state sample's header stamp and log time, so ``analyze`` and ``calibrate`` work on it.
+
+A replay reads only the observer's input topics (:func:`input_topics`, decoded in bulk by
+:func:`.formats.bag.read_bag`) and runs the observer through the core's pipeline over the whole
+recording (:meth:`.core.observer_pipeline.ObserverPipeline.run`, the numbers of one
+``step`` a sample); the copied topics are moved as undecoded bytes
+(:func:`.formats.bag.raw_messages`).
 """
 
 from __future__ import annotations
