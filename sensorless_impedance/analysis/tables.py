@@ -19,6 +19,8 @@ figures, kept in the repository under ``docs/results/``:
 ``docs/results/stability.json``        ``sensorless-impedance stability --sample N --observer all
                                        --json``
 ``docs/results/benchmark.json``        ``sensorless-impedance benchmark --json``
+``docs/results/tune/*.json``           ``sensorless-impedance tune BAG ... --out FILE.yaml``
+                                       (its ``FILE.json``)
 =====================================  ==========================================================
 
 :func:`update_documents` rewrites every block found in README.md and docs/*.md from its source;
@@ -274,6 +276,50 @@ def render_benchmark(result: dict) -> str:
     return "\n".join(lines)
 
 
+# --------------------------------------------------------------------------------------------------
+# Tuning (FILE.json of `sensorless-impedance tune ... --out FILE.yaml`)
+# --------------------------------------------------------------------------------------------------
+def _factors(trial: dict) -> str:
+    factors = trial.get("factors") or {}
+    moved = {k: v for k, v in factors.items() if v is not None and abs(v - 1.0) > 1e-12}
+    return ", ".join(f"`{k}` x{v:.3g}" for k, v in moved.items()) or "as configured"
+
+
+def render_tune(result: dict) -> str:
+    """A tuning study: the configured point, the Pareto front, the chosen point and (with
+    truth) the momentum bank, RMSE (or residual) [Nm] against delay [ms]."""
+    truth = result["objective"] == "truth"
+    what = "mean RMSE against the truth [Nm]" if truth else "mean residual RMS [Nm]"
+    delay = "largest delay [ms]" if truth else "largest injected-step delay [ms]"
+    n = len(result.get("trials", [])) or result.get("n_trials", 0)
+    lines = [f"`{result['observer']}` on `{Path(result['bag']).name}` "
+             f"({_f(result.get('duration_s'), '.0f')} s), {n} trials, objective "
+             f"`{result['objective']}`.", "",
+             f"| point | {what} | {delay} | parameters (factor on the configured value) |",
+             "|---|---|---|---|"]
+
+    def row(label: str, t: dict) -> str:
+        return f"| {label} | {_f(t['rmse'], '.4f')} | {_f(t['delay_ms'], '.2f')} | {_factors(t)} |"
+
+    lines.append(row("configured", result["default"]))
+    chosen = result.get("chosen")
+    for i, t in enumerate(result["front"]):
+        label = f"front {i + 1}" + (" (chosen)" if chosen is not None
+                                    and t["number"] == chosen["number"] else "")
+        lines.append(row(label, t))
+    for b in result.get("bank", []):
+        lines.append(f"| momentum, K_O = {b['k_o']:g} 1/s | {_f(b['rmse'], '.4f')} | "
+                     f"{_f(b['delay_ms'], '.2f')} | |")
+    lines.append("")
+    if "dominates_bank" in result:
+        lines.append("The front dominates every K_O of the bank (a point with lower RMSE at "
+                     f"equal or lower delay): **{'yes' if result['dominates_bank'] else 'no'}**.")
+    lines.append(f"The chosen point lowers the {'RMSE' if truth else 'residual'} against the "
+                 f"configured parameters with a delay of at most {result['max_delay_ms']:g} ms: "
+                 f"**{'yes' if result['improves_default'] else 'no'}**.")
+    return "\n".join(lines)
+
+
 EXPERIMENT = "docs/results/experiment/metrics.json"
 #: Every generated block, by name.
 BLOCKS = {b.name: b for b in (
@@ -283,6 +329,9 @@ BLOCKS = {b.name: b for b in (
     Block("observer-comparison", "docs/results/mismatch/report.json", render_observer_comparison),
     Block("stability-workspace", "docs/results/stability.json", render_stability),
     Block("benchmark-loop", "docs/results/benchmark.json", render_benchmark),
+    Block("tune-paper-ekf", "docs/results/tune/paper_ekf.json", render_tune),
+    Block("tune-mismatch-free-motion-ekf", "docs/results/tune/mismatch_free_motion_ekf.json",
+          render_tune),
 )}
 
 
