@@ -35,8 +35,9 @@ An injected step ``d`` (7,) [Nm] enters the observer's input with the motion unc
 The response is the estimate with the steps minus the estimate without (two replays a trial).
 
 The search space is every numeric, not read-only parameter of the observer's group
-(:data:`.core.params.SPECS`): one scalar each, log-uniform, a factor on the configured per-joint
-vector within ``[1e-3, 1e3]`` and within the ParamSpec's bounds (:func:`search_space`). The study
+(:data:`.core.params.SPECS`) configured with positive values: one scalar each, log-uniform, a
+factor on the configured per-joint vector within ``[1e-3, 1e3]`` and within the ParamSpec's
+bounds (:func:`search_space`). The study
 samples with TPE (multi-objective, with the step constraint); its first trial is the configured
 parameters. The Pareto front is printed and plotted (``FILE.png`` next to ``--out``), and the
 chosen point (the lowest ``rmse`` on the front with ``delay_ms <= --max-delay-ms``, else the
@@ -285,7 +286,9 @@ def _score_steps(series: BagSeries, observer: str, cfg) -> dict:
 def search_space(series: BagSeries, observer: str) -> dict:
     """name -> (configured per-joint value or scalar, low factor, high factor): each numeric,
     not read-only parameter of the observer's group, a log-uniform factor on its configured
-    value within [1/SEARCH_FACTOR, SEARCH_FACTOR] and the ParamSpec's bounds."""
+    value within [1/SEARCH_FACTOR, SEARCH_FACTOR] and the ParamSpec's bounds (a parameter
+    configured with a zero, e.g. the commanded-torque EKF's ``process_noise_torque``, has no
+    scale and stays as configured)."""
     group = observer_entry(observer).group
     out = {}
     for spec in SPECS[group]:
@@ -293,11 +296,8 @@ def search_space(series: BagSeries, observer: str) -> dict:
             continue
         value = series.groups[group][spec.name]
         v = np.atleast_1d(np.asarray(value, dtype=float))
-        if np.any(v <= 0):  # a factor needs a positive base: search the absolute value
-            lo = max(spec.low if spec.low else 0.0, 1e-12)
-            hi = spec.high if spec.high is not None else 1.0
-            v = np.full_like(v, math.sqrt(lo * hi))
-            value = tuple(v) if isinstance(value, tuple) else float(v[0])
+        if np.any(v <= 0):  # a factor needs a positive value to scale: kept as configured
+            continue
         low = 1.0 / SEARCH_FACTOR
         high = SEARCH_FACTOR
         if spec.low is not None and spec.low > 0:
