@@ -147,3 +147,17 @@ def test_bad_arguments_exit_2_naming_them(push_bag, tmp_path, capsys):
     assert main(["tune", str(tmp_path / "missing"), "--observer", "momentum",
                  "--out", out]) == 2
     assert "no bag" in capsys.readouterr().err
+
+
+def test_the_search_space_keeps_every_trial_within_the_param_specs(free_series):
+    from sensorless_impedance.core.params import SPECS
+
+    space = tuning.search_space(free_series, "momentum")
+    base, low, high = space["k_o"]
+    spec = next(s for s in SPECS["momentum"] if s.name == "k_o")
+    assert min(base) * low >= spec.low and max(base) * high <= spec.high
+    assert low == pytest.approx(spec.low / 50.0) and high == pytest.approx(spec.high / 50.0)
+    commanded = tuning.search_space(free_series, "ekf_commanded_torque")
+    assert "process_noise_torque" not in commanded  # configured as 0: no scale to search
+    assert "armature" not in commanded and "calibration" not in commanded  # read-only
+    assert "process_noise_tau_ext" in commanded
