@@ -187,16 +187,15 @@ class ObserverPipeline:
         tau = np.empty((n, 7))
         out = np.empty((n, 6)) if wrench else None
         obs, health, faults = self.observer, self.health, self.faults
-        none = np.zeros((0, 0))
-        u_rows = reference if self._takes_reference else effort
-        if u_rows is None:
-            u_rows = none
+        rows = reference if self._takes_reference else effort
         for k in range(n):
             qk, qdk = q[k], qd[k]
-            if self._takes_reference:
-                u = u_rows[k - 1] if k > 0 and len(u_rows) else None
+            if rows is None:
+                u = None
+            elif self._takes_reference:
+                u = rows[k - 1] if k > 0 else None
             else:
-                u = u_rows[k] if len(u_rows) else None
+                u = rows[k]
             if obs.initialized:
                 te = obs.step(qdk, qk, u)
             else:
