@@ -279,10 +279,21 @@ def render_benchmark(result: dict) -> str:
 # --------------------------------------------------------------------------------------------------
 # Tuning (FILE.json of `sensorless-impedance tune ... --out FILE.yaml`)
 # --------------------------------------------------------------------------------------------------
+#: Short names of the tuned parameters in the tables (Q, R: process and measurement noise).
+_TUNED_LABELS = {
+    "process_noise_torque": "Q(tau)", "process_noise_velocity": "Q(qd)",
+    "process_noise_position": "Q(q)", "process_noise_integral": "Q(int q)",
+    "process_noise_tau_ext": "Q(tau_ext)", "measurement_noise_velocity": "R(qd)",
+    "measurement_noise_position": "R(q)", "initial_covariance_tau_ext": "P0(tau_ext)",
+    "k_o": "K_O",
+}
+
+
 def _factors(trial: dict) -> str:
     factors = trial.get("factors") or {}
     moved = {k: v for k, v in factors.items() if v is not None and abs(v - 1.0) > 1e-12}
-    return ", ".join(f"`{k}` x{v:.3g}" for k, v in moved.items()) or "as configured"
+    return " ".join(f"{_TUNED_LABELS.get(k, k)} x{v:.2g}" for k, v in moved.items()) \
+        or "as configured"
 
 
 def render_tune(result: dict) -> str:
@@ -294,8 +305,10 @@ def render_tune(result: dict) -> str:
     n = len(result.get("trials", [])) or result.get("n_trials", 0)
     lines = [f"`{result['observer']}` on `{Path(result['bag']).name}` "
              f"({_f(result.get('duration_s'), '.0f')} s), {n} trials, objective "
-             f"`{result['objective']}`.", "",
-             f"| point | {what} | {delay} | parameters (factor on the configured value) |",
+             f"`{result['objective']}`. Parameters: the factor on the configured value of "
+             "each (Q: process noise of the unmodelled joint torque tau, qd, q, int q, tau_ext; "
+             "R: measurement noise; P0: the initial tau_ext variance).", "",
+             f"| point | {what} | {delay} | parameters |",
              "|---|---|---|---|"]
 
     def row(label: str, t: dict) -> str:
