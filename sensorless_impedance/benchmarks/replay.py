@@ -80,7 +80,9 @@ def run_replay_benchmark(bag: str | Path | None = None, seconds: float | None = 
     Returns:
         ``{"bag", "duration_s", "samples", "observe_realtime_factor": {name: x},
         "observe_command_realtime_factor": {name: x}, "analyze_realtime_factor", "wall_s":
-        {...}}``; each factor is ``duration_s`` / the wall time of that step.
+        {...}, "cpu_s": {...}}``; each factor is ``duration_s`` / the wall time of that
+        step; ``cpu_s`` is the process's CPU time of each step (on a shared machine, wall time
+        much above it means the step waited for a core).
     """
     from ..analysis.report import analyze_bag
     from ..core.conventions import Topics
@@ -98,19 +100,24 @@ def run_replay_benchmark(bag: str | Path | None = None, seconds: float | None = 
         duration = float(stamps[-1] - stamps[0]) * 1e-9 + float(np.median(np.diff(stamps))) * 1e-9
         _warm_up(path, observers)
         wall: dict = {"observe": {}, "observe_command": {}}
+        cpu: dict = {"observe": {}, "observe_command": {}}
+
+        def timed(kind, name, fn, *args):
+            t0, c0 = time.perf_counter(), time.process_time()
+            fn(*args)
+            wall_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
+            if name is None:
+                wall[kind], cpu[kind] = wall_s, cpu_s
+            else:
+                wall[kind][name], cpu[kind][name] = wall_s, cpu_s
+
         for name in observers:
-            t0 = time.perf_counter()
-            estimate(path, name)
-            wall["observe"][name] = time.perf_counter() - t0
+            timed("observe", name, estimate, path, name)
             if command:
                 out = tmp / f"observed_{name}"
-                t0 = time.perf_counter()
-                observe_bag(path, name, out)
-                wall["observe_command"][name] = time.perf_counter() - t0
+                timed("observe_command", name, observe_bag, path, name, out)
                 shutil.rmtree(out, ignore_errors=True)
-        t0 = time.perf_counter()
-        analyze_bag(path)
-        wall["analyze"] = time.perf_counter() - t0
+        timed("analyze", None, analyze_bag, path)
     return {
         "bag": str(bag) if bag is not None else f"paper scenario, {duration:.3f} s (recorded)",
         "duration_s": duration,
@@ -120,19 +127,22 @@ def run_replay_benchmark(bag: str | Path | None = None, seconds: float | None = 
                                             for k, v in wall["observe_command"].items()},
         "analyze_realtime_factor": duration / wall["analyze"],
         "wall_s": wall,
+        "cpu_s": cpu,
     }
 
 
 def format_replay_benchmark(r: dict) -> str:
     """The benchmark's result as a plain-text table."""
     lines = [f"bag: {r['bag']} ({r['duration_s']:.3f} s, {r['samples']} joint states)",
-             f"{'step':<34} {'wall [s]':>9} {'x real time':>12}"]
+             f"{'step':<42} {'wall [s]':>9} {'cpu [s]':>8} {'x real time':>12}"]
+    wall, cpu = r["wall_s"], r["cpu_s"]
     for name, x in r["observe_realtime_factor"].items():
-        lines.append(f"{'observe ' + name + ' (replay)':<34} {r['wall_s']['observe'][name]:>9.3f}"
-                     f" {x:>12.1f}")
+        lines.append(f"{'observe ' + name + ' (replay)':<42} {wall['observe'][name]:>9.3f} "
+                     f"{cpu['observe'][name]:>8.3f} {x:>12.1f}")
     for name, x in r["observe_command_realtime_factor"].items():
-        lines.append(f"{'observe ' + name + ' (+ output bag)':<34} "
-                     f"{r['wall_s']['observe_command'][name]:>9.3f} {x:>12.1f}")
-    lines.append(f"{'analyze (metrics, no figures)':<34} {r['wall_s']['analyze']:>9.3f} "
-                 f"{r['analyze_realtime_factor']:>12.1f}")
+        lines.append(f"{'observe ' + name + ' (+ output bag)':<42} "
+                     f"{wall['observe_command'][name]:>9.3f} "
+                     f"{cpu['observe_command'][name]:>8.3f} {x:>12.1f}")
+    lines.append(f"{'analyze (metrics, no figures)':<42} {wall['analyze']:>9.3f} "
+                 f"{cpu['analyze']:>8.3f} {r['analyze_realtime_factor']:>12.1f}")
     return "\n".join(lines)
