@@ -153,3 +153,21 @@ def test_analyze_of_a_path_reads_only_its_topics_and_gives_the_full_reads_metric
         full = analyze_bag(read_bag(run_bag))
     assert analyze_bag(run_bag) == full
     assert full["ground_truth"] and "ekf_observer" in full["observers"]
+
+
+def test_benchmark_replay_prints_the_realtime_factors_of_every_observer_and_analyze(run_bag,
+                                                                                    capsys):
+    import json
+    import math
+
+    from sensorless_impedance.cli import main
+
+    assert main(["benchmark", "--replay", "--bag", str(run_bag), "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert set(r["observe_realtime_factor"]) == set(OBSERVERS)
+    assert set(r["observe_command_realtime_factor"]) == set(OBSERVERS)
+    assert r["duration_s"] == pytest.approx(N_STEPS * 1e-3) and r["samples"] == N_STEPS
+    for name in OBSERVERS:  # the factor is the bag's duration over the step's wall time
+        x, wall = r["observe_realtime_factor"][name], r["wall_s"]["observe"][name]
+        assert math.isfinite(x) and x == pytest.approx(r["duration_s"] / wall)
+    assert r["analyze_realtime_factor"] == pytest.approx(r["duration_s"] / r["wall_s"]["analyze"])
