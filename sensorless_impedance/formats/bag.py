@@ -504,8 +504,12 @@ def read_bag(
     wanted = None if topics is None else set(topics)
     acc: dict[str, _Accumulator] = {}
     metadata: dict[str, dict[str, str]] = {}
-    for file in files:
-        if not _read_indexed(file, wanted, acc, metadata):
+    # Every file through its indexes, or (if one has none) every file record by record, so
+    # that the messages of one topic keep the files' order.
+    if not all(_read_indexed(file, wanted, acc, metadata) for file in files):
+        acc.clear()
+        metadata.clear()
+        for file in files:
             _read_mcap(file, wanted, acc, metadata)
     if wanted is not None and not wanted <= acc.keys():
         raise ValueError(
