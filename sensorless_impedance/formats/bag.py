@@ -17,10 +17,17 @@ and any number of further metadata records; this package stores its run configur
 ``sensorless_impedance``, key ``config_yaml``. (rosbags' own MCAP storage writes neither
 metadata records nor ``topic_type_hash``, and has a fixed chunk size.)
 
-Reading goes through the ``mcap`` reader (a bag directory, or one .mcap file alone, with its
-metadata records) and decodes the four series types with the hand-written decoders of
-:mod:`.cdr`, whose fallback for any other layout is rosbags' deserialiser built from the bag's
-own schema.
+Reading goes through the ``mcap`` library (a bag directory, or one .mcap file alone, with its
+metadata records). Where a file has its summary (statistics, chunk indexes and message
+indexes, as this writer and rosbag2 write them), the counts come from the statistics and only
+the chunks holding a wanted topic are read: each is decompressed once and the wanted
+messages' payloads are gathered from it in one numpy pass through the message index; the
+fixed-layout series (JointState, WrenchStamped, Float64MultiArray) are then decoded for all
+rows at once with the layout of the hand-written decoders of :mod:`.cdr`
+(:class:`.cdr.FixedLayout`). A topic not all of whose messages have that layout, and a file
+without the indexes, are read message by message with those decoders, whose fallback for any
+other layout is rosbags' deserialiser built from the bag's own schema; both paths give the same
+arrays.
 
 Time stamps are integer nanoseconds: ``log_time_ns`` is the time a message was recorded (the
 rosbag2 ``recv_timestamp``), ``publish_time_ns`` when it was published (``send_timestamp``;
@@ -40,9 +47,11 @@ from types import MappingProxyType
 
 import numpy as np
 import yaml
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
-from mcap.records import Channel, Schema
+from mcap.records import Channel, Chunk, ChunkIndex, Schema
+from mcap.stream_reader import get_chunk_data_stream
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType
 from mcap.writer import Writer as McapWriter
 from rosbags.interfaces import (
@@ -69,7 +78,8 @@ from sensorless_impedance.formats.interfaces import InstalledTypes, normalise_ty
 
 __all__ = [
     "CONFIG_KEY", "CONFIG_RECORD", "DEFAULT_CHUNK_SIZE", "METADATA_VERSION", "REFLEX_RECORD",
-    "ROSBAG2_RECORD", "BagWriter", "OfferedQos", "mcap_files", "normalise_type", "read_bag",
+    "ROSBAG2_RECORD", "BagWriter", "OfferedQos", "mcap_files", "normalise_type", "raw_messages",
+    "read_bag", "topic_types",
 ]
 
 #: rosbag2 metadata version that Jazzy writes (QoS profiles as YAML lists with named policies).
@@ -91,6 +101,8 @@ REFLEX_RECORD = "reflex"
 DEFAULT_CHUNK_SIZE = 768 * 1024
 
 _MCAP_MAGIC = b"\x89MCAP0\r\n"
+#: libyaml's safe loader where PyYAML has it (metadata.yaml is read on every open).
+_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 _COMPRESSION = MappingProxyType(
     {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 )
@@ -401,7 +413,7 @@ def mcap_files(path: str | Path) -> list[Path]:
             raise FileNotFoundError(f"{path}: no metadata.yaml and no .mcap file in the directory")
         return files
     try:
-        document = yaml.safe_load(meta_path.read_text(encoding="utf-8"))
+        document = yaml.load(meta_path.read_text(encoding="utf-8"), Loader=_YAML_LOADER)
         info = document["rosbag2_bagfile_information"]
         storage = info.get("storage_identifier", "")
         compression_mode = info.get("compression_mode", "") or ""
@@ -429,9 +441,12 @@ def mcap_files(path: str | Path) -> list[Path]:
 
 
 class _Accumulator:
-    """Messages of one topic collected while reading: log times and CDR bytes."""
+    """Messages of one topic collected while reading: log times and CDR bytes, either one
+    ``bytes`` per message (``log_times``, ``payloads``) or, from the indexed reader, blocks of
+    messages per chunk (``blocks``: (log times (n,) int64, payloads: (n, length) uint8 when they
+    have one length, else a list of bytes), in file order)."""
 
-    __slots__ = ("msg_type", "encoding", "schema", "count", "log_times", "payloads")
+    __slots__ = ("msg_type", "encoding", "schema", "count", "log_times", "payloads", "blocks")
 
     def __init__(self, msg_type: str, encoding: str, schema: str) -> None:
         self.msg_type = msg_type
@@ -440,6 +455,25 @@ class _Accumulator:
         self.count = 0
         self.log_times: list[int] = []
         self.payloads: list[bytes] = []
+        self.blocks: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def rows(self) -> tuple[np.ndarray, np.ndarray | None, list[bytes] | None]:
+        """(log times (N,) int64 in log-time order (ties in file order), payloads as one
+        (N, length) uint8 array if every message has the same length else None, payloads as a
+        list of bytes if not)."""
+        if self.blocks and not self.log_times:
+            log_times = np.concatenate([t for t, _ in self.blocks])
+            order = np.argsort(log_times, kind="stable")
+            widths = {b.shape[1] if isinstance(b, np.ndarray) else -1 for _, b in self.blocks}
+            if len(widths) == 1 and -1 not in widths:
+                matrix = np.concatenate([b for _, b in self.blocks])
+                return log_times[order], matrix[order], None
+            rows = [row.tobytes() if isinstance(b, np.ndarray) else row
+                    for _, b in self.blocks for row in b]
+            return log_times[order], None, [rows[i] for i in order]
+        log_times = np.asarray(self.log_times, dtype=np.int64)
+        order = np.argsort(log_times, kind="stable")
+        return log_times[order], None, [self.payloads[i] for i in order]
 
 
 def read_bag(
@@ -470,8 +504,13 @@ def read_bag(
     wanted = None if topics is None else set(topics)
     acc: dict[str, _Accumulator] = {}
     metadata: dict[str, dict[str, str]] = {}
-    for file in files:
-        _read_mcap(file, wanted, acc, metadata)
+    # Every file through its indexes, or (if one has none) every file record by record, so
+    # that the messages of one topic keep the files' order.
+    if not all(_read_indexed(file, wanted, acc, metadata) for file in files):
+        acc.clear()
+        metadata.clear()
+        for file in files:
+            _read_mcap(file, wanted, acc, metadata)
     if wanted is not None and not wanted <= acc.keys():
         raise ValueError(
             f"{path}: no topic {sorted(wanted - acc.keys())} in the bag; topics: {sorted(acc)}"
@@ -485,10 +524,7 @@ def read_bag(
             continue
         if a.encoding != MESSAGE_ENCODING or a.msg_type not in _SERIES_BUILDERS:
             continue
-        log_times = np.asarray(a.log_times, dtype=np.int64)
-        order = np.argsort(log_times, kind="stable")
-        log_time_ns = log_times[order]
-        payloads = [a.payloads[i] for i in order]
+        log_time_ns, matrix, payloads = a.rows()
         # Layouts the fast decoders do not take are read with the bag's own definition.
         key = (a.msg_type, a.schema)
         types = stores.get(key)
@@ -497,8 +533,14 @@ def read_bag(
                 lambda t, a=a: a.schema if a.schema and t == a.msg_type
                 else interfaces.ros2msg_schema(t))
         try:
-            bag.topics[topic] = _SERIES_BUILDERS[a.msg_type](payloads, log_time_ns, strict,
-                                                             types)
+            series = None
+            if matrix is not None and a.msg_type in _BULK_BUILDERS:
+                series = _BULK_BUILDERS[a.msg_type](matrix, log_time_ns, types)
+            if series is None:  # not every message of the one fixed layout
+                if payloads is None:
+                    payloads = [row.tobytes() for row in matrix]
+                series = _SERIES_BUILDERS[a.msg_type](payloads, log_time_ns, strict, types)
+            bag.topics[topic] = series
         except ValueError as err:
             raise ValueError(f"{path}: topic {topic!r}: {err}") from err
     return bag
@@ -549,6 +591,241 @@ def _read_mcap(
                 metadata[record.name] = dict(record.metadata)
         except (McapError, OSError, struct.error) as err:  # e.g. truncated: no footer
             raise ValueError(f"{file}: unreadable MCAP ({err})") from err
+
+
+# MCAP Message record: opcode (1), record length (8), channel id (2), sequence (4), log time
+# (8), publish time (8), then the payload; the MessageIndex of a channel in a chunk lists
+# (log time, offset of the record in the uncompressed chunk) (mcap specification).
+_MESSAGE_OPCODE = 0x05
+_MESSAGE_HEAD = 1 + 8 + 2 + 4 + 8 + 8
+_INDEX_HEAD = struct.Struct("<BQHI")  # MessageIndex: opcode, length, channel id, records length
+
+
+def _gather_u64(buf: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """Little-endian uint64 at each byte offset of ``buf`` (N,)."""
+    return np.lib.stride_tricks.sliding_window_view(buf, 8)[offsets].view("<u8")[:, 0]
+
+
+def _read_indexed(
+    file: Path,
+    wanted: set[str] | None,
+    acc: dict[str, _Accumulator],
+    metadata: dict[str, dict[str, str]],
+) -> bool:
+    """Add the channels, messages and metadata records of one MCAP file through its summary:
+    the counts from its statistics, the messages of the wanted topics from each chunk's message
+    index, their payloads gathered in bulk (one array per chunk and topic where the messages
+    have one length). False (nothing added) if the file has no summary, statistics, chunk
+    indexes or message indexes to read it so; :func:`_read_mcap` then reads it record by
+    record."""
+    with open(file, "rb") as stream:
+        if stream.read(len(_MCAP_MAGIC)) != _MCAP_MAGIC:
+            raise ValueError(f"{file} is not an MCAP file (bad magic)")
+        stream.seek(0)
+        try:
+            reader = make_reader(stream)
+            summary = reader.get_summary()
+            if (summary is None or summary.statistics is None or not summary.chunk_indexes
+                    or any(not c.message_index_offsets for c in summary.chunk_indexes)):
+                return False
+            counts = summary.statistics.channel_message_counts
+            picked: dict[int, _Accumulator] = {}
+            added: list[tuple[str, _Accumulator | None]] = []
+            for cid, channel in summary.channels.items():
+                schema = summary.schemas.get(channel.schema_id)
+                msg_type = normalise_type(schema.name) if schema is not None else ""
+                a = acc.get(channel.topic)
+                if a is None:
+                    text = schema.data.decode("utf-8", "replace") if schema is not None else ""
+                    a = _Accumulator(msg_type, channel.message_encoding, text)
+                    added.append((channel.topic, a))
+                elif a.msg_type != msg_type:
+                    raise ValueError(f"{file}: topic {channel.topic!r} has type {msg_type!r} "
+                                     f"here, {a.msg_type!r} before")
+                if wanted is None or channel.topic in wanted:
+                    picked[cid] = a
+            blocks: list[tuple[_Accumulator, np.ndarray, np.ndarray]] = []
+            for chunk_index in summary.chunk_indexes:
+                found = _chunk_blocks(stream, chunk_index, picked)
+                if found is None:
+                    return False
+                blocks.extend(found)
+            records = {r.name: dict(r.metadata) for r in reader.iter_metadata()}
+        except (McapError, OSError, struct.error, IndexError) as err:
+            raise ValueError(f"{file}: unreadable MCAP ({err})") from err
+    for topic, a in added:
+        acc[topic] = a
+    for cid, channel in summary.channels.items():
+        acc[channel.topic].count += int(counts.get(cid, 0))
+    for a, log_times, _, payloads in blocks:
+        a.blocks.append((log_times, payloads))
+    metadata.update(records)
+    return True
+
+
+def _chunk_blocks(stream, chunk_index: ChunkIndex, picked: dict):
+    """The messages of the picked channels (channel id -> key) in one chunk: [(key, log times
+    (n,), publish times (n,), payloads (n, length) uint8, or a list of bytes where their lengths
+    differ)] in file order, one entry per channel; None if a message index does not match the
+    chunk."""
+    wanted = [cid for cid in picked if cid in chunk_index.message_index_offsets]
+    if not wanted:
+        return []
+    stream.seek(chunk_index.chunk_start_offset + 1 + 8)
+    chunk = Chunk.read(ReadDataStream(stream))
+    data_stream, size = get_chunk_data_stream(chunk)
+    buf = np.frombuffer(data_stream.read(size), np.uint8)
+    out = []
+    for cid in wanted:
+        stream.seek(chunk_index.message_index_offsets[cid])
+        opcode, _, channel_id, length = _INDEX_HEAD.unpack(stream.read(_INDEX_HEAD.size))
+        if channel_id != cid or length % 16:
+            return None
+        offsets = np.frombuffer(stream.read(length), "<u8").reshape(-1, 2)[:, 1].astype(np.int64)
+        if offsets.size == 0:
+            continue
+        offsets.sort(kind="stable")  # file order
+        if offsets[-1] + _MESSAGE_HEAD > buf.size or np.any(buf[offsets] != _MESSAGE_OPCODE):
+            return None
+        sizes = _gather_u64(buf, offsets + 1).astype(np.int64) - (_MESSAGE_HEAD - 9)
+        log_times = _gather_u64(buf, offsets + 15).astype(np.int64)
+        publish_times = _gather_u64(buf, offsets + 23)
+        if np.any(sizes < 0) or np.any(offsets + _MESSAGE_HEAD + sizes > buf.size):
+            return None
+        start = offsets + _MESSAGE_HEAD
+        if np.all(sizes == sizes[0]):  # rows of a read-only sliding window: one copy a row
+            width = int(sizes[0])
+            window = np.lib.stride_tricks.sliding_window_view(buf, width) if width else \
+                np.empty((buf.size, 0), np.uint8)
+            payloads = window[start]
+        else:
+            payloads = [buf[b:b + k].tobytes() for b, k in zip(start, sizes, strict=True)]
+        out.append((picked[cid], log_times, publish_times, payloads))
+    return out
+
+
+def raw_messages(path: str | Path, topics: Iterable[str]) -> list[tuple[str, int, int, bytes]]:
+    """The messages of ``topics`` undecoded: ``(topic, log_time_ns, publish_time_ns, CDR
+    bytes)`` in log-time order (ties in file order), read through the files' message indexes
+    where they have them, else record by record."""
+    wanted = set(topics)
+    out: list[tuple[str, int, int, bytes]] = []
+    for file in mcap_files(path):
+        with open(file, "rb") as stream:
+            try:
+                reader = make_reader(stream)
+                summary = reader.get_summary()
+                blocks = None
+                if summary is not None and summary.chunk_indexes and all(
+                        c.message_index_offsets for c in summary.chunk_indexes):
+                    picked = {cid: c.topic for cid, c in summary.channels.items()
+                              if c.topic in wanted}
+                    blocks = []
+                    for chunk_index in summary.chunk_indexes:
+                        found = _chunk_blocks(stream, chunk_index, picked)
+                        if found is None:
+                            blocks = None
+                            break
+                        blocks.extend(found)
+                if blocks is not None:
+                    for topic, log_times, publish_times, payloads in blocks:
+                        rows = (payloads if isinstance(payloads, list)
+                                else [row.tobytes() for row in payloads])
+                        out.extend(zip([topic] * len(rows), log_times.tolist(),
+                                       publish_times.tolist(), rows, strict=True))
+                else:
+                    stream.seek(0)
+                    for _, channel, message in make_reader(stream).iter_messages(
+                            topics=list(wanted), log_time_order=False):
+                        out.append((channel.topic, message.log_time, message.publish_time,
+                                    message.data))
+            except (McapError, OSError, struct.error, IndexError) as err:
+                raise ValueError(f"{file}: unreadable MCAP ({err})") from err
+    out.sort(key=lambda m: m[1])
+    return out
+
+
+def topic_types(path: str | Path) -> dict[str, str]:
+    """Topic -> message type name of a bag (from the MCAP summaries, else by reading it)."""
+    out: dict[str, str] = {}
+    for file in mcap_files(path):
+        with open(file, "rb") as stream:
+            try:
+                summary = make_reader(stream).get_summary()
+            except (McapError, OSError, struct.error) as err:
+                raise ValueError(f"{file}: unreadable MCAP ({err})") from err
+        if summary is None:
+            return dict(read_bag(path, topics=()).types)
+        for channel in summary.channels.values():
+            schema = summary.schemas.get(channel.schema_id)
+            out[channel.topic] = normalise_type(schema.name) if schema is not None else ""
+    return out
+
+
+def _layout_rows(matrix: np.ndarray, checks) -> bool:
+    """Whether every row of ``matrix`` (N, length) has the CDR little-endian encapsulation and
+    the constant bytes ``checks`` [(start, end, bytes)] of a fixed layout."""
+    if not np.all(matrix[:, 1] == cdr.ENCAPSULATION[1]) or not np.all(matrix[:, 0] == 0):
+        return False
+    return all(np.array_equal(matrix[:, start:end],
+                              np.broadcast_to(np.frombuffer(seg, np.uint8), (len(matrix),
+                                                                              end - start)))
+               for start, end, seg in checks)
+
+
+def _stamp_column(matrix: np.ndarray) -> np.ndarray:
+    """(N,) int64 header stamps [ns] at the head of each CDR row (int32 sec, uint32 nanosec)."""
+    head = len(cdr.ENCAPSULATION)
+    sec = np.ascontiguousarray(matrix[:, head:head + 4]).view("<i4")[:, 0].astype(np.int64)
+    nsec = np.ascontiguousarray(matrix[:, head + 4:head + 8]).view("<u4")[:, 0].astype(np.int64)
+    return sec * 1_000_000_000 + nsec
+
+
+def _f64_columns(matrix: np.ndarray, start: int, n: int) -> np.ndarray:
+    """(N, n) float64 at byte ``start`` of each row."""
+    return np.ascontiguousarray(matrix[:, start:start + 8 * n]).view("<f8")
+
+
+def _bulk_joint_state(matrix, log_time_ns, types) -> JointStateSeries | None:
+    """The series of JointState rows that all have the first message's fixed layout (the
+    decoder's byte checks applied to every row at once), else None."""
+    first = _first([matrix[0].tobytes()], MsgType.JOINT_STATE, types, False)
+    names = tuple(first.name)
+    n = len(names)
+    present = tuple(len(a) > 0 for a in (first.position, first.velocity, first.effort))
+    layout = cdr.JointStateDecoder(names, first.header.frame_id, present, types=types).layout
+    if matrix.shape[1] != layout.length or not _layout_rows(matrix, layout.checks):
+        return None
+    arrays = [np.full((len(matrix), n), np.nan) if start is None
+              else _f64_columns(matrix, start, n) for start in layout.starts]
+    return JointStateSeries(stamp_ns=_stamp_column(matrix), log_time_ns=log_time_ns,
+                            names=names, position=arrays[0], velocity=arrays[1],
+                            effort=arrays[2])
+
+
+def _bulk_wrench(matrix, log_time_ns, types) -> WrenchSeries | None:
+    """The series of WrenchStamped rows that all have the first message's frame, else None."""
+    first = _first([matrix[0].tobytes()], MsgType.WRENCH_STAMPED, types, False)
+    decoder = cdr.WrenchStampedDecoder(first.header.frame_id, types=types)
+    layout = decoder.layout
+    if matrix.shape[1] != layout.length or not _layout_rows(matrix, layout.checks):
+        return None
+    values = _f64_columns(matrix, layout.starts[0], 6)
+    return WrenchSeries(stamp_ns=_stamp_column(matrix), log_time_ns=log_time_ns,
+                        frame_id=decoder.frame_id, force=values[:, :3].copy(),
+                        torque=values[:, 3:].copy())
+
+
+def _bulk_array(matrix, log_time_ns, types) -> ArraySeries | None:
+    """The series of Float64MultiArray rows that all have the first message's length and no
+    dims, else None."""
+    first = _first([matrix[0].tobytes()], MsgType.FLOAT64_MULTI_ARRAY, types, False)
+    decoder = cdr.Float64MultiArrayDecoder(len(first.data), types=types)
+    layout = decoder.layout
+    if matrix.shape[1] != layout.length or not _layout_rows(matrix, layout.checks):
+        return None
+    return ArraySeries(log_time_ns=log_time_ns,
+                       data=_f64_columns(matrix, layout.starts[0], decoder.length))
 
 
 def _decode_all(decode, payloads: list[bytes], strict: bool) -> list:
@@ -682,5 +959,16 @@ _SERIES_BUILDERS = MappingProxyType(
         MsgType.WRENCH_STAMPED: _wrench_series,
         MsgType.POSE_STAMPED: _pose_series,
         MsgType.FLOAT64_MULTI_ARRAY: _array_series,
+    }
+)
+
+#: Builders of the series of a topic whose messages all have one fixed layout, from the
+#: (N, length) payload array in one pass (None: not that layout; the per-message builders of
+#: :data:`_SERIES_BUILDERS` then read them, with the same numbers).
+_BULK_BUILDERS = MappingProxyType(
+    {
+        MsgType.JOINT_STATE: _bulk_joint_state,
+        MsgType.WRENCH_STAMPED: _bulk_wrench,
+        MsgType.FLOAT64_MULTI_ARRAY: _bulk_array,
     }
 )

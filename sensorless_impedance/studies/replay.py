@@ -19,6 +19,12 @@ config/panda.yaml); ``calibration`` overrides theirs. The output bag holds the i
 and the ground truth copied message for message (when present), and the estimate under the
 observer's topic prefix (:data:`.core.conventions.OBSERVER_PREFIX`), each estimate stamped with
 its joint-state sample's header stamp and log time, so ``analyze`` and ``calibrate`` work on it.
+
+A replay reads only the observer's input topics (:func:`input_topics`, decoded in bulk by
+:func:`.formats.bag.read_bag`) and runs the observer through the core's pipeline over the whole
+recording (:meth:`.core.observer_pipeline.ObserverPipeline.run`, the numbers of one
+``step`` a sample); the copied topics are moved as undecoded bytes
+(:func:`.formats.bag.raw_messages`).
 """
 
 from __future__ import annotations
@@ -36,7 +42,7 @@ from ..core.observers import OBSERVERS as REGISTRY
 from ..core.observers import REFERENCE, make_observer, observer_entry
 from ..core.params import make_config
 from ..core.series import ArraySeries, JointStateSeries
-from ..formats.bag import CONFIG_KEY, CONFIG_RECORD, BagWriter, mcap_files, normalise_type, read_bag
+from ..formats.bag import CONFIG_KEY, CONFIG_RECORD, BagWriter, raw_messages, read_bag
 from ..formats.cdr import JointStateEncoder, MsgType, WrenchStampedEncoder
 from ..formats.interfaces import is_installed
 
@@ -107,6 +113,30 @@ def _observer_config(group: str, config: dict, params: dict, calibration: str | 
     return make_config(group, values, where=f"{group} (bag configuration / params file)")
 
 
+def replay_arrays(bag):
+    """(series, q, qd, effort (N, 7), stamp_ns (N,), median period [s]) of a bag's joint states
+    (:func:`joint_arrays`); ValueError naming what is missing."""
+    return _joint_state_input(bag, "to replay")
+
+
+def observer_values(bag, group: str, params_file: str | Path | None = None,
+                    calibration: str | None = None) -> dict:
+    """The configured values of ``group`` (an observer group or 'controller') for a replay of
+    ``bag``: the bag's run configuration where it has them, else the params file's (default
+    config/panda.yaml), validated; vectors as tuples."""
+    from ..core.config_file import load_params_file
+    from ..core.params import to_dict
+    from ..core.resources import default_params_file
+
+    config = run_config(bag.metadata)
+    path = Path(params_file) if params_file is not None else default_params_file()
+    params = load_params_file(path) if path is not None else {}
+    if group == "controller":
+        return to_dict(make_config("controller", _stored(config.get("controller"),
+                                                         params.get("controller"))))
+    return to_dict(_observer_config(group, config, params, calibration))
+
+
 def estimate(bag, observer: str, *, calibration: str | None = None,
              params_file: str | Path | None = None, k_o: float | None = None) -> dict:
     """Run ``observer`` over a bag's joint states.
@@ -127,7 +157,7 @@ def estimate(bag, observer: str, *, calibration: str | None = None,
 
     entry = observer_entry(observer)  # ValueError naming the choices
     if isinstance(bag, (str, Path)):
-        bag = read_bag(bag)
+        bag = read_inputs(bag, observer)
     js, q, qd, effort, stamp, dt = _joint_state_input(bag, "to replay")
     notes = []
     jitter = np.abs(np.diff(stamp) * 1e-9 - dt).max()
@@ -147,24 +177,35 @@ def estimate(bag, observer: str, *, calibration: str | None = None,
         prefix = f"{prefix}_ko{k_o:g}"
     u = ctrl = None
     if entry.input == REFERENCE:
-        u = _references(bag, js, observer)
+        u = references(bag, js, observer)
         ctrl = make_config("controller",
                            _stored(config.get("controller"), params.get("controller")))
     pipeline = ObserverPipeline(make_observer(observer, cfg, dt, controller=ctrl))
-    n = len(stamp)
-    tau = np.zeros((n, 7))
-    wrench = np.empty((n, 6))
-    for k in range(n):
-        est = pipeline.step(q[k], qd[k], effort[k], u[k - 1] if u is not None and k > 0 else None)
-        tau[k] = est.tau_ext
-        wrench[k] = est.wrench
+    tau, wrench = pipeline.run(q, qd, effort, u)
     if pipeline.faults:
         notes.append(f"observer faults {pipeline.faults.summary()}")
     return {"prefix": prefix, "stamp_ns": stamp, "log_time_ns": np.asarray(js.log_time_ns),
             "tau": tau, "wrench": wrench, "dt": dt, "notes": notes}
 
 
-def _references(bag, js: JointStateSeries, observer: str) -> np.ndarray:
+def input_topics(observer: str) -> tuple[str, ...]:
+    """The topics ``observer`` replays: the joint states, and the reference for the observers
+    whose input it is."""
+    entry = observer_entry(observer)
+    return (Topics.JOINT_STATES, *((Topics.REFERENCE,) if entry.input == REFERENCE else ()))
+
+
+def read_inputs(path: str | Path, observer: str):
+    """The bag at ``path`` with only :func:`input_topics` decoded (those it has; the others are
+    listed in its ``types``), plus the ground truth's torques if present (for the tuner)."""
+    from ..formats.bag import topic_types
+
+    types = topic_types(path)
+    wanted = [t for t in (*input_topics(observer), Topics.TRUTH_TORQUES) if t in types]
+    return read_bag(path, topics=wanted)
+
+
+def references(bag, js: JointStateSeries, observer: str) -> np.ndarray:
     """The reference (N, 21) logged with each joint-state sample; ValueError if there is none."""
     ref = bag.topics.get(Topics.REFERENCE)
     if not isinstance(ref, ArraySeries) or ref.data.shape[1:] != (21,):
@@ -187,30 +228,13 @@ def _stored(stored, fallback) -> dict:
     return values
 
 
-def _raw_messages(path: Path, topics):
-    """(topic, msg_type, log_time, publish_time, data) of the wanted topics, in log-time order."""
-    from mcap.reader import make_reader
-
-    out = []
-    for file in mcap_files(path):
-        with open(file, "rb") as stream:
-            reader = make_reader(stream)
-            for schema, channel, message in reader.iter_messages(topics=list(topics),
-                                                                 log_time_order=True):
-                msg_type = normalise_type(schema.name) if schema is not None else ""
-                out.append((channel.topic, msg_type, message.log_time, message.publish_time,
-                            message.data))
-    out.sort(key=lambda m: m[2])
-    return out
-
-
 def observe_bag(bag_path: str | Path, observer: str, out: str | Path, *,
                 calibration: str | None = None, params_file: str | Path | None = None,
                 k_o: float | None = None) -> dict:
     """Replay ``bag_path`` through ``observer`` and write the bag ``out`` (see the module
     docstring). Returns ``{"prefix", "samples", "counts": {topic: n}, "notes": [...]}``."""
     bag_path = Path(bag_path)
-    bag = read_bag(bag_path)
+    bag = read_inputs(bag_path, observer)
     result = estimate(bag, observer, calibration=calibration, params_file=params_file, k_o=k_o)
     prefix = result["prefix"]
     out = Path(out)
@@ -222,7 +246,7 @@ def observe_bag(bag_path: str | Path, observer: str, out: str | Path, *,
                                         "prefix": prefix}, sort_keys=False)
     metadata[CONFIG_RECORD] = record
     present = [t for t in COPIED_TOPICS if t in bag.types]
-    raw = _raw_messages(bag_path, present)
+    raw = raw_messages(bag_path, present)
     notes = list(result["notes"])
     with BagWriter(out, metadata=metadata) as writer:
         types = {}
@@ -242,8 +266,8 @@ def observe_bag(bag_path: str | Path, observer: str, out: str | Path, *,
         # Merge the copied messages and the estimates in log-time order.
         i = 0
         for log_time, k in estimates:
-            while i < len(raw) and raw[i][2] <= log_time:
-                topic, _, lt, pt, data = raw[i]
+            while i < len(raw) and raw[i][1] <= log_time:
+                topic, lt, pt, data = raw[i]
                 if topic in types:
                     writer.write(topic, data, lt, pt)
                 i += 1
@@ -251,7 +275,7 @@ def observe_bag(bag_path: str | Path, observer: str, out: str | Path, *,
             writer.write(t_tau, js_enc.encode(stamp, None, None, result["tau"][k]), log_time)
             w = result["wrench"][k]
             writer.write(t_w, w_enc.encode(stamp, w[:3], w[3:]), log_time)
-        for topic, _, lt, pt, data in raw[i:]:
+        for topic, lt, pt, data in raw[i:]:
             if topic in types:
                 writer.write(topic, data, lt, pt)
     counts = writer.counts
