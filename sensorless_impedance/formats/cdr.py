@@ -424,8 +424,9 @@ def _f64_array(values) -> np.ndarray:
 class FixedLayout(NamedTuple):
     """The fixed layout a decoder reads fast, for decoding many messages at once: messages of
     ``length`` bytes whose bytes ``[start, end)`` equal ``constant`` for each of ``checks``
-    (after the CDR little-endian encapsulation and the stamp at bytes 4..12), with float64
-    arrays starting at ``starts`` (None: an array this layout has empty)."""
+    (after the CDR little-endian encapsulation and the stamp at bytes 4..12; the alignment
+    padding is not among them), with float64 arrays starting at ``starts`` (None: an array this
+    layout has empty)."""
 
     length: int
     checks: tuple[tuple[int, int, bytes], ...]
@@ -475,7 +476,8 @@ class JointStateDecoder:
     def layout(self) -> FixedLayout:
         """The fast layout: its length, constant bytes and where position, velocity and
         effort start (None: empty in this layout)."""
-        return FixedLayout(self._length, self._checks, self._offsets)
+        lay = self._layout
+        return FixedLayout(lay.length, tuple(r for f in lay.fixed for r in f.runs), lay.offsets)
 
     def decode(self, data: bytes, *, strict: bool = False) -> JointStateMsg:
         """The message (arrays of the fast path are read-only views into ``data``).
@@ -540,7 +542,7 @@ class WrenchStampedDecoder:
     def layout(self) -> FixedLayout:
         """The fast layout: its length, constant bytes and where force, torque (6 float64)
         start."""
-        return FixedLayout(self._length, ((self._head, self._data, self._tail),), (self._data,))
+        return FixedLayout(self._length, self._tail.runs, (self._data,))
 
     def decode(self, data: bytes, *, strict: bool = False) -> WrenchStampedMsg:
         """The message: force (3,) [N], torque (3,) [Nm] (read-only views on the fast path)."""
@@ -589,7 +591,7 @@ class Float64MultiArrayDecoder:
     @property
     def layout(self) -> FixedLayout:
         """The fast layout: its length, constant bytes and where the ``length`` values start."""
-        return FixedLayout(self._length, ((0, len(self._head), self._head),), (len(self._head),))
+        return FixedLayout(self._length, self._head.runs, (self._data,))
 
     def decode(self, data: bytes, *, strict: bool = False) -> np.ndarray:
         """The values (a read-only view into ``data`` on the fast path)."""
