@@ -2,7 +2,9 @@
 
 The EKF and the controller are a few hundred tiny array operations per sample; as NumPy calls
 each carries interpreter overhead that dominates the arithmetic. These kernels do the same
-arithmetic in compiled loops (cached on disk after the first run).
+arithmetic in compiled loops, cached on disk (:mod:`.kernel_cache`: one cache per content of this
+file, shared by every checkout, venv and colcon install tree; ``sensorless-impedance warm-cache``
+fills it ahead of the first start).
 Pinocchio calls (ABA derivatives, kinematics, Coriolis) stay in Python around them.
 
 Every kernel is pure (inputs are not modified unless named ``out``) and is tested against
@@ -16,10 +18,18 @@ import math
 import numpy as np
 from numba import njit
 
+from .kernel_cache import cached
+
 N = 7
 
 
-@njit(cache=True)
+def kernel(func):
+    """``numba.njit`` with the on-disk cache of :mod:`.kernel_cache` (shared by every install
+    tree of the same source)."""
+    return cached(njit(func))
+
+
+@kernel
 def pid_acceleration(x, u, gains):
     """e = Kd (qd_d - qd) + Kp (q_d - q) + Ki (iq_d - iq) (7,) [rad/s^2] for the EKF state x
     (28,), the reference u (21,) and the acceleration gains = [Kd; Kp; Ki] (21,); the PID torque
@@ -31,7 +41,7 @@ def pid_acceleration(x, u, gains):
     return y
 
 
-@njit(cache=True)
+@kernel
 def ekf_transition(x, a, Binv, BinvBc, da_dq, gains, dt, F):
     """Semi-implicit Euler step of the closed loop and its Jacobian.
 
@@ -68,7 +78,7 @@ def ekf_transition(x, a, Binv, BinvBc, da_dq, gains, dt, F):
     return xn
 
 
-@njit(cache=True)
+@kernel
 def covariance_predict(F, P, q_diag, torque_var, g_start):
     """F P F^T + G diag(torque_var) G^T + diag(q_diag), with G = F[:, g_start:g_start + 7] =
     df/dtau (the columns of the tau_ext state, through which a joint torque enters)."""
@@ -82,7 +92,7 @@ def covariance_predict(F, P, q_diag, torque_var, g_start):
     return Pn
 
 
-@njit(cache=True)
+@kernel
 def cholesky_into(A, L):
     """Lower Cholesky factor of A (n, n) (its lower triangle is read) into L (n, n, zeros above
     the diagonal); False (L partly written) when A is not positive-definite."""
@@ -102,7 +112,7 @@ def cholesky_into(A, L):
     return True
 
 
-@njit(cache=True)
+@kernel
 def cholesky_solve(A, B):
     """X with A X = B for symmetric positive-definite A (n, n), B (n, k); returns (X, ok).
 
@@ -133,7 +143,7 @@ def cholesky_solve(A, B):
     return X, True
 
 
-@njit(cache=True)
+@kernel
 def measurement_update(x, P, z, r_diag):
     """Kalman update with H = [I_nz 0] and R = diag(r_diag), Joseph form.
 
@@ -171,7 +181,7 @@ def measurement_update(x, P, z, r_diag):
 
 
 # --- controller -------------------------------------------------------------------------------
-@njit(cache=True)
+@kernel
 def euler_xyz_matrix(a, b, c):
     """Rx(a) Ry(b) Rz(c) (3, 3)."""
     ca, sa, cb, sb = math.cos(a), math.sin(a), math.cos(b), math.sin(b)
@@ -189,7 +199,7 @@ def euler_xyz_matrix(a, b, c):
     return R
 
 
-@njit(cache=True)
+@kernel
 def s_omega_xyz(a, b):
     """S_omega of XYZ Euler angles (3, 3): omega = S phi_dot."""
     ca, sa, cb, sb = math.cos(a), math.sin(a), math.cos(b), math.sin(b)
@@ -203,7 +213,7 @@ def s_omega_xyz(a, b):
     return S
 
 
-@njit(cache=True)
+@kernel
 def log3(R):
     """Rotation vector (3,) of a rotation matrix (angle in [0, pi])."""
     w = np.empty(3)
@@ -231,7 +241,7 @@ def log3(R):
     return (theta / (2.0 * math.sin(theta))) * w
 
 
-@njit(cache=True)
+@kernel
 def impedance_step(xi, xid, mass, damping, stiffness, p_d, R_d, h, dt, p_c, R_c, twist):
     """One semi-implicit Euler step of M xidd + D xid + K xi = [f; S^T R_d^T mu].
 
@@ -261,7 +271,7 @@ def impedance_step(xi, xid, mass, damping, stiffness, p_d, R_d, h, dt, p_c, R_c,
         twist[3 + i] = om[i]
 
 
-@njit(cache=True)
+@kernel
 def gaz_friction(qd, p1, p2, p3, offset, scale):
     """Gaz et al. friction p1 / (1 + exp(-p2 (qd + p3))) - offset, times scale (7,)."""
     out = np.empty(qd.shape[0])
@@ -270,7 +280,7 @@ def gaz_friction(qd, p1, p2, p3, offset, scale):
     return out
 
 
-@njit(cache=True)
+@kernel
 def clik_pid(ref, meas, q, qd, p_c, R_c, twist, p, R, J, B, gains, k_pc, k_null, q_null, lam,
              dt, e_pc, tau_pid):
     """CLIK (eq. 4) and PID (eq. 5) of one sample; updates ref = [qd_d; q_d; iq_d] and
@@ -321,7 +331,7 @@ def clik_pid(ref, meas, q, qd, p_c, R_c, twist, p, R, J, B, gains, k_pc, k_null,
         tau_pid[i] = acc
 
 
-@njit(cache=True)
+@kernel
 def clip_command(tau, tau_max, tau_prev, max_step, use_rate):
     """Clip tau to +-tau_max and, if use_rate, to tau_prev +- max_step; returns a new array."""
     out = np.empty(tau.shape[0])
@@ -333,7 +343,7 @@ def clip_command(tau, tau_max, tau_prev, max_step, use_rate):
     return out
 
 
-@njit(cache=True)
+@kernel
 def commanded_transition(x, a, Binv, da_dq, da_dv, dfric, dt, F):
     """Semi-implicit Euler step of B qdd = u - C qd - g - tau_f(qd) + tau_ext and its Jacobian.
 
@@ -362,7 +372,7 @@ def commanded_transition(x, a, Binv, da_dq, da_dv, dfric, dt, F):
     return xn
 
 
-@njit(cache=True)
+@kernel
 def franka_limits(tau, tau_prev, tau_max, max_step):
     """Franka's command limits: rate (tau_prev +- max_step), then magnitude (+-tau_max).
 
@@ -391,7 +401,7 @@ def franka_limits(tau, tau_prev, tau_max, max_step):
     return out, rate_hit, torque_hit
 
 
-@njit(cache=True)
+@kernel
 def quaternion_xyzw(R, out):
     """Unit quaternion [x, y, z, w] (w >= 0) of the rotation matrix R (3, 3) into ``out`` (4,);
     the formula of :func:`.rotations.quaternion_xyzw_from_matrix`."""
@@ -420,7 +430,7 @@ def quaternion_xyzw(R, out):
     return out
 
 
-@njit(cache=True)
+@kernel
 def outside_limits(q, qd, low, high, qd_max):
     """Whether any q[i] is outside [low[i], high[i]] or any |qd[i]| > qd_max[i] (the plant's
     joint limit check, :class:`.safety.JointLimitMonitor`)."""
@@ -430,7 +440,7 @@ def outside_limits(q, qd, low, high, qd_max):
     return False
 
 
-@njit(cache=True)
+@kernel
 def is_spd(P, rel_tol):
     """Whether P (n, n) is finite, symmetric to ``rel_tol`` relative to max |P| (at least 1) and
     positive-definite (a Cholesky factorisation succeeds)."""
@@ -450,7 +460,7 @@ def is_spd(P, rel_tol):
     return cholesky_into(P, np.zeros((n, n)))
 
 
-@njit(cache=True)
+@kernel
 def filter_state_code(x, P, rel_tol):
     """The health of a filter's state: 0 if x (n,) and P (n, n) are finite and P is symmetric
     (to ``rel_tol`` relative to max |P|, at least 1) and positive-definite; 1 if x or P is not
@@ -470,7 +480,7 @@ def filter_state_code(x, P, rel_tol):
     return 2
 
 
-@njit(cache=True)
+@kernel
 def shifted_gram(J, shift):
     """J J^T + shift I (m, m) for J (m, n)."""
     m, n = J.shape
@@ -486,7 +496,7 @@ def shifted_gram(J, shift):
     return A
 
 
-@njit(cache=True)
+@kernel
 def damped_wrench(J, tau, damping2, out):
     """h = (J J^T + damping2 I)^-1 J tau into out (m,), for J (m, n), tau (n,): the wrench whose
     J^T h is closest to the joint torques (damped least squares), without forming J^-T.
@@ -506,7 +516,7 @@ def damped_wrench(J, tau, damping2, out):
     return ok
 
 
-@njit(cache=True)
+@kernel
 def singular_values_above(J, s0, buf):
     """Whether every singular value of J (m, n), m <= n, is above s0: J J^T - s0^2 I is
     positive-definite (a Cholesky factorisation into ``buf`` (m, m) succeeds: far cheaper than an
@@ -515,7 +525,7 @@ def singular_values_above(J, s0, buf):
     return cholesky_into(shifted_gram(J, -s0 * s0), buf)
 
 
-@njit(cache=True)
+@kernel
 def all_finite3(a, b, c):
     """Whether the 1-D arrays a, b and c are all finite (one call instead of three NumPy
     reductions)."""
