@@ -39,6 +39,8 @@ impedance_controller:
     wrench_topic: "/ekf_observer/external_wrench_in_base_frame"
     # numpy .npz file written at shutdown with the controller's per-cycle times (joint state received, command published, wrench estimate received) (monotonic-clock ns, for `sensorless-impedance benchmark --graph`); '' for none (read-only)
     stats_file: ""
+    # configure and activate the (lifecycle-managed) controller at start-up, as in simulation; false: it waits unconfigured for `ros2 lifecycle set /impedance_controller configure` and `activate` (a robot's operator) (read-only)
+    autostart: true
     # a wrench estimate older than this many samples (1 ms each, of the joint states' time) is stale: the controller uses zero wrench (stiff position hold) [samples] (read-only)
     stale_wrench_samples: 5
     # time over which a wrench estimate that is valid again is ramped in [s] (read-only)

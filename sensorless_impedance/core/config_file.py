@@ -119,6 +119,11 @@ NODE_ONLY_PARAMS: dict[str, tuple[ParamSpec, ...]] = {
                   read_only=True),
         _stats_file("the controller's per-cycle times (joint state received, command "
                     "published, wrench estimate received)"),
+        ParamSpec("autostart", True,
+                  "configure and activate the (lifecycle-managed) controller at start-up, as in "
+                  "simulation; false: it waits unconfigured for `ros2 lifecycle set "
+                  "/impedance_controller configure` and `activate` (a robot's operator)",
+                  read_only=True),
         ParamSpec("stale_wrench_samples", 5,
                   "a wrench estimate older than this many samples (1 ms each, of the joint "
                   "states' time) is stale: the controller uses zero wrench (stiff position hold) "

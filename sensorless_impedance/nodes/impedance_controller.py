@@ -28,7 +28,6 @@ from __future__ import annotations
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped, WrenchStamped
-from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
@@ -49,7 +48,7 @@ from sensorless_impedance.core.conventions import (
 )
 from sensorless_impedance.core.robot_model import RobotModel
 from sensorless_impedance.core.rotations import matrix_from_quaternion_xyzw
-from sensorless_impedance.core.safety import JointStateGate
+from sensorless_impedance.core.safety import EquilibriumLimiter, JointStateGate
 from sensorless_impedance.core.stability import (
     LoopGains,
     WorkspaceSampler,
@@ -58,6 +57,7 @@ from sensorless_impedance.core.stability import (
 from sensorless_impedance.formats import cdr
 
 from . import qos
+from .lifecycle import ManagedNode
 from .parameters import ParameterSet, Settings
 from .reporting import Reporter
 from .runtime import parse_args, run
@@ -69,12 +69,23 @@ NODE = "impedance_controller"
 _STALE_CHECK_S = 0.01  # period of the stale joint state check, on the node's clock [s]
 
 
-class ImpedanceControllerNode(SavesTiming, Node):
+class ImpedanceControllerNode(SavesTiming, ManagedNode):
+    """The controller, lifecycle-managed (:mod:`.lifecycle`): parameters declared when built;
+    ``configure`` builds the model, the pipeline (gains) and the publishers and subscriptions;
+    it commands only while active; ``autostart`` true configures and activates it at once."""
+
+    deactivated_text = ("not commanding (no more /effort_command): the driver's hold or brake "
+                        "takes over")
+
     def __init__(self, node_name: str = NODE, **kwargs):
         super().__init__(node_name, **kwargs)
         self.pipeline: ControllerPipeline | None = None  # built once the parameters are read
         self.params = ParameterSet(self, node_specs(NODE), group="controller",
                                    check=self._check_settings)
+        self.autostart()
+
+    def configure_node(self) -> None:
+        """The model, the pipeline with the gains in force, publishers, subscriptions, timers."""
         opts, cfg = self.params.active.node, self.params.active.core
         self.mode = opts["mode"]
         self.wrench_topic = opts["wrench_topic"]
@@ -126,6 +137,25 @@ class ImpedanceControllerNode(SavesTiming, Node):
         #: Per-cycle times for the graph benchmark (None without ``stats_file``), keyed by stamp.
         self.timing = timing_log(opts["stats_file"], ("js_recv", "cmd_pub", "wrench_recv"))
 
+    def activate_node(self) -> None:
+        """Start from the measured state: the first joint state after activation resets the
+        pipeline there (equilibrium x^d = the TCP pose of the measured q, q_d = q, qd_d = 0, the
+        PID integrals int q_d = int q = 0 as an EKF that starts from this reference takes them,
+        zero wrench): its command holds the arm where it is (gravity and friction compensated,
+        no PID error). After an earlier active period nothing of it carries over: an approach to
+        an equilibrium is dropped and the wrench estimate is ramped in again over
+        ``wrench_ramp_time``."""
+        pipeline = self.pipeline
+        if pipeline.cycles:
+            o = SafetyOptions.from_options(self.params.active.node)
+            pipeline.limiter = EquilibriumLimiter(
+                o.max_equilibrium_step, o.max_equilibrium_rotation, o.equilibrium_policy,
+                o.equilibrium_speed, o.equilibrium_angular_speed, DT)
+            pipeline.wrench_gate(None, None, 0)  # into its fallback: ramped in from zero
+        pipeline.restart()
+        self.get_logger().info("active: commanding from the measured state (holding the arm "
+                               "where it is)")
+
     def _check_settings(self, settings: Settings) -> None:
         """A candidate gain set: the pipeline's checks (each joint's PID, the impedance update,
         the whole loop at the arm's current configuration); before the pipeline exists, at
@@ -165,6 +195,10 @@ class ImpedanceControllerNode(SavesTiming, Node):
         self.scheduler.joint_state(stamp_ns, sample[0], sample[1])
 
     def _on_equilibrium(self, msg: PoseStamped) -> None:
+        if not self.active:  # activation starts at the measured pose
+            self.pipeline.refuse_equilibrium("not active: an equilibrium pose is taken only "
+                                             "while commanding")
+            return
         p, o = msg.pose.position, msg.pose.orientation
         position = np.array([p.x, p.y, p.z])
         try:
@@ -181,6 +215,8 @@ class ImpedanceControllerNode(SavesTiming, Node):
 
     # --- the loop -------------------------------------------------------------------------
     def _process(self, stamp_ns: int, q: np.ndarray, qd: np.ndarray) -> None:
+        if not self.active:
+            return  # commands only while active (lifecycle)
         pipeline, settings = self.pipeline, self.params.take_due(stamp_ns)
         if settings is not None:  # so the EKF knows the sample too (ParameterSet.take_due)
             pipeline.set_config(settings.core, settings.node["max_wrench_force"])
@@ -203,6 +239,8 @@ class ImpedanceControllerNode(SavesTiming, Node):
 
     def _publish_records(self, ref: bytes, pose: bytes) -> None:
         """The reference (the EKF's input) and the TCP pose of the cycle just commanded."""
+        if not self.active:
+            return  # deactivated since the command
         self._pub_ref.publish(ref)
         self._pub_pose.publish(pose)
         self.published[Topics.REFERENCE] += 1

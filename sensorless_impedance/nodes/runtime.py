@@ -1,4 +1,14 @@
-"""What every node's ``main()`` shares: command-line help, the executor, the Jazzy spin idiom.
+"""What every node's ``main()`` shares: command-line help, the executor, the Jazzy spin idiom,
+the stop on SIGINT and SIGTERM.
+
+A stop (:func:`run`): rclpy's own signal handlers are not installed (they shut the context down
+at once, while callbacks still run and publish on it); SIGINT and SIGTERM set a flag instead,
+the spin loop sees it within its bounded wait, and then, with no callback running: each managed
+node leaves its active state (:meth:`.lifecycle.ManagedNode.stop`: the controller commands no
+more, the driver's hold or brake takes over), the nodes are destroyed in the reverse order of
+their creation (the recorder closes its bag), and only then is the context shut down. The
+process exits with 0 and logs no error. A signal while the nodes are still being built (e.g.
+while kernels compile) stops at once.
 
 The executor is rclpy's experimental ``EventsExecutor`` (it dispatches events in C++ and runs
 the 1 kHz loop several times faster than the ``SingleThreadedExecutor``; the graph benchmark
@@ -19,6 +29,7 @@ import argparse
 import gc
 import math
 import os
+import signal
 import sys
 import textwrap
 import time
@@ -29,9 +40,11 @@ from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 from rclpy.utilities import remove_ros_args
 
+from sensorless_impedance.core import kernel_cache
 from sensorless_impedance.core.config_file import node_specs
 
 EXECUTOR_ENV = "SENSORLESS_IMPEDANCE_EXECUTOR"
@@ -134,33 +147,97 @@ def parse_args(prog: str, description: str, argv: Sequence[str] | None,
     return parser.parse_args(non_ros[1:])
 
 
+class StopRequest:
+    """SIGINT and SIGTERM as a request to stop (see the module docstring), between
+    :meth:`install` and :meth:`restore`.
+
+    Attributes:
+        signal: the signal received (None before one).
+        armed: False while the nodes are built: a signal then raises KeyboardInterrupt (stop at
+            once); True once they spin: a signal only sets :attr:`signal`.
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        self.signal: int | None = None
+        self.armed = False
+        self._previous: dict[int, object] = {}
+
+    @property
+    def requested(self) -> bool:
+        return self.signal is not None
+
+    def install(self) -> None:
+        for sig in self.SIGNALS:
+            self._previous[sig] = signal.signal(sig, self._handle)
+
+    def restore(self) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        self._previous.clear()
+
+    def _handle(self, signum, frame) -> None:
+        self.signal = signum
+        if not self.armed:
+            raise KeyboardInterrupt
+
+
+def stop_nodes(nodes: Sequence[Node], executor=None) -> None:
+    """The ordered stop: every node that can leave an active state does (the controller stops
+    commanding first), then the nodes are taken off the executor and destroyed in reverse
+    order, then the executor is shut down. Call it with no callback running."""
+    for node in nodes:
+        stop = getattr(node, "stop", None)
+        if stop is not None:
+            stop()
+    for node in reversed(nodes):
+        if executor is not None:
+            executor.remove_node(node)
+        node.destroy_node()
+    if executor is not None:
+        executor.shutdown()
+
+
 def run(make_nodes: Callable[[], list[Node]], argv: Sequence[str] | None = None) -> int:
-    """``rclpy.init``, build the nodes, spin them on one executor until shutdown (Ctrl-C,
-    SIGTERM) or until a node's ``finished`` future is done; always ``rclpy.try_shutdown()``.
+    """``rclpy.init`` (without rclpy's signal handlers), build the nodes, spin them on one
+    executor until SIGINT or SIGTERM or until a node's ``finished`` future is done, then
+    :func:`stop_nodes` and ``rclpy.try_shutdown()``.
 
     Returns the process exit code: 0, or 2 when a node refuses its configuration.
     """
     apply_realtime_options(only=("fifo", "cpu"))  # inherited by the middleware's threads
-    rclpy.init(args=list(sys.argv if argv is None else argv))
+    stop = StopRequest()
+    stop.install()
     nodes: list[Node] = []
+    executor = None
     try:
+        rclpy.init(args=list(sys.argv if argv is None else argv),
+                   signal_handler_options=SignalHandlerOptions.NO)
+        notice = kernel_cache.compile_notice()
+        if notice is not None:
+            rclpy.logging.get_logger("sensorless_impedance").warning(notice)
         nodes = make_nodes()
         apply_realtime_options(only=("gc",))
         executor = make_executor()
         for node in nodes:
             executor.add_node(node)
+        stop.armed = True
         finished = [f for f in (getattr(n, "finished", None) for n in nodes) if f is not None]
         # spin_until_future_complete with a bounded wait, in a loop: the executor dispatches
         # events in C++ without returning to Python between them (less per event than a spin_once
-        # loop), and the loop still sees Ctrl-C,
-        # SIGTERM and every node's ``finished``.
+        # loop), and the loop still sees a stop request and every node's ``finished``.
         watched = finished[0] if len(finished) == 1 else Future()
-        while rclpy.ok() and not any(f.done() for f in finished):
+        while not stop.requested and rclpy.ok() and not any(f.done() for f in finished):
             executor.spin_until_future_complete(watched, timeout_sec=_SPIN_TIMEOUT_S)
-        # Finished: let the messages in flight reach their subscribers (the recorder) first.
-        deadline = time.monotonic() + _DRAIN_S
-        while rclpy.ok() and time.monotonic() < deadline:
-            executor.spin_once(timeout_sec=0.01)
+        if stop.requested:
+            rclpy.logging.get_logger("sensorless_impedance").info(
+                f"{signal.Signals(stop.signal).name}: stopping "
+                f"{', '.join(n.get_name() for n in nodes)}")
+        else:  # finished: let the messages in flight reach their subscribers (the recorder)
+            deadline = time.monotonic() + _DRAIN_S
+            while not stop.requested and rclpy.ok() and time.monotonic() < deadline:
+                executor.spin_once(timeout_sec=0.01)
         return 0
     except (KeyboardInterrupt, ExternalShutdownException):
         return 0
@@ -169,17 +246,13 @@ def run(make_nodes: Callable[[], list[Node]], argv: Sequence[str] | None = None)
         if not nodes:  # a node refused its configuration (rclpy's checks or ours)
             print(f"error: {e}", file=sys.stderr)
             return 2
-        if rclpy.ok():
-            raise
-        return 0  # a callback that raced with the shutdown (SIGINT, SIGTERM)
-    except Exception:
-        if rclpy.ok():
-            raise
-        return 0  # a callback that raced with the shutdown (SIGINT, SIGTERM)
-    finally:
-        for node in reversed(nodes):
-            node.destroy_node()
-        rclpy.try_shutdown()
+        raise
+    finally:  # (a second signal meanwhile is only recorded: the stop runs to its end)
+        try:
+            stop_nodes(nodes, executor)
+        finally:
+            rclpy.try_shutdown()
+            stop.restore()
 
 
 def take_waiting(handle, msg_type):
