@@ -124,6 +124,11 @@ class ImpedanceControllerNode(SavesTiming, ManagedNode):
                 "joint_state_dropped",
                 "joint state received before the previous one was processed: dropping the older"),
             executor=lambda: self.executor, publish_records=self._publish_records)
+        #: The last valid joint state received while inactive (stamp [ns], q, qd), or None.
+        self._held: tuple[int, np.ndarray, np.ndarray] | None = None
+        #: dt q [rad s] summed over the joint states received while inactive, the held one
+        #: excepted.
+        self._iq_inactive = np.zeros(N_JOINTS)
         #: Stamp [ns] of the first joint state the last parameter change was applied to.
         self.config_applied_at_ns: int | None = None
         #: Checks of the joint states (core.safety).
@@ -138,23 +143,44 @@ class ImpedanceControllerNode(SavesTiming, ManagedNode):
         self.timing = timing_log(opts["stats_file"], ("js_recv", "cmd_pub", "wrench_recv"))
 
     def activate_node(self) -> None:
-        """Start from the measured state: the first joint state after activation resets the
-        pipeline there (equilibrium x^d = the TCP pose of the measured q, q_d = q, qd_d = 0, the
-        PID integrals int q_d = int q = 0 as an EKF that starts from this reference takes them,
-        zero wrench): its command holds the arm where it is (gravity and friction compensated,
-        no PID error). After an earlier active period nothing of it carries over: an approach to
-        an equilibrium is dropped and the wrench estimate is ramped in again over
-        ``wrench_ramp_time``."""
-        pipeline = self.pipeline
-        if pipeline.cycles:
+        """Start from the measured state: the pipeline is reset at the newest measured q
+        (equilibrium x^d = its TCP pose, q_d = q, qd_d = 0, zero wrench at the first sample), so
+        the first command holds the arm where it is (gravity and friction compensated, no PID
+        error).
+
+        The PID integrals start equal (int q_d = int q: no integral action) and consistent with
+        the EKF's int q state, which integrates the same joint states: at the first activation
+        0, as the EKF takes it from the controller's first reference; at a later one the
+        controller's int q of its last active sample plus dt q of every joint state received
+        while inactive (the EKF kept integrating them). Nothing else of an earlier active
+        period carries over: an approach to an equilibrium is dropped and the wrench estimate
+        is ramped in again over ``wrench_ramp_time``."""
+        pipeline, held = self.pipeline, self._held
+        if not pipeline.cycles or held is None:
+            pipeline.restart()  # reset at the first joint state, integrals 0
+        else:
             o = SafetyOptions.from_options(self.params.active.node)
             pipeline.limiter = EquilibriumLimiter(
                 o.max_equilibrium_step, o.max_equilibrium_rotation, o.equilibrium_policy,
                 o.equilibrium_speed, o.equilibrium_angular_speed, DT)
             pipeline.wrench_gate(None, None, 0)  # into its fallback: ramped in from zero
-        pipeline.restart()
+            position = pipeline.controller.position
+            iq = position.iq + self._iq_inactive
+            if self.mode != "lockstep":  # the held sample is not stepped (see activated)
+                iq += DT * held[1]
+            pipeline.reset(held[1])
+            position.iq_d[:] = iq
+            position.iq[:] = iq
+        self._iq_inactive[:] = 0.0
         self.get_logger().info("active: commanding from the measured state (holding the arm "
                                "where it is)")
+
+    def activated(self) -> None:
+        """Lockstep: the plant waits for the command of the joint state it published last, which
+        came while the node was inactive: process that one now."""
+        held, self._held = self._held, None
+        if held is not None and self.mode == "lockstep":
+            self.scheduler.joint_state(*held)
 
     def _check_settings(self, settings: Settings) -> None:
         """A candidate gain set: the pipeline's checks (each joint's PID, the impedance update,
@@ -192,6 +218,11 @@ class ImpedanceControllerNode(SavesTiming, ManagedNode):
         if self.timing is not None:
             self.timing.add("js_recv", stamp_ns)
         self.stale.received(stamp_ns)
+        if not self.active:  # kept for activation (lockstep: the plant waits for its command)
+            if self._held is not None:  # a sample the controller will not step: int q goes on
+                self._iq_inactive += DT * self._held[1]
+            self._held = (stamp_ns, sample[0].copy(), sample[1].copy())
+            return
         self.scheduler.joint_state(stamp_ns, sample[0], sample[1])
 
     def _on_equilibrium(self, msg: PoseStamped) -> None:

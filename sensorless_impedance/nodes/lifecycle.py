@@ -10,7 +10,8 @@ the node is built (``ros2 param`` works in every state); a subclass does its set
 - ``configure``: :meth:`~ManagedNode.configure_node` (model, gains, publishers, subscriptions,
   timers). What it creates is remembered and destroyed again by ``cleanup``. A refusal
   (``ValueError``) is logged with its reason and leaves the node unconfigured.
-- ``activate``: :meth:`~ManagedNode.activate_node`, then :attr:`~ManagedNode.active` is true.
+- ``activate``: :meth:`~ManagedNode.activate_node`, then :attr:`~ManagedNode.active` is true,
+  then :meth:`~ManagedNode.activated`.
 - ``deactivate`` (and ``shutdown`` from active, and :meth:`~ManagedNode.stop`, what ``main()``
   calls at SIGINT or SIGTERM): :attr:`~ManagedNode.active` false first, then
   :meth:`~ManagedNode.deactivate_node`; the node logs what it stopped (for the controller: it
@@ -50,6 +51,9 @@ class ManagedNode(LifecycleNode):
 
     def activate_node(self) -> None:
         """Called before the node becomes active (raise ValueError to refuse)."""
+
+    def activated(self) -> None:
+        """Called once the node is active."""
 
     def deactivate_node(self) -> None:
         """Called once the node is no longer active."""
@@ -99,6 +103,8 @@ class ManagedNode(LifecycleNode):
             return TransitionCallbackReturn.FAILURE
         result = super().on_activate(state)  # the managed entities (lifecycle publishers)
         self.active = result == TransitionCallbackReturn.SUCCESS
+        if self.active:
+            self.activated()
         return result
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
