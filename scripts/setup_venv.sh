@@ -4,9 +4,12 @@
 #   bash scripts/setup_venv.sh
 #
 # Uses Python 3.12 or 3.11 (the ROS 2 Jazzy wheels exist only for those); PYTHON=/path/to/python
-# chooses one. Installs requirements.txt, then this package in editable mode (--no-deps).
-# Idempotent and cheap: a hash of requirements.txt, setup.py, the venv's Python version and the
-# checkout's path is kept in .venv/.setup-hash, and nothing is done while it matches.
+# chooses one. Installs requirements.txt, then this package in editable mode (--no-deps), then
+# compiles the numba kernels into the shared kernel cache (`sensorless-impedance warm-cache`,
+# ~/.cache/sensorless_impedance/numba), so that no node compiles them at its first start.
+# Idempotent and cheap: a hash of requirements.txt, setup.py, the kernels' source, the venv's
+# Python version and the checkout's path is kept in .venv/.setup-hash, and nothing is done while
+# it matches.
 set -euo pipefail
 
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -41,7 +44,7 @@ find_python() {
 
 wanted_hash() {  # $1: the venv's Python version
     {
-        cat "$ROOT/requirements.txt" "$ROOT/setup.py"
+        cat "$ROOT/requirements.txt" "$ROOT/setup.py" "$ROOT/sensorless_impedance/core/kernels.py"
         echo "python=$1"
         echo "root=$ROOT"
     } | sha256sum | cut -d' ' -f1
@@ -84,5 +87,7 @@ log "installing requirements.txt into $VENV (a few minutes the first time)"
 "$VENV/bin/python" -m pip install --quiet --upgrade pip
 "$VENV/bin/python" -m pip install --quiet -r "$ROOT/requirements.txt"
 "$VENV/bin/python" -m pip install --quiet -e "$ROOT" --no-deps
+log "compiling the numba kernels into the shared cache (about half a minute the first time)"
+"$VENV/bin/sensorless-impedance" warm-cache >&2
 wanted_hash "$venv_version" > "$STAMP"
 log "ready: $VENV"

@@ -5,6 +5,8 @@ and the generated tables of the documents.
     sensorless-impedance analyze BAG [--out DIR]
     sensorless-impedance benchmark [--json]
     sensorless-impedance benchmark --graph [--seconds 60] [--json]
+    sensorless-impedance benchmark --startup [--json]
+    sensorless-impedance warm-cache
     sensorless-impedance stability [--q Q] [--sample N] [--params-file F] [--json]
     sensorless-impedance params-file
     sensorless-impedance observe BAG --observer NAME [--calibration FILE] --out BAG2
@@ -103,6 +105,12 @@ def _cmd_analyze(args) -> int:
 
 
 def _cmd_benchmark(args) -> int:
+    if args.startup:
+        from .benchmarks.startup import format_startup_benchmark, run_startup_benchmark
+
+        result = run_startup_benchmark(keep=args.keep)
+        print(json.dumps(result, indent=2) if args.json else format_startup_benchmark(result))
+        return 0
     if args.graph:
         from .benchmarks.graph import format_graph_benchmark, run_graph_benchmark
 
@@ -119,6 +127,19 @@ def _cmd_benchmark(args) -> int:
     result = run_benchmark(seconds=10.0 if args.seconds is None else args.seconds)
     print(json.dumps(result, indent=2) if args.json else format_benchmark(result))
     return 0
+
+
+def _cmd_warm_cache(args) -> int:
+    import time
+
+    from .core import kernel_cache
+
+    t0 = time.monotonic()
+    print(kernel_cache.compile_notice() or "every kernel is in the cache", flush=True)
+    missing = kernel_cache.warm_cache()
+    print(f"kernel cache {kernel_cache.cache_root()}: ready in {time.monotonic() - t0:.1f} s"
+          + (f"; not cached: {missing}" if missing else ""))
+    return 1 if missing else 0
 
 
 def _cmd_observe(args) -> int:
@@ -238,13 +259,21 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --graph: the nodes follow the plant's /clock (use_sim_time true, "
                         "one more 1 kHz subscription per node); default: the wall clock, as "
                         "on a robot")
+    b.add_argument("--startup", action="store_true",
+                   help="cold and warm start of each node (spawn to first output message) from a "
+                        "fresh copy of the package, against the running graph")
     b.add_argument("--no-lockstep", action="store_true",
                    help="with --graph: skip the lockstep real-time-factor run")
     b.add_argument("--no-recorder", action="store_true",
                    help="with --graph: without the recorder (what recording costs)")
     b.add_argument("--keep", default=None, metavar="DIR",
-                   help="with --graph: keep each run's timing files (.npz), logs and bag in DIR")
+                   help="with --graph: keep each run's timing files (.npz), logs and bag in DIR; "
+                        "with --startup: the fresh trees and the logs")
     b.set_defaults(func=_cmd_benchmark)
+    w = sub.add_parser("warm-cache", help="compile the numba kernels into the shared cache "
+                                          "(after set-up or colcon build: no node compiles at "
+                                          "its first start)")
+    w.set_defaults(func=_cmd_warm_cache)
     st = sub.add_parser("stability", help="margin of the linearised 1 kHz loop at a configuration "
                                           "or over a sample of the workspace")
     st.add_argument("--q", default=None, metavar="Q",

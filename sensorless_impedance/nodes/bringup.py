@@ -9,7 +9,10 @@ The nodes read their sections of the params file by name. In lockstep mode all b
 use the plant's /clock (``use_sim_time`` forced true); in realtime mode each node's
 ``use_sim_time`` is what its parameters say (e.g. ``-p impedance_controller:use_sim_time:=false``
 for the wall clock, as on a robot). With ``exit_when_done`` on panda_sim the process ends (and the
-bag is closed) when the run's duration is reached; otherwise on Ctrl-C or SIGTERM.
+bag is closed) when the run's duration is reached; otherwise on Ctrl-C or SIGTERM. At the stop
+the controller stops commanding first (it leaves its active state), then the nodes are destroyed
+in reverse order (the recorder closes its bag), then the context is shut down
+(:func:`.runtime.run`).
 """
 
 from __future__ import annotations

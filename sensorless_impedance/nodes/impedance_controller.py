@@ -21,6 +21,13 @@ clock (the plant's, with use_sim_time) reads t applies from the first joint stat
 t is the stamp of the /parameter_events message, from which the EKF aligns its model.
 Faults (refused inputs, limited wrenches, refused poses or gains) are counted by the pipeline and
 logged at most once a second, from a wall-clock timer.
+
+A lifecycle node (:mod:`.lifecycle`, ``ros2 lifecycle``): ``configure`` builds the model, the
+pipeline with the gains and the publishers and subscriptions; it commands only while active
+(joint states received while inactive are checked and kept, nothing is published);
+``activate`` starts from the measured state (:meth:`ImpedanceControllerNode.activate_node`);
+``deactivate``, and SIGINT or SIGTERM, stop the commands: the driver's hold or brake takes over.
+``autostart`` (true in config/panda.yaml, simulation) configures and activates it when built.
 """
 
 from __future__ import annotations

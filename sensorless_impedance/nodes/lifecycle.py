@@ -139,7 +139,7 @@ class ManagedNode(LifecycleNode):
 
     def _created_since(self, before: tuple[list, list, list]) -> tuple[list, list, list]:
         return tuple([e for e in now if e not in old]
-                     for now, old in zip(self._snapshot(), before))
+                     for now, old in zip(self._snapshot(), before, strict=True))
 
     def _destroy(self, entities: tuple[list, list, list]) -> None:
         """Destroy publishers, subscriptions and timers (what configure created)."""
