@@ -50,6 +50,7 @@ SUPPORT = {
 }
 _TIMEOUT_S = 180.0  # longest wait for a first output (a start that compiles every kernel) [s]
 _SETTLE_S = 3.0  # wall time the support graph runs before a measured start [s]
+_QUIET_S = 1.0  # silence on the measured topic before a start [s]
 
 
 def _fresh_tree(root: Path) -> Path:
@@ -109,6 +110,20 @@ def _stop(procs: list[subprocess.Popen]) -> None:
             p.wait()
 
 
+def _quiet(topic: str, probe: _FirstMessage, executor) -> None:
+    """Wait until ``topic`` has carried nothing for _QUIET_S (what an earlier process sent is
+    delivered and forgotten), then forget its first message."""
+    deadline = time.monotonic() + _TIMEOUT_S
+    while time.monotonic() < deadline:
+        probe.first.pop(topic, None)
+        until = time.monotonic() + _QUIET_S
+        while time.monotonic() < until and topic not in probe.first:
+            executor.spin_once(timeout_sec=0.01)
+        if topic not in probe.first:
+            return
+    raise RuntimeError(f"{topic} never went quiet: another publisher is on the domain")
+
+
 def _time_start(name: str, tree: Path, env: dict, probe: _FirstMessage, executor,
                 logs: Path, tag: str) -> float | None:
     """Seconds from the spawn of ``name`` (from ``tree``) to its first output; None if none
@@ -118,7 +133,7 @@ def _time_start(name: str, tree: Path, env: dict, probe: _FirstMessage, executor
     run_env = {**env, "PYTHONPATH": os.pathsep.join(filter(None, (str(tree),
                                                                    env.get("PYTHONPATH"))))}
     run_env.pop("PYTHONDONTWRITEBYTECODE", None)  # a user's start writes its byte code
-    probe.first.pop(topic, None)
+    _quiet(topic, probe, executor)
     t0 = time.monotonic()
     proc = subprocess.Popen([sys.executable, "-m", module, *args], env=run_env,
                             stdout=(logs / f"{name}_{tag}.log").open("w"),
