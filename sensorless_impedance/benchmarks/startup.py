@@ -8,7 +8,9 @@ against the rest of the graph already running from the installed package:
 - ``cold_start_s``: its first start from the fresh tree;
 - ``warm_start_s``: the next start of the same tree (byte code written, files in the page cache).
 
-The first output is what the node is for: panda_sim's first /joint_states, the controller's
+``cold_cpu_s`` / ``warm_cpu_s`` are the CPU seconds (user + system) the process used until
+then: on a machine shared with other work the wall time grows with the load, the CPU time much
+less. The first output is what the node is for: panda_sim's first /joint_states, the controller's
 first /effort_command, the EKF's first wrench estimate, bringup's first /effort_command. A
 probe node in this process receives it; the time is this process's monotonic clock at its
 callback minus the one read just before the spawn. The result also says whether every kernel
@@ -124,10 +126,19 @@ def _quiet(topic: str, probe: _FirstMessage, executor) -> None:
     raise RuntimeError(f"{topic} never went quiet: another publisher is on the domain")
 
 
+def _cpu_s(pid: int) -> float | None:
+    """User + system CPU time [s] a running process has used (Linux /proc), or None."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def _time_start(name: str, tree: Path, env: dict, probe: _FirstMessage, executor,
-                logs: Path, tag: str) -> float | None:
-    """Seconds from the spawn of ``name`` (from ``tree``) to its first output; None if none
-    came within the timeout."""
+                logs: Path, tag: str) -> tuple[float | None, float | None]:
+    """Seconds from the spawn of ``name`` (from ``tree``) to its first output, and the CPU
+    seconds it used until then; (None, None) if none came within the timeout."""
     module, topic = MEASURED[name]
     args = _bringup_args() if name == "bringup" else _ros_args()
     run_env = {**env, "PYTHONPATH": os.pathsep.join(filter(None, (str(tree),
@@ -142,7 +153,9 @@ def _time_start(name: str, tree: Path, env: dict, probe: _FirstMessage, executor
         deadline = t0 + _TIMEOUT_S
         while topic not in probe.first and time.monotonic() < deadline and proc.poll() is None:
             executor.spin_once(timeout_sec=0.005)
-        return probe.first[topic] - t0 if topic in probe.first else None
+        if topic not in probe.first:
+            return None, None
+        return probe.first[topic] - t0, _cpu_s(proc.pid)
     finally:
         _stop([proc])
 
@@ -156,7 +169,8 @@ def run_startup_benchmark(nodes: tuple[str, ...] = tuple(MEASURED),
 
 
     cached = not kernel_cache.uncached()
-    result = {"cold_start_s": {}, "warm_start_s": {}, "first_output": {},
+    result = {"cold_start_s": {}, "warm_start_s": {}, "cold_cpu_s": {}, "warm_cpu_s": {},
+              "first_output": {}, "load_average": os.getloadavg()[0], "cpus": os.cpu_count(),
               "kernels_cached": cached, "kernel_cache": str(kernel_cache.cache_root())}
     bin_dir = Path(sys.executable).parent
     work = Path(keep) if keep else Path(tempfile.mkdtemp(prefix="startup_"))
@@ -181,10 +195,10 @@ def run_startup_benchmark(nodes: tuple[str, ...] = tuple(MEASURED),
                         executor.spin_once(timeout_sec=0.01)
                     tree = _fresh_tree(work / name)
                     result["first_output"][name] = MEASURED[name][1]
-                    result["cold_start_s"][name] = _time_start(name, tree, env, probe, executor,
-                                                               work, "cold")
-                    result["warm_start_s"][name] = _time_start(name, tree, env, probe, executor,
-                                                               work, "warm")
+                    for tag in ("cold", "warm"):
+                        wall, cpu = _time_start(name, tree, env, probe, executor, work, tag)
+                        result[f"{tag}_start_s"][name] = wall
+                        result[f"{tag}_cpu_s"][name] = cpu
                 finally:
                     _stop(support)
         finally:
@@ -202,11 +216,14 @@ def format_startup_benchmark(result: dict) -> str:
     def fmt(v):
         return "  none" if v is None else f"{v:6.2f}"
 
-    lines = [f"{'node':22s} {'cold [s]':>9s} {'warm [s]':>9s}  first output",
-             "-" * 72]
+    lines = [f"{'node':22s} {'cold [s]':>9s} {'warm [s]':>9s} {'cold CPU':>9s} {'warm CPU':>9s}"
+             "  first output", "-" * 96]
     for name, topic in result["first_output"].items():
-        lines.append(f"{name:22s} {fmt(result['cold_start_s'][name]):>9s} "
-                     f"{fmt(result['warm_start_s'][name]):>9s}  {topic}")
+        lines.append(f"{name:22s} " + " ".join(
+            f"{fmt(result[k][name]):>9s}" for k in ("cold_start_s", "warm_start_s",
+                                                     "cold_cpu_s", "warm_cpu_s")) + f"  {topic}")
+    lines.append(f"load average at the start {result['load_average']:.1f} on {result['cpus']} "
+                 "CPUs (wall times grow with it; CPU times much less)")
     lines.append(f"kernels in the cache before the runs: {result['kernels_cached']} "
                  f"({result['kernel_cache']})")
     return "\n".join(lines)
