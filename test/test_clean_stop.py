@@ -7,7 +7,7 @@ Each round runs one graph of separate processes (panda_sim, impedance_controller
 recorder) on the test's domain and one bringup (every node in one process, with a recorder) on a
 second domain, lets them run, then sends the round's signal to all five at once. Rounds
 alternate SIGINT and SIGTERM; ``$SENSORLESS_IMPEDANCE_STOP_ROUNDS`` rounds per mode. A round
-costs the start-up of five processes side by side (15-50 s on a shared 2-core machine), so the
+costs the start-up of five processes side by side (tens of seconds on a shared machine), so the
 default is 4 (each executable stopped twice by each signal in each mode, a few minutes);
 ``SENSORLESS_IMPEDANCE_STOP_ROUNDS=20`` stops each ten times by each signal in each mode.
 

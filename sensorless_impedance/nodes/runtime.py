@@ -162,7 +162,16 @@ class StopRequest:
     def __init__(self):
         self.signal: int | None = None
         self.armed = False
+        #: Done at the first signal (or by :meth:`finish`): what the spin waits on. (An
+        #: executor that always has work, lockstep in one process, returns from a bounded spin
+        #: only when the future it waits on is done.)
+        self.future = Future()
         self._previous: dict[int, object] = {}
+
+    def finish(self, *_) -> None:
+        """End the spin (a node's run is finished, or a signal came)."""
+        if not self.future.done():
+            self.future.set_result(True)
 
     @property
     def requested(self) -> bool:
@@ -181,6 +190,7 @@ class StopRequest:
         self.signal = signum
         if not self.armed:
             raise KeyboardInterrupt
+        self.finish()
 
 
 def stop_nodes(nodes: Sequence[Node], executor=None) -> None:
@@ -224,12 +234,13 @@ def run(make_nodes: Callable[[], list[Node]], argv: Sequence[str] | None = None)
             executor.add_node(node)
         stop.armed = True
         finished = [f for f in (getattr(n, "finished", None) for n in nodes) if f is not None]
+        for f in finished:
+            f.add_done_callback(stop.finish)
         # spin_until_future_complete with a bounded wait, in a loop: the executor dispatches
         # events in C++ without returning to Python between them (less per event than a spin_once
-        # loop), and the loop still sees a stop request and every node's ``finished``.
-        watched = finished[0] if len(finished) == 1 else Future()
-        while not stop.requested and rclpy.ok() and not any(f.done() for f in finished):
-            executor.spin_until_future_complete(watched, timeout_sec=_SPIN_TIMEOUT_S)
+        # loop); it returns once a signal or a node's ``finished`` completes stop.future.
+        while not stop.future.done() and rclpy.ok():
+            executor.spin_until_future_complete(stop.future, timeout_sec=_SPIN_TIMEOUT_S)
         if stop.requested:
             rclpy.logging.get_logger("sensorless_impedance").info(
                 f"{signal.Signals(stop.signal).name}: stopping "
