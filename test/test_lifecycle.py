@@ -174,3 +174,24 @@ def test_autostart_false_refuses_an_equilibrium_while_inactive(ros_context, exec
     assert client.set(Transition.TRANSITION_CONFIGURE)
     assert spin_until(executor, lambda: client.count_publishers(Topics.EFFORT_COMMAND) == 1,
                       timeout_s=10.0)
+
+
+def test_autostart_configure_refusal_names_the_reason(ros_context, monkeypatch):
+    """With autostart, a refused configure fails the construction with its reason, as a plain
+    node's did (``main()`` exits with 2); without autostart the node stays unconfigured and
+    says why."""
+    def refuse(self):
+        raise ValueError("calibration file /nonexistent.yaml not found")
+
+    monkeypatch.setattr(ImpedanceControllerNode, "configure_node", refuse)
+    with pytest.raises(ValueError, match="configure refused: calibration file"):
+        ImpedanceControllerNode(context=ros_context)
+    node = ImpedanceControllerNode(context=ros_context,
+                                   parameter_overrides=_params(autostart=False))
+    try:
+        from rclpy.lifecycle import TransitionCallbackReturn
+
+        assert node.trigger_configure() == TransitionCallbackReturn.FAILURE
+        assert node.state_label == "unconfigured" and "calibration file" in node.refusal
+    finally:
+        node.destroy_node()

@@ -43,6 +43,8 @@ class ManagedNode(LifecycleNode):
         super().__init__(node_name, **kwargs)
         self.active = False
         self.configured = False
+        #: Why the last transition was refused ('' if none was).
+        self.refusal = ""
         self._entities: tuple[list, list, list] = ([], [], [])
 
     # --- what a subclass provides -----------------------------------------------------------
@@ -66,16 +68,21 @@ class ManagedNode(LifecycleNode):
 
     def autostart(self) -> bool:
         """Configure and activate now if the ``autostart`` parameter is true; whether the node
-        is active afterwards (False also when a transition was refused: its reason is logged).
+        is active afterwards.
+
+        Raises:
+            ValueError: with autostart, a transition was refused (its reason), as a plain
+                node's constructor refuses its configuration (``main()`` exits with 2).
         """
         if not self.get_parameter("autostart").value:
             self.get_logger().info(
                 f"unconfigured (autostart false): waiting for `ros2 lifecycle set "
                 f"{self.get_fully_qualified_name()} configure`, then `activate`")
             return False
-        if self.trigger_configure() != TransitionCallbackReturn.SUCCESS:
-            return False
-        return self.trigger_activate() == TransitionCallbackReturn.SUCCESS
+        for transition in (self.trigger_configure, self.trigger_activate):
+            if transition() != TransitionCallbackReturn.SUCCESS:
+                raise ValueError(f"{self.get_fully_qualified_name()}: {self.refusal}")
+        return True
 
     def stop(self) -> None:
         """Leave the active state (the node's last act on SIGINT or SIGTERM), if in it."""
@@ -87,9 +94,15 @@ class ManagedNode(LifecycleNode):
         try:
             self.configure_node()
         except (ValueError, FileNotFoundError) as e:
-            self.get_logger().error(f"configure refused: {e}")
+            self.refusal = f"configure refused: {e}"
+            self.get_logger().error(self.refusal)
             self._destroy(self._created_since(before))
             return TransitionCallbackReturn.FAILURE
+        except Exception as e:  # a bug: rclpy would turn it into ERROR without a word
+            self.refusal = f"configure failed: {e!r}"
+            self.get_logger().error(self.refusal)
+            self._destroy(self._created_since(before))
+            return TransitionCallbackReturn.ERROR
         self._entities = self._created_since(before)
         self.configured = True
         self.get_logger().info("configured")
@@ -99,7 +112,8 @@ class ManagedNode(LifecycleNode):
         try:
             self.activate_node()
         except ValueError as e:
-            self.get_logger().error(f"activate refused: {e}")
+            self.refusal = f"activate refused: {e}"
+            self.get_logger().error(self.refusal)
             return TransitionCallbackReturn.FAILURE
         result = super().on_activate(state)  # the managed entities (lifecycle publishers)
         self.active = result == TransitionCallbackReturn.SUCCESS
