@@ -11,6 +11,11 @@ costs the start-up of five processes side by side (tens of seconds on a shared m
 default is 4 (each executable stopped twice by each signal in each mode, a few minutes);
 ``SENSORLESS_IMPEDANCE_STOP_ROUNDS=20`` stops each ten times by each signal in each mode.
 
+Before the signal, a log may hold the run's own fault reports (in realtime on a loaded machine
+late cycles can trip a reflex, docs/performance.md): there only crash signs count (FATAL,
+traceback, exception, segmentation fault). From the process's own "SIGINT: stopping" (or
+SIGTERM) line on, which every log must have, any error line is a failure.
+
 The fault reports that a stopping neighbour would provoke (panda_sim's communication reflex
 when the controller's commands stop first, the controller's "no valid joint state" when the
 plant stops first) are legitimate errors of the graph, not of the stop: the graph runs with
@@ -39,9 +44,11 @@ BIN = Path(sys.executable).parent
 ROUNDS = int(os.environ.get("SENSORLESS_IMPEDANCE_STOP_ROUNDS", "4"))
 #: Samples every stream has carried before the signal (mid-run) [samples].
 RUNNING = 300
-#: What a clean stop never logs.
-BAD = re.compile(r"\[(ERROR|FATAL)\]|Traceback|Exception|Segmentation|context is invalid|"
-                 r"error", re.IGNORECASE)
+#: What a process never logs: a crash or an exception in a callback.
+CRASH = re.compile(r"\[FATAL\]|Traceback|Exception|Segmentation|context is invalid|core dumped",
+                   re.IGNORECASE)
+#: What a clean stop never logs, from the line that says it is stopping on.
+BAD = re.compile(r"\[(ERROR|FATAL)\]|error|" + CRASH.pattern, re.IGNORECASE)
 #: Far beyond a round: the neighbours' stop raises no fault report (see the module docstring).
 QUIET = ("-p", "max_missed_cycles:=1000000")
 QUIET_CONTROLLER = ("-p", "stale_joint_state_samples:=100000")
@@ -122,7 +129,12 @@ def test_sigint_and_sigterm_stop_every_executable_cleanly(mode, ros_context, exe
                 except subprocess.TimeoutExpired:
                     code = "timeout"
                 text = _log(d, name)
-                bad = [line for line in text.splitlines() if BAD.search(line)]
+                lines = text.splitlines()
+                at = next((i for i, line in enumerate(lines)
+                           if f"{sig.name}: stopping" in line), None)
+                bad = [line for line in lines[:at] if CRASH.search(line)] + (
+                    ["(no stop line)"] if at is None else
+                    [line for line in lines[at:] if BAD.search(line)])
                 if code != 0 or bad:
                     failures.append(f"round {r} {sig.name} {name}: exit {code}, "
                                     f"{bad[:3]}\n{text[-1500:]}")
