@@ -29,6 +29,13 @@ logged at most once a second, from a wall-clock timer, as are a command topic th
 subscribes and wrench estimates from a node other than the configured observer (refused). A
 driver that restarts (joint states from a new clock origin) restarts the controller at the
 measured state.
+
+A lifecycle node (:mod:`.lifecycle`, ``ros2 lifecycle``): ``configure`` builds the model, the
+pipeline with the gains and the publishers and subscriptions; it commands only while active
+(joint states received while inactive are checked and kept, nothing is published);
+``activate`` starts from the measured state (:meth:`ImpedanceControllerNode.activate_node`);
+``deactivate``, and SIGINT or SIGTERM, stop the commands: the driver's hold or brake takes over.
+``autostart`` (true in config/panda.yaml, simulation) configures and activates it when built.
 """
 
 from __future__ import annotations
@@ -36,7 +43,6 @@ from __future__ import annotations
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped, WrenchStamped
-from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
@@ -56,7 +62,7 @@ from sensorless_impedance.core.conventions import (
 )
 from sensorless_impedance.core.robot_model import RobotModel
 from sensorless_impedance.core.rotations import matrix_from_quaternion_xyzw
-from sensorless_impedance.core.safety import JointStateGate
+from sensorless_impedance.core.safety import EquilibriumLimiter, JointStateGate
 from sensorless_impedance.core.stability import (
     LoopGains,
     WorkspaceSampler,
@@ -73,6 +79,7 @@ from .driver_interface import (
     driver_qos,
     read_driver_params,
 )
+from .lifecycle import ManagedNode
 from .parameters import ParameterSet, Settings
 from .reporting import Reporter
 from .runtime import parse_args, run
@@ -84,15 +91,26 @@ NODE = "impedance_controller"
 _STALE_CHECK_S = 0.01  # period of the stale joint state check, on the node's clock [s]
 
 
-class ImpedanceControllerNode(SavesTiming, Node):
+class ImpedanceControllerNode(SavesTiming, ManagedNode):
+    """The controller, lifecycle-managed (:mod:`.lifecycle`): parameters declared when built;
+    ``configure`` builds the model, the pipeline (gains) and the publishers and subscriptions;
+    it commands only while active; ``autostart`` true configures and activates it at once."""
+
+    deactivated_text = ("not commanding (no more commands on its command_topic): the driver's "
+                        "hold or brake takes over")
+
     def __init__(self, node_name: str = NODE, **kwargs):
         super().__init__(node_name, **kwargs)
         self.pipeline: ControllerPipeline | None = None  # built once the parameters are read
         self.params = ParameterSet(self, node_specs(NODE), group="controller",
                                    check=self._check_settings)
-        opts, cfg = self.params.active.node, self.params.active.core
         #: The driver's interface (core/joint_map.py DRIVER_SPECS): topics, QoS, joint orders.
-        self.driver = driver = read_driver_params(self, NODE)
+        self.driver = read_driver_params(self, NODE)
+        self.autostart()
+
+    def configure_node(self) -> None:
+        """The model, the pipeline with the gains in force, publishers, subscriptions, timers."""
+        opts, cfg, driver = self.params.active.node, self.params.active.core, self.driver
         self.mode = opts["mode"]
         self.wrench_topic = opts["wrench_topic"]
         self.model = RobotModel(armature=cfg.armature)
@@ -140,6 +158,11 @@ class ImpedanceControllerNode(SavesTiming, Node):
                 "joint_state_dropped",
                 "joint state received before the previous one was processed: dropping the older"),
             executor=lambda: self.executor, publish_records=self._publish_records)
+        #: The last valid joint state received while inactive (stamp [ns], q, qd), or None.
+        self._held: tuple[int, np.ndarray, np.ndarray] | None = None
+        #: dt q [rad s] summed over the joint states received while inactive, the held one
+        #: excepted.
+        self._iq_inactive = np.zeros(N_JOINTS)
         #: Stamp [ns] of the first joint state the last parameter change was applied to.
         self.config_applied_at_ns: int | None = None
         #: Checks of the joint states (core.safety).
@@ -152,6 +175,46 @@ class ImpedanceControllerNode(SavesTiming, Node):
         self._reporter.every_report(self._status_tick)  # the status, once a second
         #: Per-cycle times for the graph benchmark (None without ``stats_file``), keyed by stamp.
         self.timing = timing_log(opts["stats_file"], ("js_recv", "cmd_pub", "wrench_recv"))
+
+    def activate_node(self) -> None:
+        """Start from the measured state: the pipeline is reset at the newest measured q
+        (equilibrium x^d = its TCP pose, q_d = q, qd_d = 0, zero wrench at the first sample), so
+        the first command holds the arm where it is (gravity and friction compensated, no PID
+        error).
+
+        The PID integrals start equal (int q_d = int q: no integral action) and consistent with
+        the EKF's int q state, which integrates the same joint states: at the first activation
+        0, as the EKF takes it from the controller's first reference; at a later one the
+        controller's int q of its last active sample plus dt q of every joint state received
+        while inactive (the EKF kept integrating them). Nothing else of an earlier active
+        period carries over: an approach to an equilibrium is dropped and the wrench estimate
+        is ramped in again over ``wrench_ramp_time``."""
+        pipeline, held = self.pipeline, self._held
+        if not pipeline.cycles or held is None:
+            pipeline.restart()  # reset at the first joint state, integrals 0
+        else:
+            o = SafetyOptions.from_options(self.params.active.node)
+            pipeline.limiter = EquilibriumLimiter(
+                o.max_equilibrium_step, o.max_equilibrium_rotation, o.equilibrium_policy,
+                o.equilibrium_speed, o.equilibrium_angular_speed, DT)
+            pipeline.wrench_gate(None, None, 0)  # into its fallback: ramped in from zero
+            position = pipeline.controller.position
+            iq = position.iq + self._iq_inactive
+            if self.mode != "lockstep":  # the held sample is not stepped (see activated)
+                iq += DT * held[1]
+            pipeline.reset(held[1])
+            position.iq_d[:] = iq
+            position.iq[:] = iq
+        self._iq_inactive[:] = 0.0
+        self.get_logger().info("active: commanding from the measured state (holding the arm "
+                               "where it is)")
+
+    def activated(self) -> None:
+        """Lockstep: the plant waits for the command of the joint state it published last, which
+        came while the node was inactive: process that one now."""
+        held, self._held = self._held, None
+        if held is not None and self.mode == "lockstep":
+            self.scheduler.joint_state(*held)
 
     def _check_settings(self, settings: Settings) -> None:
         """A candidate gain set: the pipeline's checks (each joint's PID, the impedance update,
@@ -194,9 +257,18 @@ class ImpedanceControllerNode(SavesTiming, Node):
         if self.timing is not None:
             self.timing.add("js_recv", stamp_ns)
         self.stale.received(stamp_ns)
+        if not self.active:  # kept for activation (lockstep: the plant waits for its command)
+            if self._held is not None:  # a sample the controller will not step: int q goes on
+                self._iq_inactive += DT * self._held[1]
+            self._held = (stamp_ns, sample[0].copy(), sample[1].copy())
+            return
         self.scheduler.joint_state(stamp_ns, sample[0], sample[1])
 
     def _on_equilibrium(self, msg: PoseStamped) -> None:
+        if not self.active:  # activation starts at the measured pose
+            self.pipeline.refuse_equilibrium("not active: an equilibrium pose is taken only "
+                                             "while commanding")
+            return
         p, o = msg.pose.position, msg.pose.orientation
         position = np.array([p.x, p.y, p.z])
         try:
@@ -213,6 +285,8 @@ class ImpedanceControllerNode(SavesTiming, Node):
 
     # --- the loop -------------------------------------------------------------------------
     def _process(self, stamp_ns: int, q: np.ndarray, qd: np.ndarray) -> None:
+        if not self.active:
+            return  # commands only while active (lifecycle)
         pipeline, settings = self.pipeline, self.params.take_due(stamp_ns)
         if settings is not None:  # so the EKF knows the sample too (ParameterSet.take_due)
             pipeline.set_config(settings.core, settings.node["max_wrench_force"])
@@ -235,6 +309,8 @@ class ImpedanceControllerNode(SavesTiming, Node):
 
     def _publish_records(self, ref: bytes, pose: bytes) -> None:
         """The reference (the EKF's input) and the TCP pose of the cycle just commanded."""
+        if not self.active:
+            return  # deactivated since the command
         self._pub_ref.publish(ref)
         self._pub_pose.publish(pose)
         self.published[Topics.REFERENCE] += 1
