@@ -21,6 +21,9 @@
 
 impedance_controller:
   ros__parameters:
+    # a robot's controller starts unconfigured: the operator configures and activates it
+    # (ros2 lifecycle set /impedance_controller configure, then activate)
+    autostart: false
     # the robot publishes no /clock: the nodes run on the system clock, as the driver stamps
     use_sim_time: false
     # a robot does not wait for its commands

@@ -18,6 +18,9 @@
 
 impedance_controller:
   ros__parameters:
+    # a robot's controller starts unconfigured: the operator configures and activates it
+    # (ros2 lifecycle set /impedance_controller configure, then activate)
+    autostart: false
     use_sim_time: false
     mode: realtime
     driver_qos: "reliable"

@@ -153,6 +153,13 @@ def robot_graph(profile_context):
                ObserverNode("ekf_commanded_torque_observer", context=profile_context)]
     for node in created:
         executor.add_node(node)
+    # The profile leaves the controller unconfigured (autostart false): the operator's
+    # `ros2 lifecycle set /impedance_controller configure`, then `activate`.
+    controller = created[1]
+    assert not controller.active
+    controller.trigger_configure()
+    controller.trigger_activate()
+    assert controller.active, controller.refusal
     yield executor, created
     for node in reversed(created):
         executor.remove_node(node)

@@ -32,11 +32,12 @@ import numpy as np
 from . import kernels
 from .config_file import NODE_ONLY_PARAMS
 from .controller import ImpedanceController
-from .conventions import DT, N_JOINTS
+from .conventions import BASE_FRAME, DT, N_JOINTS
 from .faults import FaultCounter
 from .params import ControllerConfig
 from .position_controller import check_pid_stability
 from .robot_model import RobotModel
+from .rotations import matrix_from_quaternion_xyzw
 from .safety import EquilibriumLimiter, WrenchGate, WrenchRateLimiter, limit_wrench
 from .stability import LoopGains, WorkspaceSampler, check_equilibrium, check_loop
 
@@ -71,6 +72,22 @@ class SafetyOptions:
         """The impedance_controller parameters' defaults (config/panda.yaml's values)."""
         return cls.from_options({s.name: s.default for s in NODE_ONLY_PARAMS[
             "impedance_controller"]})
+
+
+def equilibrium_from_pose(frame_id: str, position, quaternion_xyzw) -> tuple[np.ndarray,
+                                                                            np.ndarray]:
+    """An equilibrium x^d from a pose message's fields: (p (3,) [m], R (3, 3)) in the base frame.
+
+    Raises:
+        ValueError: another frame ('' is the base frame), a position not finite, or a
+            quaternion not of unit norm (the reason).
+    """
+    if frame_id not in ("", BASE_FRAME):
+        raise ValueError(f"frame {frame_id!r} is not {BASE_FRAME!r}")
+    p = np.array(position, dtype=float)
+    if not np.all(np.isfinite(p)):
+        raise ValueError(f"position {p.tolist()} is not finite")
+    return p, matrix_from_quaternion_xyzw(np.array(quaternion_xyzw, dtype=float))
 
 
 def check_impedance_stability(config: ControllerConfig, dt: float = DT) -> None:
@@ -129,6 +146,28 @@ class WrenchBuffer:
             if s <= stamp_ns:
                 return self._h[j % size], s
         return None, None
+
+
+class PausedInput:
+    """The joint states a paused controller receives (a lifecycle node while inactive), for
+    :meth:`ControllerPipeline.activate`: the newest valid one is kept, and dt q of each older
+    one is summed, as the EKF's int q state integrates them all.
+
+    Attributes:
+        held: the newest sample (stamp [ns], q (7,) [rad], qd (7,) [rad/s]), or None.
+        iq: dt q summed over the samples before it [rad s].
+    """
+
+    def __init__(self, dt: float = DT):
+        self.dt = dt
+        self.held: tuple[int, np.ndarray, np.ndarray] | None = None
+        self.iq = np.zeros(N_JOINTS)
+
+    def add(self, stamp_ns: int, q: np.ndarray, qd: np.ndarray) -> None:
+        """A valid joint state received while paused (copied)."""
+        if self.held is not None:  # a sample the controller will not step: int q goes on
+            self.iq += self.dt * self.held[1]
+        self.held = (stamp_ns, q.copy(), qd.copy())
 
 
 class ControllerPipeline:
@@ -242,6 +281,45 @@ class ControllerPipeline:
     def restart(self) -> None:
         """The next sample starts afresh: the controller resets at its q, with zero wrench."""
         self._reset_pending = True
+
+    def activate(self, paused: PausedInput, steps_held: bool) -> tuple | None:
+        """Start commanding from the measured state, so the first command holds the arm where
+        it is (gravity and friction compensated, no PID error): before any sample was stepped
+        (or with nothing received while paused), at the next joint state, integrals 0 (the
+        EKF takes its int q from the controller's first reference); else :meth:`resume` at the
+        held sample, the integrals being the last active sample's int q plus dt q of every
+        sample received while paused (and of the held one unless ``steps_held``: the caller
+        then steps it, lockstep's plant waiting for its command). ``paused`` is emptied.
+
+        Returns:
+            the held sample (stamp [ns], q, qd), or None.
+        """
+        held = paused.held
+        if not self.cycles or held is None:
+            self.restart()
+        else:
+            iq = self.controller.position.iq + paused.iq
+            if not steps_held:
+                iq += self.dt * held[1]
+            self.resume(held[1], iq)
+        paused.held, paused.iq[:] = None, 0.0
+        return held
+
+    def resume(self, q: np.ndarray, iq: np.ndarray) -> None:
+        """Start commanding again at q (7,) [rad] after a pause (a lifecycle node's
+        re-activation): reset at q (equilibrium x^d = its TCP pose, q_d = q, qd_d = 0), the PID
+        integrals int q_d = int q = iq (7,) [rad s] (no integral action; the EKF's int q, which
+        integrated the same joint states, agrees), no equilibrium approach in progress, and the
+        wrench estimate ramped in again from zero over ``wrench_ramp_time``."""
+        o = self.options
+        self.limiter = EquilibriumLimiter(
+            o.max_equilibrium_step, o.max_equilibrium_rotation, o.equilibrium_policy,
+            o.equilibrium_speed, o.equilibrium_angular_speed, self.dt)
+        self.wrench_gate(None, None, 0)  # into its fallback: ramped in from zero
+        self.reset(q)
+        position = self.controller.position
+        position.iq_d[:] = iq
+        position.iq[:] = iq
 
     def reset(self, q: np.ndarray) -> None:
         """Reset the controller at q (7,) [rad] now; the next sample is a first one (zero

@@ -41,7 +41,7 @@ pipeline with the gains and the publishers and subscriptions; it commands only w
 from __future__ import annotations
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import PoseStamped, WrenchStamped
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
@@ -49,9 +49,11 @@ from std_msgs.msg import Float64MultiArray
 from sensorless_impedance.core.config_file import node_specs
 from sensorless_impedance.core.controller_pipeline import (
     ControllerPipeline,
+    PausedInput,
     SafetyOptions,
     WrenchBuffer,
     check_impedance_stability,
+    equilibrium_from_pose,
 )
 from sensorless_impedance.core.conventions import (
     BASE_FRAME,
@@ -61,8 +63,7 @@ from sensorless_impedance.core.conventions import (
     Topics,
 )
 from sensorless_impedance.core.robot_model import RobotModel
-from sensorless_impedance.core.rotations import matrix_from_quaternion_xyzw
-from sensorless_impedance.core.safety import EquilibriumLimiter, JointStateGate
+from sensorless_impedance.core.safety import JointStateGate
 from sensorless_impedance.core.stability import (
     LoopGains,
     WorkspaceSampler,
@@ -71,6 +72,7 @@ from sensorless_impedance.core.stability import (
 from sensorless_impedance.formats import cdr
 
 from . import qos
+from .controller_status import compliance_status, controller_reporter
 from .driver_interface import (
     CommandEncoder,
     CommanderGuard,
@@ -81,7 +83,6 @@ from .driver_interface import (
 )
 from .lifecycle import ManagedNode
 from .parameters import ParameterSet, Settings
-from .reporting import Reporter
 from .runtime import parse_args, run
 from .scheduling import CommandScheduler
 from .streams import StaleWatch, raw_subscription
@@ -131,7 +132,7 @@ class ImpedanceControllerNode(SavesTiming, ManagedNode):
         self._pub_cmd = self.create_publisher(Float64MultiArray, self.command_topic, robot_qos)
         #: The command in the driver's order (command_joints).
         self._cmd_encoder = CommandEncoder(driver["command_joints"], driver["driver_joint_names"])
-        self._unheard = UnheardCommands(self._pub_cmd, self.command_topic)
+        self.unheard_commands = UnheardCommands(self._pub_cmd, self.command_topic)
         self._pub_ref = self.create_publisher(Float64MultiArray, Topics.REFERENCE, stream)
         self._pub_pose = self.create_publisher(PoseStamped, Topics.CURRENT_POSE, stream)
         raw_subscription(self, JointState, js_topic, self._on_joint_state, robot_qos)
@@ -158,11 +159,8 @@ class ImpedanceControllerNode(SavesTiming, ManagedNode):
                 "joint_state_dropped",
                 "joint state received before the previous one was processed: dropping the older"),
             executor=lambda: self.executor, publish_records=self._publish_records)
-        #: The last valid joint state received while inactive (stamp [ns], q, qd), or None.
-        self._held: tuple[int, np.ndarray, np.ndarray] | None = None
-        #: dt q [rad s] summed over the joint states received while inactive, the held one
-        #: excepted.
-        self._iq_inactive = np.zeros(N_JOINTS)
+        #: The joint states received while inactive, for the activation.
+        self.paused = PausedInput(DT)
         #: Stamp [ns] of the first joint state the last parameter change was applied to.
         self.config_applied_at_ns: int | None = None
         #: Checks of the joint states (core.safety).
@@ -171,41 +169,15 @@ class ImpedanceControllerNode(SavesTiming, ManagedNode):
         self.stale = StaleWatch(self, int(round(opts["stale_joint_state_samples"] * DT * 1e9)),
                                 _STALE_CHECK_S)
         self.published = {self.command_topic: 0, Topics.REFERENCE: 0, Topics.CURRENT_POSE: 0}
-        self._reporter = self._make_reporter()
+        self._reporter = controller_reporter(self)
         self._reporter.every_report(self._status_tick)  # the status, once a second
         #: Per-cycle times for the graph benchmark (None without ``stats_file``), keyed by stamp.
         self.timing = timing_log(opts["stats_file"], ("js_recv", "cmd_pub", "wrench_recv"))
 
     def activate_node(self) -> None:
-        """Start from the measured state: the pipeline is reset at the newest measured q
-        (equilibrium x^d = its TCP pose, q_d = q, qd_d = 0, zero wrench at the first sample), so
-        the first command holds the arm where it is (gravity and friction compensated, no PID
-        error).
-
-        The PID integrals start equal (int q_d = int q: no integral action) and consistent with
-        the EKF's int q state, which integrates the same joint states: at the first activation
-        0, as the EKF takes it from the controller's first reference; at a later one the
-        controller's int q of its last active sample plus dt q of every joint state received
-        while inactive (the EKF kept integrating them). Nothing else of an earlier active
-        period carries over: an approach to an equilibrium is dropped and the wrench estimate
-        is ramped in again over ``wrench_ramp_time``."""
-        pipeline, held = self.pipeline, self._held
-        if not pipeline.cycles or held is None:
-            pipeline.restart()  # reset at the first joint state, integrals 0
-        else:
-            o = SafetyOptions.from_options(self.params.active.node)
-            pipeline.limiter = EquilibriumLimiter(
-                o.max_equilibrium_step, o.max_equilibrium_rotation, o.equilibrium_policy,
-                o.equilibrium_speed, o.equilibrium_angular_speed, DT)
-            pipeline.wrench_gate(None, None, 0)  # into its fallback: ramped in from zero
-            position = pipeline.controller.position
-            iq = position.iq + self._iq_inactive
-            if self.mode != "lockstep":  # the held sample is not stepped (see activated)
-                iq += DT * held[1]
-            pipeline.reset(held[1])
-            position.iq_d[:] = iq
-            position.iq[:] = iq
-        self._iq_inactive[:] = 0.0
+        """Start from the measured state (:meth:`.ControllerPipeline.activate`: the first
+        command holds the arm where it is; the PID integrals consistent with the EKF's int q)."""
+        self._held = self.pipeline.activate(self.paused, steps_held=self.mode == "lockstep")
         self.get_logger().info("active: commanding from the measured state (holding the arm "
                                "where it is)")
 
@@ -258,9 +230,7 @@ class ImpedanceControllerNode(SavesTiming, ManagedNode):
             self.timing.add("js_recv", stamp_ns)
         self.stale.received(stamp_ns)
         if not self.active:  # kept for activation (lockstep: the plant waits for its command)
-            if self._held is not None:  # a sample the controller will not step: int q goes on
-                self._iq_inactive += DT * self._held[1]
-            self._held = (stamp_ns, sample[0].copy(), sample[1].copy())
+            self.paused.add(stamp_ns, sample[0], sample[1])
             return
         self.scheduler.joint_state(stamp_ns, sample[0], sample[1])
 
@@ -270,13 +240,9 @@ class ImpedanceControllerNode(SavesTiming, ManagedNode):
                                              "while commanding")
             return
         p, o = msg.pose.position, msg.pose.orientation
-        position = np.array([p.x, p.y, p.z])
         try:
-            if msg.header.frame_id not in ("", BASE_FRAME):
-                raise ValueError(f"frame {msg.header.frame_id!r} is not {BASE_FRAME!r}")
-            if not np.all(np.isfinite(position)):
-                raise ValueError(f"position {position.tolist()} is not finite")
-            R = matrix_from_quaternion_xyzw(np.array([o.x, o.y, o.z, o.w]))
+            position, R = equilibrium_from_pose(msg.header.frame_id, (p.x, p.y, p.z),
+                                                (o.x, o.y, o.z, o.w))
         except ValueError as e:
             self.pipeline.refuse_equilibrium(str(e))
             return
@@ -316,41 +282,13 @@ class ImpedanceControllerNode(SavesTiming, ManagedNode):
         self.published[Topics.REFERENCE] += 1
         self.published[Topics.CURRENT_POSE] += 1
 
-    # --- status and reports (low rate) ----------------------------------------------------
-    def _make_reporter(self) -> Reporter:
-        """Once a second: the faults counted, refused joint states, the wrench fallback's end,
-        the compliance status and the stop reason, when they changed."""
-        r, pipeline = Reporter(self), self.pipeline
-        r.counter(pipeline.faults)
-        r.watch(lambda: sum(self.gate.rejected.values()),
-                lambda old, new: ("warning", self.gate.refusal()))
-        r.watch(lambda: pipeline.wrench_gate.fallback, lambda old, new: None if new else (
-            "info", "wrench estimate back: compliant again"))
-        r.watch(lambda: pipeline.compliance_reduced, lambda old, new: (
-            ("warning", pipeline.compliance_status()) if new else ("info", "full compliance")))
-        published = self.published
-        r.watch(lambda: self._unheard(published[self.command_topic]), self._unheard.say)
-        if self.wrench_guard is not None:
-            r.watch(lambda: self.wrench_guard.refused, self.wrench_guard.say)
-        r.watch(lambda: self.stop_reason, lambda old, new: (
-            ("error", new) if new else ("info", "joint states are back: commanding again")))
-        return r
-
+    # --- status and reports (low rate): .controller_status ----------------------------------
     def _status_tick(self) -> None:
         if self.pipeline.compliance_reduced:
             self._publish_status()
 
     def _publish_status(self) -> None:
-        """The compliance status on /impedance_controller/status."""
-        cond = self.controller.conditioner
-        if self.pipeline.compliance_reduced:
-            text, level = self.pipeline.compliance_status(), DiagnosticStatus.WARN
-        else:
-            text, level = "full compliance", DiagnosticStatus.OK
-        self._pub_status.publish(DiagnosticStatus(
-            level=level, name=self.get_name(), message=text,
-            values=[KeyValue(key="sigma_min", value=f"{cond.sigma_min:.6g}"),
-                    KeyValue(key="wrench_sigma_threshold", value=f"{cond.sigma_threshold:g}")]))
+        self._pub_status.publish(compliance_status(self.get_name(), self.pipeline))
 
 
 def main(argv=None) -> int:
