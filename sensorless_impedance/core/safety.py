@@ -266,6 +266,7 @@ class EkfHealth:
         self.sample_cap = scale * chi2_quantile(1.0 - false_alarm, nz)
         self.min_eigenvalue = min_eigenvalue
         self._nis = np.zeros(self.window)
+        self._sum = 0.0  # of _nis, kept as samples come (recomputed once per window: no drift)
         self._i = 0
         self._n = 0
         self.divergences = 0
@@ -278,7 +279,7 @@ class EkfHealth:
     def windowed_nis(self) -> float:
         """Sum of the NIS over the window, each sample capped at ``sample_cap`` (fewer samples
         before the window is full)."""
-        return float(self._nis.sum())
+        return self._sum
 
     def check(self, kf, qd: np.ndarray, q: np.ndarray) -> str | None:
         """Check ``kf`` after its step with measurement (qd, q); recover it in place if needed.
@@ -301,8 +302,13 @@ class EkfHealth:
             return self._say("repair",
                              f"{what}: covariance repaired (min eigenvalue {w.min():.3g})")
         nis = kf.nis
-        self._nis[self._i] = nis if nis < self.sample_cap else self.sample_cap  # NaN: the cap
-        self._i = (self._i + 1) % self.window
+        value = nis if nis < self.sample_cap else self.sample_cap  # NaN: the cap
+        i = self._i
+        self._sum += value - self._nis.item(i)
+        self._nis[i] = value
+        self._i = (i + 1) % self.window
+        if self._i == 0:
+            self._sum = float(self._nis.sum())
         self._n += 1
         if self._n >= self.window:
             total = self.windowed_nis
@@ -317,6 +323,7 @@ class EkfHealth:
 
     def _clear(self) -> None:
         self._nis[:] = 0.0
+        self._sum = 0.0
         self._n = 0
 
     def _say(self, kind: str, reason: str) -> str:
