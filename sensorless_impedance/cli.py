@@ -10,11 +10,13 @@ and the generated tables of the documents.
     sensorless-impedance observe BAG --observer NAME [--calibration FILE] --out BAG2
     sensorless-impedance calibrate BAG --out FILE.yaml [--level LEVEL]
     sensorless-impedance mismatch-report [--out DIR] [--readme README.md]
+    sensorless-impedance sweep SPEC.yaml --out DIR [--workers N] [--address ADDR] [--json]
     sensorless-impedance docs-tables [--check] [--root DIR]
 
 Exit codes: 0 done; 1 ``stability`` found a configuration without the required margin, or
 ``docs-tables --check`` found a generated block that differs from its source (both named);
-2 a bad argument, parameter or file (the message names it); 3 a reflex stopped a simulated run
+2 a bad argument, parameter or file (the message names it; for ``sweep``, a bad SPEC's file, line
+and key, before any trial runs); 3 a reflex stopped a simulated run
 (the plant diverged, a joint beyond its limits, a non-finite command): the reason, its time and
 sample are printed, and no metrics or figures are written; 3 also for ``analyze`` of the bag of
 such a run.
@@ -158,6 +160,24 @@ def _cmd_mismatch_report(args) -> int:
     return 0
 
 
+def _cmd_sweep(args) -> int:
+    from .studies.sweep import format_summary, load_spec, run_sweep
+
+    if args.workers is not None and args.workers < 1:
+        raise ValueError(f"--workers: expected at least 1, got {args.workers}")
+    spec = load_spec(args.spec)
+    try:
+        summary = run_sweep(spec, args.out, workers=args.workers, address=args.address,
+                            progress=not args.no_progress and not args.json)
+    except KeyboardInterrupt:
+        print(f"sensorless-impedance sweep: interrupted; the finished trials are in "
+              f"{args.out}/journal.jsonl: run the same command again to continue",
+              file=sys.stderr)
+        return 130
+    print(json.dumps(summary, indent=2) if args.json else format_summary(summary))
+    return 0
+
+
 def _cmd_stability(args) -> int:
     from .analysis.stability_report import format_stability, stability_report
     from .core.stability import OBSERVERS as ANALYSED
@@ -298,6 +318,23 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--no-interaction", action="store_true", help="skip the table-contact run")
     m.add_argument("--no-progress", action="store_true", help="no progress bars")
     m.set_defaults(func=_cmd_mismatch_report)
+    sw = sub.add_parser("sweep", help="closed-loop study: a grid of parameters x seeds, one "
+                                      "experiment each, on Ray (local or a cluster), resumable")
+    sw.add_argument("spec", help="the study's SPEC (YAML; see docs/studies.md)")
+    sw.add_argument("--out", required=True,
+                    help="folder of the journal, the table and the figures (rerun the same "
+                         "command to continue a study)")
+    sw.add_argument("--workers", type=int, default=None,
+                    help="CPUs of the local Ray (default: all cores); with --address, trials "
+                         "in flight at once (default: the cluster's CPUs)")
+    sw.add_argument("--address", default=None,
+                    help="an existing Ray cluster, e.g. 10.0.0.5:6379 (default: $RAY_ADDRESS, "
+                         "else Ray starts locally)")
+    sw.add_argument("--json", action="store_true",
+                    help="print trials, completed, failed, workers, wall_s, trials_per_hour, "
+                         "... as JSON")
+    sw.add_argument("--no-progress", action="store_true", help="no progress bar")
+    sw.set_defaults(func=_cmd_sweep)
     d = sub.add_parser("docs-tables", help="rewrite the generated tables of README.md and "
                                            "docs/*.md from their sources in docs/results/")
     d.add_argument("--check", action="store_true",
