@@ -580,8 +580,8 @@ def write_figures(out_dir: Path, spec: SweepSpec, columns: list[str], rows: list
 # --------------------------------------------------------------------------------------------------
 # The study
 # --------------------------------------------------------------------------------------------------
-def _ray_init(workers: int | None, address: str | None) -> tuple[int, str]:
-    """Start (or connect to) Ray; (CPUs the study may use, where it runs)."""
+def _ray_init(workers: int | None, address: str | None) -> tuple[int, str, int]:
+    """Start (or connect to) Ray; (trials in flight at once, where it runs, alive nodes)."""
     import ray
 
     address = address or os.environ.get("RAY_ADDRESS") or None
@@ -589,10 +589,13 @@ def _ray_init(workers: int | None, address: str | None) -> tuple[int, str]:
         cpus = workers or os.cpu_count() or 1
         ray.init(address="local", num_cpus=cpus, include_dashboard=False,
                  log_to_driver=False, configure_logging=False)
-        return cpus, "local"
-    ray.init(address=address, log_to_driver=False, configure_logging=False)
-    cpus = int(ray.cluster_resources().get("CPU", 1))
-    return (min(cpus, workers) if workers else cpus), address
+        where = "local"
+    else:
+        ray.init(address=address, log_to_driver=False, configure_logging=False)
+        cpus = max(1, int(ray.cluster_resources().get("CPU", 1)))
+        cpus = min(cpus, workers) if workers else cpus
+        where = address
+    return cpus, where, sum(bool(n.get("Alive")) for n in ray.nodes())
 
 
 def _objective_text(records: Iterable[dict], objective: str) -> str:
@@ -614,9 +617,10 @@ def run_sweep(spec: SweepSpec, out_dir: str | os.PathLike, *, workers: int | Non
     the trials go to that cluster, at most ``workers`` of them at once (default: its CPUs).
 
     Returns ``{"trials", "completed", "failed", "skipped", "ran", "workers", "address",
-    "wall_s", "engine_start_s", "trials_per_hour", "table", "figures"}``: ``completed`` and
-    ``failed`` count the table's rows ('ok' and 'failed'); ``skipped`` the trials the journal
-    already held; ``trials_per_hour`` is ``ran`` over ``wall_s`` (this call, from start to the
+    "nodes", "wall_s", "engine_start_s", "trials_per_hour", "table", "figures"}``:
+    ``completed`` and ``failed`` count the table's rows ('ok' and 'failed'); ``skipped`` the
+    trials the journal already held; ``workers`` the trials run at once; ``nodes`` the Ray
+    nodes alive at the start ('none' and 0 when nothing was left to run); ``trials_per_hour`` is ``ran`` over ``wall_s`` (this call, from start to the
     table written, the engine's start included).
     """
     t_start = time.perf_counter()
@@ -629,14 +633,14 @@ def run_sweep(spec: SweepSpec, out_dir: str | os.PathLike, *, workers: int | Non
                    "params_file": None if spec.params_file is None else str(spec.params_file),
                    "wrench_source": spec.wrench_source}
     lost: dict[str, dict] = {}
-    cpus, where = (workers or os.cpu_count() or 1), "none"
+    cpus, where, nodes = (workers or os.cpu_count() or 1), "none", 0
     engine_start_s = 0.0
     bar = None
     try:
         if todo:
             import ray
 
-            cpus, where = _ray_init(workers, address)
+            cpus, where, nodes = _ray_init(workers, address)
             engine_start_s = time.perf_counter() - t_start
             remote = ray.remote(num_cpus=1, max_retries=2)(run_trial)
             if progress:
@@ -694,6 +698,7 @@ def run_sweep(spec: SweepSpec, out_dir: str | os.PathLike, *, workers: int | Non
         "ran": ran,
         "workers": cpus,
         "address": where,
+        "nodes": nodes,
         "wall_s": wall_s,
         "engine_start_s": engine_start_s,
         "trials_per_hour": ran / wall_s * 3600.0 if wall_s > 0 else 0.0,
