@@ -228,9 +228,13 @@ class _RayNode:
                     self.ready.set()
 
     def wait_ready(self, timeout: float) -> float:
+        """Seconds until it was ready; TimeoutError (with its output) if it was not in time or
+        it ended."""
         t0 = time.monotonic()
-        if not self.ready.wait(timeout):
-            raise TimeoutError(f"ray start not ready in {timeout} s: {self._log.read_text()}")
+        while not self.ready.wait(0.1):
+            if self.proc.poll() is not None or time.monotonic() - t0 > timeout:
+                raise TimeoutError(f"ray start not ready ({time.monotonic() - t0:.0f} s, exit "
+                                   f"code {self.proc.poll()}): {self._log.read_text()}")
         return time.monotonic() - t0
 
     def stop(self) -> None:
@@ -256,7 +260,10 @@ def ray_cluster():
     tmp = Path(tempfile.mkdtemp(prefix="ray-sweep-"))  # short: Ray's socket paths
     token = tmp / "auth_token"
     token.write_text(secrets.token_hex(32))
-    env = _env(RAY_AUTH_MODE="token", RAY_AUTH_TOKEN_PATH=str(token))
+    # A node's raylet waits for its agents' ports; on a loaded 2-core machine they may take
+    # longer than Ray's default allows.
+    env = _env(RAY_AUTH_MODE="token", RAY_AUTH_TOKEN_PATH=str(token),
+               RAY_agent_register_timeout_ms="120000")
     port = _free_port()
     address = f"127.0.0.1:{port}"
     nodes = []
@@ -265,9 +272,17 @@ def ray_cluster():
                                "--include-dashboard=false", f"--temp-dir={tmp}"], env,
                               tmp / "head.log"))
         nodes[0].wait_ready(RAY_START_TIMEOUT)
-        nodes.append(_RayNode([f"--address={address}", "--node-ip-address=127.0.0.1"], env,
-                              tmp / "node.log"))
-        nodes[1].wait_ready(RAY_START_TIMEOUT)
+        for attempt in range(2):  # a raylet that timed out at its start is started once more
+            node = _RayNode([f"--address={address}", "--node-ip-address=127.0.0.1"], env,
+                            tmp / f"node{attempt}.log")
+            nodes.append(node)
+            try:
+                node.wait_ready(RAY_START_TIMEOUT)
+                break
+            except TimeoutError:
+                node.stop()
+                if attempt == 1:
+                    raise
         yield address, env
     finally:
         for node in reversed(nodes):

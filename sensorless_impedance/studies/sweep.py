@@ -619,9 +619,11 @@ def run_sweep(spec: SweepSpec, out_dir: str | os.PathLike, *, workers: int | Non
     Returns ``{"trials", "completed", "failed", "skipped", "ran", "workers", "address",
     "nodes", "wall_s", "engine_start_s", "trials_per_hour", "table", "figures"}``:
     ``completed`` and ``failed`` count the table's rows ('ok' and 'failed'); ``skipped`` the
-    trials the journal already held; ``workers`` the trials run at once; ``nodes`` the Ray
-    nodes alive at the start ('none' and 0 when nothing was left to run); ``trials_per_hour`` is ``ran`` over ``wall_s`` (this call, from start to the
-    table written, the engine's start included).
+    trials the journal already held; ``workers`` the trials run at once; ``address`` where
+    they ran ('local', the cluster's address, or 'none' when nothing was left to run);
+    ``nodes`` the Ray nodes alive at the start; ``wall_s`` [s] this call, from its start to
+    the table written, the engine's start (``engine_start_s`` [s]) included;
+    ``trials_per_hour`` is ``ran`` over ``wall_s``; ``figures`` the figures written.
     """
     t_start = time.perf_counter()
     out = Path(out_dir)
