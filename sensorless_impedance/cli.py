@@ -19,7 +19,8 @@ Exit codes: 0 done; 1 ``stability`` found a configuration without the required m
 and key, before any trial runs); 3 a reflex stopped a simulated run
 (the plant diverged, a joint beyond its limits, a non-finite command): the reason, its time and
 sample are printed, and no metrics or figures are written; 3 also for ``analyze`` of the bag of
-such a run.
+such a run; 130 ``sweep`` interrupted (its journal keeps the finished trials: the same command
+continues the study). A ``sweep`` trial that fails is a row of its table, not an exit code.
 """
 
 from __future__ import annotations
