@@ -237,20 +237,25 @@ class _RayNode:
                                    f"code {self.proc.poll()}): {self._log.read_text()}")
         return time.monotonic() - t0
 
-    def stop(self) -> None:
-        for sig, wait in ((signal.SIGTERM, 30), (signal.SIGKILL, 10)):
-            try:
-                os.killpg(self.proc.pid, sig)
-            except ProcessLookupError:
-                return
-            try:
-                self.proc.wait(wait)
-                os.killpg(self.proc.pid, signal.SIGKILL)  # children left by the block
-            except subprocess.TimeoutExpired:
-                continue
-            except ProcessLookupError:
-                return
-            return
+    def terminate(self) -> None:
+        """SIGTERM to its process group: ``ray start --block`` then stops what it started."""
+        try:
+            os.killpg(self.proc.pid, signal.SIGTERM)
+        except ProcessLookupError:
+            pass
+
+    def stop(self, wait: float = 5.0) -> None:
+        """Terminate, wait up to ``wait`` s, then SIGKILL whatever of its group is left."""
+        self.terminate()
+        try:
+            self.proc.wait(wait)
+        except subprocess.TimeoutExpired:
+            pass
+        try:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        self.proc.wait(10)
 
 
 @pytest.fixture
@@ -285,6 +290,8 @@ def ray_cluster():
                     raise
         yield address, env
     finally:
+        for node in nodes:  # all at once, then each waited for
+            node.terminate()
         for node in reversed(nodes):
             node.stop()
 
