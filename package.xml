@@ -42,6 +42,8 @@
        installed type; it has no rosdep key. -->
   <!-- Optuna (pip, requirements.txt) is the optimiser of `sensorless-impedance tune`; it has
        no rosdep key on every platform, so it is not declared here either. -->
+  <!-- Ray (pip, requirements.txt) runs `sensorless-impedance sweep` locally or on a cluster;
+       it has no rosdep key. -->
 
   <test_depend>python3-pytest</test_depend>
 

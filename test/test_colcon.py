@@ -71,6 +71,9 @@ def test_colcon_build_and_ros2_run_lookup(tmp_path, ros_domain):
                                         "recorder", "bringup", "visualizer"}
     viz = prefix_path / "share" / PACKAGE / "config" / "viz"
     assert {p.suffix for p in viz.iterdir()} == {".rviz", ".json"}  # the viewers' layouts
+    studies = prefix_path / "share" / PACKAGE / "config" / "studies"
+    assert sorted(p.name for p in studies.iterdir()) == sorted(
+        p.name for p in (Path(__file__).parents[1] / "config" / "studies").glob("*.yaml"))
     # Run one, from the install (its config from the install's share), for a short lockstep run.
     bringup = prefix_path / "lib" / PACKAGE / "bringup"
     run = subprocess.run(
