@@ -185,7 +185,7 @@ def test_killed_sweep_resumes_without_redoing_trials_to_the_same_table(local_run
         deadline = time.monotonic() + SWEEP_TIMEOUT
         while _journal_lines(out) == 0 and proc.poll() is None and time.monotonic() < deadline:
             time.sleep(0.02)
-    finally:  # SIGKILL the sweep and what it started (its session's process group)
+    finally:  # SIGKILL the sweep and what it started (its process group)
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(30)
     journaled = _journal_lines(out)
@@ -207,8 +207,8 @@ def _free_port() -> int:
 
 
 class _RayNode:
-    """``ray start --block ...`` in its own session, ready once it says so; stopped by signals to
-    that session's process group (``ray stop`` would stop every Ray on the machine)."""
+    """``ray start --block ...`` in its own process group, ready once it says so; stopped by
+    signals to that process group (``ray stop`` would stop every Ray on the machine)."""
 
     def __init__(self, args: list[str], env: dict, log: Path):
         ray = Path(sys.executable).with_name("ray")

@@ -170,7 +170,7 @@ class CommanderGuard:
     none) cannot be told apart: while another publisher is on the topic, every such message is
     refused (the node then holds, as without commands). Refusals are counted and said with the
     publishers' names. The commander leaves when its publisher is no longer on the topic, or at
-    :meth:`release` (a plant's reflex and recovery end the control session); the next
+    :meth:`release` (a plant's reflex and recovery end the commander's turn); the next
     publisher to send then commands.
 
     Args:

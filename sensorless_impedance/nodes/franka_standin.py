@@ -138,7 +138,7 @@ class FrankaStandin(Node):
             self.get_logger().warning(text)
 
     def _recover(self) -> str:
-        """Error recovery ends the control session: the next publisher to send commands."""
+        """Error recovery ends the commander's turn: the next publisher to send commands."""
         self.commander.release()
         return self.loop.recover()
 
@@ -157,7 +157,7 @@ class FrankaStandin(Node):
         stamp_ns = self._stamp_ns
         loop.advance(tau)
         if self.recovery.raised(loop.reflexes.counts["reflex"]):
-            self.commander.release()  # the control session ends with the reflex
+            self.commander.release()  # the commander's turn ends with the reflex
             self.recovery.publish(loop.reflex)
         self._publish_state()
         if self.params.active.node["publish_ground_truth"]:

@@ -2,7 +2,7 @@
 
 Subscribes /effort_command (std_msgs/Float64MultiArray, 7 torques [Nm], from one publisher at a
 time: the first to send, or the node ``commander`` names; another's are refused, named, until
-the commander leaves the topic or a reflex ends its session) and
+the commander leaves the topic or a reflex ends its turn) and
 /panda_sim/apply_wrench (geometry_msgs/WrenchStamped, base frame, at the TCP; added to the
 scenario's wrench; one in another frame, not finite, or with a force above
 ``max_applied_force`` or a torque above ``max_applied_torque`` is refused with a throttled
@@ -145,8 +145,8 @@ class PandaSim(SavesTiming, Node):
 
     # --- inputs ---------------------------------------------------------------------------
     def _recover(self) -> str:
-        """Error recovery ends the control session, as the FCI's: the next publisher to send
-        commands."""
+        """Error recovery ends the commander's turn, as a reflex ends an FCI connection: the
+        next publisher to send commands."""
         self.commander.release()
         return self.loop.recover()
 
@@ -225,7 +225,7 @@ class PandaSim(SavesTiming, Node):
     def _publish_reflex(self, k: int) -> None:
         """A reflex raised since the last call (at sample k): its status now."""
         if self.recovery.raised(self.loop.reflexes.counts["reflex"]):
-            self.commander.release()  # the control session ends with the reflex
+            self.commander.release()  # the commander's turn ends with the reflex
             if self.timing is not None:
                 self.timing.add("reflex", k)
             self.recovery.publish(self.loop.reflex)
