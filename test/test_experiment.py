@@ -26,8 +26,8 @@ from sensorless_impedance.core.config_file import (
     NODE_ONLY_PARAMS,
     SIM_TIME_NODES,
     load_params_file,
-    node_specs,
     params_file_text,
+    section_specs,
 )
 from sensorless_impedance.core.conventions import BASE_FRAME, DT, JOINT_NAMES
 from sensorless_impedance.core.operator import load_scenario
@@ -381,7 +381,7 @@ def test_panda_yaml_holds_the_code_defaults():
     for node in NODE_ONLY_PARAMS:
         values = dict(data[node]["ros__parameters"])
         assert values.pop("use_sim_time", False) == (node in SIM_TIME_NODES), node
-        specs = {s.name: s for s in node_specs(node)}
+        specs = {s.name: s for s in section_specs(node)}  # the driver's parameters too
         assert set(values) == set(specs), node  # every parameter, nothing else
         for name, spec in specs.items():
             value = values[name]
