@@ -49,6 +49,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -440,15 +441,24 @@ def run_graph_benchmark(seconds: float = 60.0, scenario: str = "paper",
               else contextlib.nullcontext(keep))
     with folder as tmp:
         tmp = Path(tmp)
-        runs = {"graph": _run_graph(tmp, seconds, scenario, realtime_options, False, sim_time,
-                                    record)}
-        if bringup:
-            runs["bringup"] = _run_graph(tmp, seconds, scenario, realtime_options, True,
-                                         sim_time, record)
-        if baseline:
-            runs["baseline"] = _run_baseline(tmp, seconds, realtime_options)
-        if lockstep:
-            runs["lockstep"] = _run_lockstep(tmp, min(seconds, 10.0), scenario, realtime_options)
+        try:
+            runs = {"graph": _run_graph(tmp, seconds, scenario, realtime_options, False,
+                                        sim_time, record)}
+            if bringup:
+                runs["bringup"] = _run_graph(tmp, seconds, scenario, realtime_options, True,
+                                             sim_time, record)
+            if baseline:
+                runs["baseline"] = _run_baseline(tmp, seconds, realtime_options)
+            if lockstep:
+                runs["lockstep"] = _run_lockstep(tmp, min(seconds, 10.0), scenario,
+                                                 realtime_options)
+        except RuntimeError as e:
+            if keep is not None:
+                raise
+            # The temporary folder goes with the exception: its logs are kept for the reader.
+            kept = Path(tempfile.mkdtemp(prefix="graph_benchmark_failed_"))
+            shutil.copytree(tmp, kept, dirs_exist_ok=True)
+            raise RuntimeError(f"{e}; every log kept in {kept}") from e
     g = runs["graph"]
     nan = math.nan
     return {
