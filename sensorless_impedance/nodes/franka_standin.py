@@ -46,7 +46,7 @@ from . import qos
 from .driver_interface import RELIABLE_DRIVER, CommanderGuard
 from .parameters import ParameterSet
 from .runtime import Throttle, parse_args, run, take_waiting
-from .sim_services import ErrorRecovery, build_loop, make_reporter
+from .sim_services import ErrorRecovery, apply_wrench_message, build_loop, make_reporter
 
 NODE = "franka_standin"
 SPECS = STANDIN_SPECS
@@ -127,15 +127,7 @@ class FrankaStandin(Node):
         self.loop.command_realtime(self.loop.check_command(tau, reason))
 
     def _on_apply_wrench(self, msg: WrenchStamped) -> None:
-        f, m = msg.wrench.force, msg.wrench.torque
-        cfg, opts = self.params.active.core, self.params.active.node
-        applied, text = self.loop.apply_wrench(
-            np.array([f.x, f.y, f.z, m.x, m.y, m.z]), msg.header.frame_id, cfg.max_applied_force,
-            cfg.max_applied_torque, opts["apply_wrench_duration"])
-        if applied:
-            self.get_logger().info(text)
-        elif self._say_wrench_refused():
-            self.get_logger().warning(text)
+        apply_wrench_message(self, self.loop, self.params, msg, self._say_wrench_refused)
 
     def _recover(self) -> str:
         """Error recovery ends the commander's turn: the next publisher to send commands."""

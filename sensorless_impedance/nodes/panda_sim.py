@@ -53,7 +53,14 @@ from .driver_interface import CommanderGuard, read_driver_params
 from .parameters import ParameterSet
 from .runtime import Throttle, parse_args, run, take_waiting
 from .scheduling import TickScheduler
-from .sim_services import ErrorRecovery, Starter, build_loop, check_clock, make_reporter
+from .sim_services import (
+    ErrorRecovery,
+    Starter,
+    apply_wrench_message,
+    build_loop,
+    check_clock,
+    make_reporter,
+)
 from .streams import raw_subscription
 from .timing import SavesTiming, timing_log
 
@@ -177,15 +184,7 @@ class PandaSim(SavesTiming, Node):
             self._advance(self.loop.lockstep_torque())
 
     def _on_apply_wrench(self, msg: WrenchStamped) -> None:
-        f, m = msg.wrench.force, msg.wrench.torque
-        cfg, opts = self.params.active.core, self.params.active.node
-        applied, text = self.loop.apply_wrench(
-            np.array([f.x, f.y, f.z, m.x, m.y, m.z]), msg.header.frame_id, cfg.max_applied_force,
-            cfg.max_applied_torque, opts["apply_wrench_duration"])
-        if applied:
-            self.get_logger().info(text)
-        elif self._say_wrench_refused():
-            self.get_logger().warning(text)
+        apply_wrench_message(self, self.loop, self.params, msg, self._say_wrench_refused)
 
     # --- the loop -------------------------------------------------------------------------
     def _on_tick(self) -> None:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 
+import numpy as np
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from std_msgs.msg import String
@@ -42,6 +43,23 @@ def build_loop(opts, cfg) -> tuple[Scenario | None, SimLoop]:
         joint_limit_margin=opts["joint_limit_margin"])
     loop.warm_up()
     return scenario, loop
+
+
+def apply_wrench_message(node: Node, loop: SimLoop, params, msg,
+                         say_refused: Callable[[], bool]) -> None:
+    """A geometry_msgs/WrenchStamped on a plant's ~/apply_wrench: applied at the TCP within the
+    plant's bounds (``max_applied_force`` [N], ``max_applied_torque`` [Nm]) for
+    ``apply_wrench_duration`` [s] (:meth:`.SimLoop.apply_wrench`), said at info; a refusal is
+    said as a warning when ``say_refused()`` (a throttle) allows."""
+    f, m = msg.wrench.force, msg.wrench.torque
+    cfg, opts = params.active.core, params.active.node
+    applied, text = loop.apply_wrench(
+        np.array([f.x, f.y, f.z, m.x, m.y, m.z]), msg.header.frame_id, cfg.max_applied_force,
+        cfg.max_applied_torque, opts["apply_wrench_duration"])
+    if applied:
+        node.get_logger().info(text)
+    elif say_refused():
+        node.get_logger().warning(text)
 
 
 def make_reporter(node: Node, loop: SimLoop) -> Reporter:
