@@ -38,6 +38,7 @@ No rclpy import here: the ROS-free runner uses this module.
 
 from __future__ import annotations
 
+import contextlib
 import operator
 import struct
 from collections.abc import Iterable, Mapping
@@ -546,6 +547,38 @@ def read_bag(
     return bag
 
 
+@contextlib.contextmanager
+def _open_mcap(file: Path, errors: tuple[type[BaseException], ...]):
+    """(stream, reader, summary) of one MCAP file (summary None without one), its magic
+    checked; an exception of ``errors`` inside the block (a truncated or corrupt file) becomes
+    a ValueError naming the file."""
+    with open(file, "rb") as stream:
+        if stream.read(len(_MCAP_MAGIC)) != _MCAP_MAGIC:
+            raise ValueError(f"{file} is not an MCAP file (bad magic)")
+        stream.seek(0)
+        try:
+            reader = make_reader(stream)
+            yield stream, reader, reader.get_summary()
+        except errors as err:  # e.g. truncated: no footer
+            raise ValueError(f"{file}: unreadable MCAP ({err})") from err
+
+
+def _channel_accumulator(acc: dict[str, _Accumulator], file: Path, channel: Channel,
+                         schema: Schema | None) -> tuple[_Accumulator, bool]:
+    """The accumulator of a channel's topic: the one in ``acc`` (its type checked against the
+    channel's: ValueError naming both), or a new one (not put in ``acc``); and whether it is
+    new."""
+    msg_type = normalise_type(schema.name) if schema is not None else ""
+    a = acc.get(channel.topic)
+    if a is None:
+        text = schema.data.decode("utf-8", "replace") if schema is not None else ""
+        return _Accumulator(msg_type, channel.message_encoding, text), True
+    if a.msg_type != msg_type:
+        raise ValueError(f"{file}: topic {channel.topic!r} has type {msg_type!r} here, "
+                         f"{a.msg_type!r} before")
+    return a, False
+
+
 def _read_mcap(
     file: Path,
     wanted: set[str] | None,
@@ -553,44 +586,28 @@ def _read_mcap(
     metadata: dict[str, dict[str, str]],
 ) -> None:
     """Add the channels, messages and metadata records of one MCAP file."""
-    with open(file, "rb") as stream:
-        if stream.read(len(_MCAP_MAGIC)) != _MCAP_MAGIC:
-            raise ValueError(f"{file} is not an MCAP file (bad magic)")
-        stream.seek(0)
-        try:
-            reader = make_reader(stream)
-            summary = reader.get_summary()
-            by_channel: dict[int, _Accumulator] = {}
+    with _open_mcap(file, (McapError, OSError, struct.error)) as (_, reader, summary):
+        by_channel: dict[int, _Accumulator] = {}
 
-            def channel_acc(channel: Channel, schema: Schema | None) -> _Accumulator:
-                msg_type = normalise_type(schema.name) if schema is not None else ""
-                a = acc.get(channel.topic)
-                if a is None:
-                    text = schema.data.decode("utf-8", "replace") if schema is not None else ""
-                    a = acc[channel.topic] = _Accumulator(msg_type, channel.message_encoding,
-                                                          text)
-                elif a.msg_type != msg_type:
-                    raise ValueError(
-                        f"{file}: topic {channel.topic!r} has type {msg_type!r} here, "
-                        f"{a.msg_type!r} before"
-                    )
-                return a
+        def channel_acc(channel: Channel, schema: Schema | None) -> _Accumulator:
+            a, new = _channel_accumulator(acc, file, channel, schema)
+            if new:
+                acc[channel.topic] = a
+            return a
 
-            if summary is not None:
-                for channel in summary.channels.values():
-                    channel_acc(channel, summary.schemas.get(channel.schema_id))
-            for schema, channel, message in reader.iter_messages(log_time_order=False):
-                a = by_channel.get(message.channel_id)
-                if a is None:
-                    a = by_channel[message.channel_id] = channel_acc(channel, schema)
-                a.count += 1
-                if wanted is None or channel.topic in wanted:
-                    a.log_times.append(message.log_time)
-                    a.payloads.append(message.data)
-            for record in reader.iter_metadata():
-                metadata[record.name] = dict(record.metadata)
-        except (McapError, OSError, struct.error) as err:  # e.g. truncated: no footer
-            raise ValueError(f"{file}: unreadable MCAP ({err})") from err
+        if summary is not None:
+            for channel in summary.channels.values():
+                channel_acc(channel, summary.schemas.get(channel.schema_id))
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            a = by_channel.get(message.channel_id)
+            if a is None:
+                a = by_channel[message.channel_id] = channel_acc(channel, schema)
+            a.count += 1
+            if wanted is None or channel.topic in wanted:
+                a.log_times.append(message.log_time)
+                a.payloads.append(message.data)
+        for record in reader.iter_metadata():
+            metadata[record.name] = dict(record.metadata)
 
 
 # MCAP Message record: opcode (1), record length (8), channel id (2), sequence (4), log time
@@ -618,41 +635,28 @@ def _read_indexed(
     have one length). False (nothing added) if the file has no summary, statistics, chunk
     indexes or message indexes to read it so; :func:`_read_mcap` then reads it record by
     record."""
-    with open(file, "rb") as stream:
-        if stream.read(len(_MCAP_MAGIC)) != _MCAP_MAGIC:
-            raise ValueError(f"{file} is not an MCAP file (bad magic)")
-        stream.seek(0)
-        try:
-            reader = make_reader(stream)
-            summary = reader.get_summary()
-            if (summary is None or summary.statistics is None or not summary.chunk_indexes
-                    or any(not c.message_index_offsets for c in summary.chunk_indexes)):
+    with _open_mcap(file, (McapError, OSError, struct.error, IndexError)) as (
+            stream, reader, summary):
+        if (summary is None or summary.statistics is None or not summary.chunk_indexes
+                or any(not c.message_index_offsets for c in summary.chunk_indexes)):
+            return False
+        counts = summary.statistics.channel_message_counts
+        picked: dict[int, _Accumulator] = {}
+        added: list[tuple[str, _Accumulator | None]] = []
+        for cid, channel in summary.channels.items():
+            a, new = _channel_accumulator(acc, file, channel,
+                                          summary.schemas.get(channel.schema_id))
+            if new:
+                added.append((channel.topic, a))
+            if wanted is None or channel.topic in wanted:
+                picked[cid] = a
+        blocks: list[tuple[_Accumulator, np.ndarray, np.ndarray]] = []
+        for chunk_index in summary.chunk_indexes:
+            found = _chunk_blocks(stream, chunk_index, picked)
+            if found is None:
                 return False
-            counts = summary.statistics.channel_message_counts
-            picked: dict[int, _Accumulator] = {}
-            added: list[tuple[str, _Accumulator | None]] = []
-            for cid, channel in summary.channels.items():
-                schema = summary.schemas.get(channel.schema_id)
-                msg_type = normalise_type(schema.name) if schema is not None else ""
-                a = acc.get(channel.topic)
-                if a is None:
-                    text = schema.data.decode("utf-8", "replace") if schema is not None else ""
-                    a = _Accumulator(msg_type, channel.message_encoding, text)
-                    added.append((channel.topic, a))
-                elif a.msg_type != msg_type:
-                    raise ValueError(f"{file}: topic {channel.topic!r} has type {msg_type!r} "
-                                     f"here, {a.msg_type!r} before")
-                if wanted is None or channel.topic in wanted:
-                    picked[cid] = a
-            blocks: list[tuple[_Accumulator, np.ndarray, np.ndarray]] = []
-            for chunk_index in summary.chunk_indexes:
-                found = _chunk_blocks(stream, chunk_index, picked)
-                if found is None:
-                    return False
-                blocks.extend(found)
-            records = {r.name: dict(r.metadata) for r in reader.iter_metadata()}
-        except (McapError, OSError, struct.error, IndexError) as err:
-            raise ValueError(f"{file}: unreadable MCAP ({err})") from err
+            blocks.extend(found)
+        records = {r.name: dict(r.metadata) for r in reader.iter_metadata()}
     for topic, a in added:
         acc[topic] = a
     for cid, channel in summary.channels.items():
