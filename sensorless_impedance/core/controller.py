@@ -10,7 +10,6 @@ import numpy as np
 
 from . import kernels
 from .impedance import ImpedanceLaw
-from .linalg import spd_solve
 from .params import ControllerConfig
 from .position_controller import PositionController
 from .robot_model import RobotModel
@@ -21,7 +20,8 @@ def jacobian_transpose_pinv(J: np.ndarray, damping: float = 1e-6) -> np.ndarray:
     J^T h is closest to them (damped least squares)."""
     JJt = J @ J.T
     JJt.flat[:: JJt.shape[0] + 1] += damping * damping
-    return spd_solve(JJt, J)
+    X, ok = kernels.cholesky_solve(JJt, np.ascontiguousarray(J, dtype=float))
+    return X if ok else np.linalg.solve(JJt, J)
 
 
 def wrench_from_joint_torques(J: np.ndarray, tau: np.ndarray, damping: float = 1e-6,
