@@ -6,7 +6,7 @@ and the generated tables of the documents.
     sensorless-impedance benchmark [--json]
     sensorless-impedance benchmark --graph [--seconds 60] [--json]
     sensorless-impedance benchmark --replay [--bag BAG] [--json]
-    sensorless-impedance benchmark --startup [--json]
+    sensorless-impedance benchmark --startup [--dds-profile FILE] [--json]
     sensorless-impedance warm-cache
     sensorless-impedance stability [--q Q] [--sample N] [--params-file F] [--json]
     sensorless-impedance params-file
@@ -127,7 +127,7 @@ def _cmd_benchmark(args) -> int:
     if args.startup:
         from .benchmarks.startup import format_startup_benchmark, run_startup_benchmark
 
-        result = run_startup_benchmark(keep=args.keep)
+        result = run_startup_benchmark(keep=args.keep, dds_profile=args.dds_profile)
         print(json.dumps(result, indent=2) if args.json else format_startup_benchmark(result))
         return 0
     if args.graph:
@@ -316,6 +316,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--startup", action="store_true",
                    help="cold and warm start of each node (spawn to first output message) from a "
                         "fresh copy of the package, against the running graph")
+    b.add_argument("--dds-profile", default=None, metavar="FILE",
+                   help="with --startup: a Fast DDS XML profile for every process of the run "
+                        "(e.g. config/fastdds_discovery.xml); default: the environment's")
     b.add_argument("--no-lockstep", action="store_true",
                    help="with --graph: skip the lockstep real-time-factor run")
     b.add_argument("--no-recorder", action="store_true",

@@ -16,6 +16,14 @@ probe node in this process receives it; the time is this process's monotonic clo
 callback minus the one read just before the spawn. The result also says whether every kernel
 was in the cache before the runs (``kernels_cached``; if not, a cold start includes compiling
 them, and the nodes' logs say so).
+
+A start includes the discovery of the running graph: the measured node receives the others'
+first messages, and they receive its, once the participants have found each other, and a
+participant joining a running graph waits up to one announcement period of the participants
+already there (Fast DDS's default: 3 s). ``dds_profile`` (``--dds-profile FILE``) gives every
+process of the benchmark (the probe, the rest of the graph, the measured node) a Fast DDS
+profile, e.g. ``config/fastdds_discovery.xml`` (0.5 s); without it they run with the
+environment's middleware settings, and the result's ``dds_profile`` says which.
 """
 
 from __future__ import annotations
@@ -50,6 +58,8 @@ SUPPORT = {
     "ekf_observer": ("panda_sim", "impedance_controller"),
     "bringup": (),
 }
+#: The environment variable naming Fast DDS's XML profile file (Fast DDS 2.x, Jazzy).
+DDS_PROFILE_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"
 _TIMEOUT_S = 180.0  # longest wait for a first output (a start that compiles every kernel) [s]
 _SETTLE_S = 3.0  # wall time the support graph runs before a measured start [s]
 _QUIET_S = 1.0  # silence on the measured topic before a start [s]
@@ -161,8 +171,14 @@ def _time_start(name: str, tree: Path, env: dict, probe: _FirstMessage, executor
 
 
 def run_startup_benchmark(nodes: tuple[str, ...] = tuple(MEASURED),
-                          keep: str | None = None) -> dict:
-    """Cold and warm start [s] of each of ``nodes`` (see the module docstring)."""
+                          keep: str | None = None, dds_profile: str | None = None) -> dict:
+    """Cold and warm start [s] of each of ``nodes`` (see the module docstring); ``dds_profile``:
+    a Fast DDS XML profile for every process (default: the environment's)."""
+    if dds_profile is not None:
+        if not Path(dds_profile).is_file():
+            raise FileNotFoundError(f"--dds-profile: no such file {dds_profile}")
+        # read by Fast DDS at this process's first participant (the probe's, below)
+        os.environ[DDS_PROFILE_ENV] = str(Path(dds_profile).resolve())
     import rclpy
 
     from sensorless_impedance.nodes.runtime import make_executor
@@ -171,7 +187,8 @@ def run_startup_benchmark(nodes: tuple[str, ...] = tuple(MEASURED),
     cached = not kernel_cache.uncached()
     result = {"cold_start_s": {}, "warm_start_s": {}, "cold_cpu_s": {}, "warm_cpu_s": {},
               "first_output": {}, "load_average": os.getloadavg()[0], "cpus": os.cpu_count(),
-              "kernels_cached": cached, "kernel_cache": str(kernel_cache.cache_root())}
+              "kernels_cached": cached, "kernel_cache": str(kernel_cache.cache_root()),
+              "dds_profile": os.environ.get(DDS_PROFILE_ENV) or None}
     bin_dir = Path(sys.executable).parent
     work = Path(keep) if keep else Path(tempfile.mkdtemp(prefix="startup_"))
     work.mkdir(parents=True, exist_ok=True)
@@ -226,4 +243,5 @@ def format_startup_benchmark(result: dict) -> str:
                  "CPUs (wall times grow with it; CPU times much less)")
     lines.append(f"kernels in the cache before the runs: {result['kernels_cached']} "
                  f"({result['kernel_cache']})")
+    lines.append(f"Fast DDS profile of every process: {result['dds_profile'] or 'none'}")
     return "\n".join(lines)
