@@ -149,16 +149,35 @@ def _cmd_benchmark(args) -> int:
 
 
 def _cmd_warm_cache(args) -> int:
+    import os
     import time
 
-    from .core import kernel_cache
+    from .core import aot
+
+    os.environ[aot.KERNELS_ENV] = "jit"  # this process compiles (and registers) the JIT kernels
+    from .core import kernel_cache, kernels  # noqa: F401
 
     t0 = time.monotonic()
     print(kernel_cache.compile_notice() or "every kernel is in the cache", flush=True)
     missing = kernel_cache.warm_cache()
     print(f"kernel cache {kernel_cache.cache_root()}: ready in {time.monotonic() - t0:.1f} s"
-          + (f"; not cached: {missing}" if missing else ""))
-    return 1 if missing else 0
+          + (f"; not cached: {missing}" if missing else ""), flush=True)
+    if missing:
+        return 1
+    if args.no_aot:
+        return 0
+    if aot.module_file().is_file():
+        print(f"ahead-of-time kernels: {aot.module_file()} (built before)")
+        return 0
+    t0 = time.monotonic()
+    try:
+        path = kernel_cache.build_aot()
+    except Exception as e:  # e.g. no C compiler: the nodes use the JIT kernels
+        print(f"ahead-of-time kernels not built ({type(e).__name__}: {e}); the executables "
+              "load the JIT kernels from the cache instead", file=sys.stderr)
+        return 0
+    print(f"ahead-of-time kernels: {path} built in {time.monotonic() - t0:.1f} s")
+    return 0
 
 
 def _cmd_observe(args) -> int:
@@ -332,8 +351,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--bag", default=None, help="with --replay: the bag to replay")
     b.set_defaults(func=_cmd_benchmark)
     w = sub.add_parser("warm-cache", help="compile the numba kernels into the shared cache "
-                                          "(after set-up or colcon build: no node compiles at "
-                                          "its first start)")
+                                          "and the executables' ahead-of-time module (after "
+                                          "set-up or colcon build: no node compiles at its "
+                                          "first start, and none imports numba)")
+    w.add_argument("--no-aot", action="store_true",
+                   help="only the JIT cache, no ahead-of-time module (core/aot.py)")
     w.set_defaults(func=_cmd_warm_cache)
     st = sub.add_parser("stability", help="margin of the linearised 1 kHz loop at a configuration "
                                           "or over a sample of the workspace")

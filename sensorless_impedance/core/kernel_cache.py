@@ -159,4 +159,40 @@ def warm_cache(steps: int = 20) -> list[str]:
             pipeline.step(q0, z, z, np.concatenate((z, q0, z)))
     for mode in ("lockstep", "realtime"):
         SimLoop.for_scenario(None, make_config("plant"), mode).warm_up()
+    # called from Python only off the warm-up's path (the stability check of a gain change,
+    # the observers' health check): with the types those callers pass
+    from . import kernels
+    from .controller import jacobian_transpose_pinv
+    from .safety import is_spd
+
+    jacobian_transpose_pinv(model.jacobian(q0))
+    is_spd(np.eye(3))
+    kernels.cholesky_solve(np.eye(6), np.ones((6, 7)))
     return uncached()
+
+
+def aot_signatures() -> dict:
+    """Kernel name -> (its Python function, its one signature) of every kernel compiled in this
+    process (after :func:`warm_cache`); a kernel compiled for several signatures is refused
+    (the ahead-of-time module has one per kernel)."""
+    out = {}
+    for name, d in KERNELS.items():
+        sigs = d.nopython_signatures
+        if len(sigs) > 1:
+            raise RuntimeError(f"kernel {name} is called with {len(sigs)} signatures "
+                               f"({', '.join(map(str, sigs))}): one per kernel for the "
+                               "ahead-of-time module")
+        if sigs:
+            out[name] = (d.py_func, sigs[0])
+    return out
+
+
+def build_aot() -> str:
+    """Compile the kernels the nodes call (:func:`warm_cache` first) into the ahead-of-time
+    module (:mod:`.aot`); its path."""
+    from . import aot
+
+    left = warm_cache()
+    if left:
+        raise RuntimeError(f"kernels not compiled by the warm-up: {', '.join(left)}")
+    return str(aot.build(aot_signatures()))

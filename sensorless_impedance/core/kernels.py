@@ -4,7 +4,8 @@ The EKF and the controller are a few hundred tiny array operations per sample; a
 each carries interpreter overhead that dominates the arithmetic. These kernels do the same
 arithmetic in compiled loops, cached on disk (:mod:`.kernel_cache`: one cache per content of this
 file, shared by every checkout, venv and colcon install tree; ``sensorless-impedance warm-cache``
-fills it ahead of the first start).
+fills it ahead of the first start). The executables import them compiled ahead of time
+(:mod:`.aot`) where warm-cache built that module.
 Pinocchio calls (ABA derivatives, kinematics, Coriolis) stay in Python around them.
 
 Every kernel is pure (inputs are not modified unless named ``out``) and is tested against
@@ -16,16 +17,25 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
-from .kernel_cache import cached
+from . import aot
 
 N = 7
+#: The ahead-of-time module of this file's content, in a process that asked for it (the
+#: executables, :mod:`.aot`); None: the JIT kernels.
+AOT = aot.load()
 
 
 def kernel(func):
-    """``numba.njit`` with the on-disk cache of :mod:`.kernel_cache` (shared by every install
-    tree of the same source)."""
+    """The kernel ``func``: from the ahead-of-time module where this process uses it, else
+    ``numba.njit`` with the on-disk cache of :mod:`.kernel_cache` (shared by every install tree
+    of the same source)."""
+    if AOT is not None:
+        return getattr(AOT, func.__name__, None) or aot.not_compiled(func.__name__)
+    from numba import njit
+
+    from .kernel_cache import cached
+
     return cached(njit(func))
 
 
