@@ -27,13 +27,13 @@ setup(
     entry_points={
         "console_scripts": [
             f"sensorless-impedance = {PACKAGE}.cli:main",
-            f"panda_sim = {PACKAGE}.nodes.panda_sim:main",
-            f"ekf_observer = {PACKAGE}.nodes.ekf_observer:main",
-            f"impedance_controller = {PACKAGE}.nodes.impedance_controller:main",
-            f"recorder = {PACKAGE}.nodes.recorder:main",
-            f"bringup = {PACKAGE}.nodes.bringup:main",
-            f"visualizer = {PACKAGE}.nodes.visualizer:main",
-            f"franka_standin = {PACKAGE}.nodes.franka_standin:main",
+            f"panda_sim = {PACKAGE}.nodes.launcher:panda_sim",
+            f"ekf_observer = {PACKAGE}.nodes.launcher:ekf_observer",
+            f"impedance_controller = {PACKAGE}.nodes.launcher:impedance_controller",
+            f"recorder = {PACKAGE}.nodes.launcher:recorder",
+            f"bringup = {PACKAGE}.nodes.launcher:bringup",
+            f"visualizer = {PACKAGE}.nodes.launcher:visualizer",
+            f"franka_standin = {PACKAGE}.nodes.launcher:franka_standin",
         ],
     },
 )

@@ -154,3 +154,34 @@ def test_sigint_and_sigterm_stop_every_executable_cleanly(mode, ros_context, exe
 def _log(d: Path, name: str) -> str:
     file = {"impedance_controller": "controller", "ekf_observer": "ekf"}.get(name, name)
     return (d / f"{file}.log").read_text(errors="replace")
+
+
+#: Wall time from the spawn to the signal [s]: the process is importing or building its nodes
+#: (the launcher installs the stop handlers within the first tenth of a second).
+EARLY_SIGNAL_S = 0.6
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=lambda s: s.name)
+@pytest.mark.parametrize("name", ["panda_sim", "impedance_controller", "ekf_observer"])
+def test_a_signal_during_start_up_stops_at_once_with_exit_code_0(name, sig, ros_domain,
+                                                                  tmp_path):
+    """A signal while the executable still imports or builds its nodes ends it with exit code 0
+    and no traceback (without the launcher's early handlers SIGTERM killed it with -15 and
+    SIGINT printed a KeyboardInterrupt traceback)."""
+    log = tmp_path / f"{name}.log"
+    proc = _start(name, log, os.environ.copy(), "-p", "mode:=realtime")
+    try:
+        proc.wait(timeout=EARLY_SIGNAL_S)
+    except subprocess.TimeoutExpired:
+        pass
+    assert proc.poll() is None, f"{name} ended before the signal:\n{log.read_text()}"
+    proc.send_signal(sig)
+    try:
+        code = proc.wait(timeout=60)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout=10)
+        code = "timeout"
+    text = log.read_text(errors="replace")
+    assert code == 0, f"{name} after {sig.name}: exit {code}\n{text[-1500:]}"
+    assert not CRASH.search(text), text[-1500:]

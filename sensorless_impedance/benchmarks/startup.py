@@ -42,14 +42,12 @@ from sensorless_impedance.core.conventions import OBSERVER_PREFIX, Topics
 from sensorless_impedance.core.resources import config_dir
 from sensorless_impedance.nodes.domains import held_domain_id
 
-#: Executable -> (module, the topic of its first output).
+#: Executable (an entry point of :mod:`..nodes.launcher`) -> the topic of its first output.
 MEASURED = {
-    "panda_sim": ("sensorless_impedance.nodes.panda_sim", Topics.JOINT_STATES),
-    "impedance_controller": ("sensorless_impedance.nodes.impedance_controller",
-                             Topics.EFFORT_COMMAND),
-    "ekf_observer": ("sensorless_impedance.nodes.ekf_observer",
-                     Topics.estimate_wrench(OBSERVER_PREFIX["ekf"])),
-    "bringup": ("sensorless_impedance.nodes.bringup", Topics.EFFORT_COMMAND),
+    "panda_sim": Topics.JOINT_STATES,
+    "impedance_controller": Topics.EFFORT_COMMAND,
+    "ekf_observer": Topics.estimate_wrench(OBSERVER_PREFIX["ekf"]),
+    "bringup": Topics.EFFORT_COMMAND,
 }
 #: The rest of the graph each measured executable starts against (installed package).
 SUPPORT = {
@@ -149,14 +147,17 @@ def _time_start(name: str, tree: Path, env: dict, probe: _FirstMessage, executor
                 logs: Path, tag: str) -> tuple[float | None, float | None]:
     """Seconds from the spawn of ``name`` (from ``tree``) to its first output, and the CPU
     seconds it used until then; (None, None) if none came within the timeout."""
-    module, topic = MEASURED[name]
+    topic = MEASURED[name]
     args = _bringup_args() if name == "bringup" else _ros_args()
     run_env = {**env, "PYTHONPATH": os.pathsep.join(filter(None, (str(tree),
                                                                    env.get("PYTHONPATH"))))}
     run_env.pop("PYTHONDONTWRITEBYTECODE", None)  # a user's start writes its byte code
     _quiet(topic, probe, executor)
     t0 = time.monotonic()
-    proc = subprocess.Popen([sys.executable, "-m", module, *args], env=run_env,
+    # what the console script (``ros2 run``) runs, from the fresh tree
+    entry = f"import sys; from sensorless_impedance.nodes.launcher import {name} as main; " \
+            "sys.exit(main())"
+    proc = subprocess.Popen([sys.executable, "-c", entry, *args], env=run_env,
                             stdout=(logs / f"{name}_{tag}.log").open("w"),
                             stderr=subprocess.STDOUT)
     try:
@@ -211,7 +212,7 @@ def run_startup_benchmark(nodes: tuple[str, ...] = tuple(MEASURED),
                     while time.monotonic() < settle:
                         executor.spin_once(timeout_sec=0.01)
                     tree = _fresh_tree(work / name)
-                    result["first_output"][name] = MEASURED[name][1]
+                    result["first_output"][name] = MEASURED[name]
                     for tag in ("cold", "warm"):
                         wall, cpu = _time_start(name, tree, env, probe, executor, work, tag)
                         result[f"{tag}_start_s"][name] = wall

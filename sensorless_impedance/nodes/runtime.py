@@ -7,8 +7,11 @@ the spin loop sees it within its bounded wait, and then, with no callback runnin
 node leaves its active state (:meth:`.lifecycle.ManagedNode.stop`: the controller commands no
 more, the driver's hold or brake takes over), the nodes are destroyed in the reverse order of
 their creation (the recorder closes its bag), and only then is the context shut down. The
-process exits with 0 and logs no error. A signal while the nodes are still being built (e.g.
-while kernels compile) stops at once.
+process exits with 0 and logs no error; a stop still running after 20 s (a middleware call
+that does not return) writes every thread's stack to stderr and exits with 1. A signal while
+the nodes are still being built (e.g. while kernels compile) stops at once. The executables
+start through :mod:`.launcher`, which installs the stop handlers and initialises rclpy before
+the node's imports; :func:`run` takes both over.
 
 The executor is rclpy's experimental ``EventsExecutor`` (it dispatches events in C++ and runs
 the 1 kHz loop several times faster than the ``SingleThreadedExecutor``; the graph benchmark
@@ -26,7 +29,7 @@ is reported on stderr and skipped (clean fallback to the default scheduler).
 from __future__ import annotations
 
 import argparse
-import gc
+import faulthandler
 import math
 import os
 import signal
@@ -41,16 +44,20 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
-from rclpy.task import Future
 from rclpy.utilities import remove_ros_args
 
-from sensorless_impedance.core import kernel_cache
 from sensorless_impedance.core.config_file import section_specs
 
+from . import launcher
+from .launcher import REALTIME_ENV, StopRequest, apply_realtime_options
+
+__all__ = ["REALTIME_ENV", "StopRequest", "apply_realtime_options", "make_executor", "run",
+           "stop_nodes"]
+
 EXECUTOR_ENV = "SENSORLESS_IMPEDANCE_EXECUTOR"
-REALTIME_ENV = "SENSORLESS_IMPEDANCE_REALTIME"
 _SPIN_TIMEOUT_S = 0.1  # longest wait of one spin call [s]
 _DRAIN_S = 0.5  # wall time spent delivering the last messages after a run is finished [s]
+_STOP_WATCHDOG_S = 20.0  # longest stop before the process dumps its stacks and exits 1 [s]
 
 
 def make_executor(context=None):
@@ -63,39 +70,6 @@ def make_executor(context=None):
         else:
             return EventsExecutor(context=context)
     return SingleThreadedExecutor(context=context)
-
-
-def apply_realtime_options(spec: str | None = None,
-                           only: tuple[str, ...] = ("gc", "fifo", "cpu")) -> list[str]:
-    """Apply the options ``only`` of ``$SENSORLESS_IMPEDANCE_REALTIME`` (or ``spec``) to this
-    process; the options that took effect (a refused one is reported on stderr and skipped).
-
-    The scheduler options act on the calling thread and on the threads it creates later: apply
-    them before ``rclpy.init`` so that the middleware's threads (Fast DDS's receive threads)
-    inherit them; ``gc`` once the nodes are built.
-    """
-    spec = os.environ.get(REALTIME_ENV, "") if spec is None else spec
-    done = []
-    for option in filter(None, (o.strip() for o in spec.split(","))):
-        name, _, value = option.partition(":")
-        if name not in only and name in ("gc", "fifo", "cpu"):
-            continue
-        try:
-            if name == "gc":
-                gc.collect()
-                gc.freeze()
-                gc.disable()
-            elif name == "fifo":
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(value or 10)))
-            elif name == "cpu":
-                os.sched_setaffinity(0, {int(value)})
-            else:
-                raise ValueError("unknown option (known: gc, fifo[:PRIORITY], cpu:N)")
-        except (OSError, ValueError) as e:
-            print(f"{REALTIME_ENV}: {option!r} not applied: {e}", file=sys.stderr)
-            continue
-        done.append(option)
-    return done
 
 
 class Throttle:
@@ -147,52 +121,6 @@ def parse_args(prog: str, description: str, argv: Sequence[str] | None,
     return parser.parse_args(non_ros[1:])
 
 
-class StopRequest:
-    """SIGINT and SIGTERM as a request to stop (see the module docstring), between
-    :meth:`install` and :meth:`restore`.
-
-    Attributes:
-        signal: the signal received (None before one).
-        armed: False while the nodes are built: a signal then raises KeyboardInterrupt (stop at
-            once); True once they spin: a signal only sets :attr:`signal`.
-    """
-
-    SIGNALS = (signal.SIGINT, signal.SIGTERM)
-
-    def __init__(self):
-        self.signal: int | None = None
-        self.armed = False
-        #: Done at the first signal (or by :meth:`finish`): what the spin waits on. (An
-        #: executor that always has work, lockstep in one process, returns from a bounded spin
-        #: only when the future it waits on is done.)
-        self.future = Future()
-        self._previous: dict[int, object] = {}
-
-    def finish(self, *_) -> None:
-        """End the spin (a node's run is finished, or a signal came)."""
-        if not self.future.done():
-            self.future.set_result(True)
-
-    @property
-    def requested(self) -> bool:
-        return self.signal is not None
-
-    def install(self) -> None:
-        for sig in self.SIGNALS:
-            self._previous[sig] = signal.signal(sig, self._handle)
-
-    def restore(self) -> None:
-        for sig, handler in self._previous.items():
-            signal.signal(sig, handler)
-        self._previous.clear()
-
-    def _handle(self, signum, frame) -> None:
-        self.signal = signum
-        if not self.armed:
-            raise KeyboardInterrupt
-        self.finish()
-
-
 def stop_nodes(nodes: Sequence[Node], executor=None) -> None:
     """The ordered stop: every node that can leave an active state does (the controller stops
     commanding first), then the nodes are taken off the executor and destroyed in reverse
@@ -209,6 +137,18 @@ def stop_nodes(nodes: Sequence[Node], executor=None) -> None:
         executor.shutdown()
 
 
+def _compile_notice() -> str | None:
+    """What a start that will compile kernels logs; None with the ahead-of-time kernels (no
+    numba imported) or with every kernel in the JIT cache."""
+    from sensorless_impedance.core import kernels
+
+    if kernels.AOT is not None:
+        return None
+    from sensorless_impedance.core import kernel_cache
+
+    return kernel_cache.compile_notice()
+
+
 def run(make_nodes: Callable[[], list[Node]], argv: Sequence[str] | None = None) -> int:
     """``rclpy.init`` (without rclpy's signal handlers), build the nodes, spin them on one
     executor until SIGINT or SIGTERM or until a node's ``finished`` future is done, then
@@ -216,15 +156,18 @@ def run(make_nodes: Callable[[], list[Node]], argv: Sequence[str] | None = None)
 
     Returns the process exit code: 0, or 2 when a node refuses its configuration.
     """
-    apply_realtime_options(only=("fifo", "cpu"))  # inherited by the middleware's threads
-    stop = StopRequest()
-    stop.install()
+    stop, launcher.EARLY = launcher.EARLY, None  # an entry point's early start, if any
+    if stop is None:
+        apply_realtime_options(only=("fifo", "cpu"))  # inherited by the middleware's threads
+        stop = StopRequest()
+        stop.install()
     nodes: list[Node] = []
     executor = None
     try:
-        rclpy.init(args=list(sys.argv if argv is None else argv),
-                   signal_handler_options=SignalHandlerOptions.NO)
-        notice = kernel_cache.compile_notice()
+        if not rclpy.ok():  # (an entry point's early start has done it)
+            rclpy.init(args=list(sys.argv if argv is None else argv),
+                       signal_handler_options=SignalHandlerOptions.NO)
+        notice = _compile_notice()
         if notice is not None:
             rclpy.logging.get_logger("sensorless_impedance").warning(notice)
         nodes = make_nodes()
@@ -259,11 +202,15 @@ def run(make_nodes: Callable[[], list[Node]], argv: Sequence[str] | None = None)
             return 2
         raise
     finally:  # (a second signal meanwhile is only recorded: the stop runs to its end)
+        # a stop that does not end (a middleware call that never returns) must still end the
+        # process: after _STOP_WATCHDOG_S every thread's stack goes to stderr, exit code 1
+        faulthandler.dump_traceback_later(_STOP_WATCHDOG_S, exit=True)
         try:
             stop_nodes(nodes, executor)
         finally:
             rclpy.try_shutdown()
             stop.restore()
+            faulthandler.cancel_dump_traceback_later()
 
 
 def take_waiting(handle, msg_type):

@@ -1,0 +1,187 @@
+"""The executables' entry points (console scripts, ``ros2 run``): the middleware starts before
+the node's imports.
+
+Most of a node's start is its imports (numba, Pinocchio, MuJoCo, the compiled kernels) and the
+loading of its kernels; a node that joins a running graph (a controller started against a
+running driver) also waits for discovery, which Fast DDS does in its own threads. So an entry
+point first installs the stop handlers (:class:`StopRequest`: a SIGINT or SIGTERM from here on
+stops the process with exit code 0, also while it imports), applies the scheduler options of
+``$SENSORLESS_IMPEDANCE_REALTIME`` (inherited by the middleware's threads), calls
+``rclpy.init`` (this process's DDS participant is created and discovers the running graph
+meanwhile), asks for the kernels compiled ahead of time (:mod:`..core.aot`: no numba to import
+and load where ``sensorless-impedance warm-cache`` built them), and only then imports the node's
+module and calls its ``main``, whose :func:`.runtime.run` finds the context initialised and the
+handlers installed. This module imports nothing of the package's core but :mod:`..core.aot`.
+
+``--help`` and ``-h`` skip the early start (nothing to discover); a ``--ros-args`` that rclpy
+refuses is left to the node's ``main``, which names it and exits with code 2.
+"""
+
+from __future__ import annotations
+
+import gc
+import importlib
+import os
+import signal
+import sys
+from collections.abc import Callable, Sequence
+
+REALTIME_ENV = "SENSORLESS_IMPEDANCE_REALTIME"
+
+
+def apply_realtime_options(spec: str | None = None,
+                           only: tuple[str, ...] = ("gc", "fifo", "cpu")) -> list[str]:
+    """Apply the options ``only`` of ``$SENSORLESS_IMPEDANCE_REALTIME`` (or ``spec``) to this
+    process; the options that took effect (a refused one is reported on stderr and skipped).
+
+    The scheduler options act on the calling thread and on the threads it creates later: apply
+    them before ``rclpy.init`` so that the middleware's threads (Fast DDS's receive threads)
+    inherit them; ``gc`` once the nodes are built.
+    """
+    spec = os.environ.get(REALTIME_ENV, "") if spec is None else spec
+    done = []
+    for option in filter(None, (o.strip() for o in spec.split(","))):
+        name, _, value = option.partition(":")
+        if name not in only and name in ("gc", "fifo", "cpu"):
+            continue
+        try:
+            if name == "gc":
+                gc.collect()
+                gc.freeze()
+                gc.disable()
+            elif name == "fifo":
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(value or 10)))
+            elif name == "cpu":
+                os.sched_setaffinity(0, {int(value)})
+            else:
+                raise ValueError("unknown option (known: gc, fifo[:PRIORITY], cpu:N)")
+        except (OSError, ValueError) as e:
+            print(f"{REALTIME_ENV}: {option!r} not applied: {e}", file=sys.stderr)
+            continue
+        done.append(option)
+    return done
+
+
+class StopRequest:
+    """SIGINT and SIGTERM as a request to stop (:mod:`.runtime`), between :meth:`install` and
+    :meth:`restore`.
+
+    Attributes:
+        signal: the signal received (None before one).
+        armed: False while the nodes are built: a signal then raises KeyboardInterrupt (stop at
+            once); True once they spin: a signal only sets :attr:`signal`.
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        from rclpy.task import Future
+
+        self.signal: int | None = None
+        self.armed = False
+        #: Done at the first signal (or by :meth:`finish`): what the spin waits on. (An
+        #: executor that always has work, lockstep in one process, returns from a bounded spin
+        #: only when the future it waits on is done.)
+        self.future = Future()
+        self._previous: dict[int, object] = {}
+
+    def finish(self, *_) -> None:
+        """End the spin (a node's run is finished, or a signal came)."""
+        if not self.future.done():
+            self.future.set_result(True)
+
+    @property
+    def requested(self) -> bool:
+        return self.signal is not None
+
+    def install(self) -> None:
+        for sig in self.SIGNALS:
+            self._previous[sig] = signal.signal(sig, self._handle)
+
+    def restore(self) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        self._previous.clear()
+
+    def _handle(self, signum, frame) -> None:
+        self.signal = signum
+        if not self.armed:
+            raise KeyboardInterrupt
+        self.finish()
+
+
+#: The stop request installed by :func:`early_start` (None before, or in a process that did
+#: not start through an entry point of this module): :func:`.runtime.run` takes it over.
+EARLY: StopRequest | None = None
+
+
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
+def early_start(argv: Sequence[str] | None = None) -> StopRequest | None:
+    """Install the stop handlers, apply the scheduler options and ``rclpy.init`` (see the module
+    docstring); the stop request, or None where the early start does not apply. A signal
+    before the stop request is installed (while rclpy imports) raises KeyboardInterrupt."""
+    global EARLY
+    argv = list(sys.argv if argv is None else argv)
+    if "-h" in argv or "--help" in argv:
+        return None
+    original = {sig: signal.signal(sig, _interrupt) for sig in StopRequest.SIGNALS}
+    from sensorless_impedance.core import aot
+
+    aot.request()  # the kernels compiled ahead of time, where they exist: no numba to import
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+    from rclpy.utilities import remove_ros_args
+
+    try:
+        remove_ros_args(argv)  # refuses what rclpy.init would refuse, without logging it
+    except Exception:
+        for sig, handler in original.items():
+            signal.signal(sig, handler)
+        return None
+    stop = StopRequest()
+    stop.install()
+    stop._previous = original  # restore() puts back the handlers found at the entry
+    apply_realtime_options(only=("fifo", "cpu"))
+    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    EARLY = stop
+    return stop
+
+
+def _entry(module: str) -> Callable[[], int]:
+    def main(argv: Sequence[str] | None = None) -> int:
+        try:
+            early_start(argv)
+            node_main = importlib.import_module(module).main
+        except KeyboardInterrupt:  # a signal while importing: stop at once, as while building
+            _stop_now()
+            return 0
+        return node_main(argv)
+
+    main.__name__ = module.rsplit(".", 1)[1]
+    main.__doc__ = f"The ``{main.__name__}`` executable: :func:`early_start`, then " \
+                   f"``{module}.main``."
+    return main
+
+
+def _stop_now() -> None:
+    global EARLY
+    if "rclpy" in sys.modules:
+        import rclpy
+
+        rclpy.try_shutdown()
+    if EARLY is not None:
+        EARLY.restore()
+        EARLY = None
+
+
+_NODES = "sensorless_impedance.nodes."
+panda_sim = _entry(_NODES + "panda_sim")
+ekf_observer = _entry(_NODES + "ekf_observer")
+impedance_controller = _entry(_NODES + "impedance_controller")
+recorder = _entry(_NODES + "recorder")
+bringup = _entry(_NODES + "bringup")
+visualizer = _entry(_NODES + "visualizer")
+franka_standin = _entry(_NODES + "franka_standin")
