@@ -82,15 +82,16 @@ class _Commander:
         node.create_timer(period_s, lambda: self.pub.publish(self.msg))
 
 
-def _q2_moved_with_an_intruder(ros_context, nodes, executor, commander: str):
-    """The stand-in commanded by one node holding 0 Nm, and a second one publishing 30 Nm on
-    joint 2 (what moved a Panda's joint 2 0.11 rad within 3 s next to the controller): how far
-    joint 2 went in 1 s of the second, and the stand-in."""
+def _q2_moved_with_an_intruder(ros_context, nodes, executor, commander: str,
+                               first_period_s: float = 0.002):
+    """The stand-in commanded by one node holding 0 Nm (every ``first_period_s``), and a second
+    one publishing 30 Nm on joint 2 every 2 ms (what moved a Panda's joint 2 0.11 rad within
+    3 s next to the controller): how far joint 2 went in 1 s of the second, and the stand-in."""
     import rclpy
 
     standin = nodes.add(_standin(ros_context, commander=commander, max_missed_cycles=100000))
     first = nodes.add(rclpy.create_node("first_commander", context=ros_context))
-    _Commander(first, np.zeros(7))
+    _Commander(first, np.zeros(7), period_s=first_period_s)
     assert spin_until(executor, lambda: standin.loop.k - standin.loop.missing_commands > 10,
                       timeout_s=30.0)  # fresh cycles: the first commands
     if commander != "*":  # named once the graph has it
@@ -116,8 +117,11 @@ def test_the_standin_takes_commands_from_one_publisher_and_names_another(ros_con
 
 
 def test_without_the_guard_the_intruder_moves_the_arm(ros_context, nodes, executor):
-    """Negative control of the test above: every publisher's commands taken."""
-    moved, standin = _q2_moved_with_an_intruder(ros_context, nodes, executor, commander="*")
+    """Negative control of the test above: every publisher's commands taken. (The holding node
+    publishes every 10 ms here: with both timers at one period on one executor, which command is
+    the newest at a tick depends on their order, and could be the holding one at every tick.)"""
+    moved, standin = _q2_moved_with_an_intruder(ros_context, nodes, executor, commander="*",
+                                                first_period_s=0.01)
     assert standin.commander.refused == 0
     assert moved > 0.05 or standin.loop.reflex is not None, moved
 
