@@ -7,14 +7,14 @@ a node's CPU time before its first cycle. ``sensorless-impedance warm-cache`` th
 compiles every kernel, with the one signature the nodes call it with, into an extension module
 (numba's ahead-of-time compiler, ``numba.pycc``) under
 
-    kernel_cache.cache_root()/aot-<sha256 of kernels.py, 16 hex digits>/
+    kernel_cache.cache_root()/aot-<sha256 of kernels.py, 16 hex digits>-<CPU key>/
 
 and the executables (:mod:`..nodes.launcher`) import the kernels from it, without numba. The
 module is found by the content of the source (every install tree of the same source shares
-it); a module built from another content is not used. It is compiled for a generic x86-64 CPU
-(no instructions a machine may lack) with numba's default floating-point semantics (no
-fast-math), as the JIT kernels are: the same inputs give the same bits (a test checks every
-kernel against its JIT twin).
+it) and the CPU (:func:`cpu_key`); a module built from another content or for another CPU is
+not used. It is compiled for this CPU's instruction set with numba's default floating-point
+semantics (no fast-math), as the JIT kernels are: the same inputs give the same bits (a test
+checks every kernel against its JIT twin).
 
 ``$SENSORLESS_IMPEDANCE_KERNELS``: ``aot`` (what the executables ask for: the ahead-of-time
 module where it exists for this source, else the JIT kernels), ``jit`` (never the module). A
@@ -58,10 +58,23 @@ def _cache_root() -> Path:
     return Path(base) / "sensorless_impedance" / "numba"
 
 
+def cpu_key() -> str:
+    """8 hex digits naming this machine's CPU (model and instruction-set flags of
+    /proc/cpuinfo): a module compiled for one CPU is not loaded on another that shares the
+    cache directory."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        text = ""
+    wanted = ("model name", "flags")
+    lines = sorted({line.strip() for line in text.splitlines() if line.startswith(wanted)})
+    return hashlib.sha256("\n".join(lines).encode()).hexdigest()[:8]
+
+
 def module_dir(source: Path = _KERNELS_PY) -> Path:
-    """The directory of the ahead-of-time module of ``source``'s content."""
+    """The directory of the ahead-of-time module of ``source``'s content on this CPU."""
     digest = hashlib.sha256(Path(source).read_bytes()).hexdigest()
-    return _cache_root() / f"aot-{digest[:16]}"
+    return _cache_root() / f"aot-{digest[:16]}-{cpu_key()}"
 
 
 def module_file(source: Path = _KERNELS_PY) -> Path:
@@ -122,7 +135,7 @@ def build(signatures: dict) -> Path:
     target = module_file()
     target.parent.mkdir(parents=True, exist_ok=True)
     cc = CC(MODULE)
-    cc.target_cpu = ""  # generic: no instruction another machine of the same source may lack
+    cc.target_cpu = "host"  # this CPU's instructions, as the JIT (module_dir names the CPU)
     for name, (func, sig) in signatures.items():
         cc.export(name, sig)(func)
     with tempfile.TemporaryDirectory(dir=target.parent, prefix="build-") as tmp:
