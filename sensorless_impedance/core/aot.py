@@ -7,7 +7,7 @@ a node's CPU time before its first cycle. ``sensorless-impedance warm-cache`` th
 compiles every kernel, with the one signature the nodes call it with, into an extension module
 (numba's ahead-of-time compiler, ``numba.pycc``) under
 
-    kernel_cache.cache_root()/aot-<sha256 of kernels.py, 16 hex digits>-<CPU key>/
+    cache_root()/aot-<sha256 of kernels.py, 16 hex digits>-<CPU key>/
 
 and the executables (:mod:`..nodes.launcher`) import the kernels from it, without numba. The
 module is found by the content of the source (every install tree of the same source shares
@@ -43,14 +43,17 @@ import tempfile
 from pathlib import Path
 
 KERNELS_ENV = "SENSORLESS_IMPEDANCE_KERNELS"
+CACHE_ENV = "SENSORLESS_IMPEDANCE_CACHE_DIR"
 #: The extension module's name (its file lives in a directory named after the source digest).
 MODULE = "sensorless_impedance_kernels_aot"
 _KERNELS_PY = Path(__file__).with_name("kernels.py")
 
 
-def _cache_root() -> Path:
-    # as kernel_cache.cache_root(), which imports numba
-    given = os.environ.get("SENSORLESS_IMPEDANCE_CACHE_DIR", "")
+def cache_root() -> Path:
+    """The directory holding the kernels' caches (:mod:`.kernel_cache`) and modules:
+    ``$SENSORLESS_IMPEDANCE_CACHE_DIR``, or ``$XDG_CACHE_HOME/sensorless_impedance/numba``, or
+    ``~/.cache/sensorless_impedance/numba``."""
+    given = os.environ.get(CACHE_ENV, "")
     if given:
         return Path(given).expanduser()
     base = os.environ.get("XDG_CACHE_HOME", "") or os.path.join(os.path.expanduser("~"),
@@ -74,7 +77,7 @@ def cpu_key() -> str:
 def module_dir(source: Path = _KERNELS_PY) -> Path:
     """The directory of the ahead-of-time module of ``source``'s content on this CPU."""
     digest = hashlib.sha256(Path(source).read_bytes()).hexdigest()
-    return _cache_root() / f"aot-{digest[:16]}-{cpu_key()}"
+    return cache_root() / f"aot-{digest[:16]}-{cpu_key()}"
 
 
 def module_file(source: Path = _KERNELS_PY) -> Path:

@@ -32,19 +32,10 @@ from pathlib import Path
 
 from numba.core.caching import CompileResultCacheImpl, FunctionCache, _CacheLocator
 
-CACHE_ENV = "SENSORLESS_IMPEDANCE_CACHE_DIR"
+from .aot import CACHE_ENV, cache_root  # noqa: F401 (this module's names too)
+
 #: Rough compile time of one kernel on a desktop CPU [s], for the start-up's notice.
 COMPILE_S_PER_KERNEL = 1.2
-
-
-def cache_root() -> Path:
-    """The directory holding one cache directory per source content."""
-    given = os.environ.get(CACHE_ENV, "")
-    if given:
-        return Path(given).expanduser()
-    base = os.environ.get("XDG_CACHE_HOME", "") or os.path.join(os.path.expanduser("~"),
-                                                                ".cache")
-    return Path(base) / "sensorless_impedance" / "numba"
 
 
 def source_digest(py_file: str | os.PathLike) -> str:
