@@ -6,10 +6,9 @@ published: "Failed to publish: publisher's context is invalid").
 Each round runs one graph of separate processes (panda_sim, impedance_controller, ekf_observer,
 recorder) on the test's domain and one bringup (every node in one process, with a recorder) on a
 second domain, lets them run, then sends the round's signal to all five at once. Rounds
-alternate SIGINT and SIGTERM; ``$SENSORLESS_IMPEDANCE_STOP_ROUNDS`` rounds per mode, 4 by
-default (each executable stopped twice by each signal in each mode);
-``SENSORLESS_IMPEDANCE_STOP_ROUNDS=20`` stops each ten times by each signal in each mode. A round
-costs the start-up of five processes side by side (tens of seconds on a shared machine).
+alternate SIGINT and SIGTERM; ``$SENSORLESS_IMPEDANCE_STOP_ROUNDS`` rounds per mode, 20 by
+default (each executable stopped ten times by each signal in each mode; fewer for a quick
+check). A round costs the start-up of five processes side by side and a few seconds of run.
 
 Before the signal, a log may hold the run's own fault reports (in realtime on a loaded machine
 late cycles can trip a reflex, docs/performance.md): there only crash signs count (FATAL,
@@ -41,7 +40,7 @@ from sensorless_impedance.nodes.domains import held_domain_id
 from sensorless_impedance.nodes.runtime import make_executor
 
 BIN = Path(sys.executable).parent
-ROUNDS = int(os.environ.get("SENSORLESS_IMPEDANCE_STOP_ROUNDS", "4"))
+ROUNDS = int(os.environ.get("SENSORLESS_IMPEDANCE_STOP_ROUNDS", "20"))
 #: Samples every stream has carried before the signal (mid-run) [samples].
 RUNNING = 300
 #: What a process never logs: a crash or an exception in a callback.
