@@ -80,14 +80,16 @@ class JointTorqueEKF:
     """What every external-torque EKF here shares: the state ends with ``tau_ext`` (7,) (a
     random walk), the measurement is ``z = [qd, q]`` (``H = [I_14 0]``), the process noise is a
     diagonal Q per block plus a joint-torque variance entering through ``G = df/dtau_ext``, and the
-    update is Joseph-form (compiled kernels, :mod:`.kernels`).
+    update is Joseph-form (compiled kernels, :mod:`.kernels`: one call a sample, which writes
+    the arrays below in place).
 
     Subclasses set ``NX`` and define ``transition(x, u)``, ``reset(qd, q, ...)`` and
     ``_process_noise_blocks(config)`` (the diagonal of Q in state order).
 
-    Diagnostics after each :meth:`step` (filterpy-style): ``x_prior``, ``P_prior``, ``x``
-    (posterior), ``P``, ``F``, ``y`` innovation (14,), ``S`` (14, 14), ``K`` (NX, 14), ``nis``,
-    ``update_ok`` (False when S was not positive-definite and the prior was kept).
+    Diagnostics after each :meth:`step` (filterpy-style): ``x_prior`` (NX,), ``P_prior``
+    (NX, NX), ``x`` (posterior), ``P``, ``F`` (NX, NX), ``y`` innovation (14,), ``S`` (14, 14),
+    ``K`` (NX, 14), ``nis``, ``update_ok`` (False when S was not positive-definite and the prior
+    was kept). Each is one array the filter overwrites at every step: copy it to keep it.
     """
 
     NX: int = 0
@@ -109,7 +111,6 @@ class JointTorqueEKF:
         self.nis = 0.0
         self.initialized = False
         self.update_ok = True
-        self._z = np.zeros(NZ)
 
     # --- configuration --------------------------------------------------------------------
     def _process_noise_blocks(self, config) -> list[np.ndarray]:
@@ -140,14 +141,11 @@ class JointTorqueEKF:
         self.P[te:, te:] = np.eye(N) * self.config.initial_covariance_tau_ext
 
     # --- filter ---------------------------------------------------------------------------
-    def predict(self, u: np.ndarray) -> None:
-        """Time update with the input u of the last period:
-        P = F P F^T + G diag(process_noise_torque) G^T + Q, G = df/dtau."""
-        self.x, F = self.transition(self.x, u)
-        self.P = kernels.covariance_predict(F, self.P, self._q_diag, self.torque_var, self._te)
-        # New arrays each step (update() does not modify them in place): no copies needed.
-        self.x_prior = self.x
-        self.P_prior = self.P
+    def _predict_update(self, qd: np.ndarray, q: np.ndarray, u: np.ndarray) -> tuple[float, bool]:
+        """Prediction with the input u of the last period and update with [qd, q], in one
+        compiled call writing F, x_prior, P_prior, x, P, K, S, y; returns (nis, ok) (see
+        :func:`.kernels.joseph_update`)."""
+        raise NotImplementedError
 
     def steady_gain(self, F: np.ndarray, doublings: int = 14) -> np.ndarray:
         """The Kalman gain (NX, 14) this filter reaches at rest with a constant Jacobian F
@@ -155,25 +153,21 @@ class JointTorqueEKF:
         return steady_kalman_gain(F, np.ascontiguousarray(F[:, self._te:]), self.torque_var,
                                   self._q_diag, self._r_diag, doublings)
 
-    def update(self, z: np.ndarray) -> None:
-        """Measurement update with z = [qd, q] (14,), Joseph form (see
-        :func:`.kernels.measurement_update`). If S is not positive-definite the update is
-        skipped (``update_ok`` False) and the prior is kept."""
-        x, P, K, S, y, nis, ok = kernels.measurement_update(self.x, self.P, z, self._r_diag)
-        self.update_ok = ok
-        if ok:
-            self.x, self.P, self.K, self.S, self.y, self.nis = x, P, K, S, y, nis
-
     def step(self, qd: np.ndarray, q: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """One sample: predict with the input of the last period, update with [qd, q]; returns
-        tau_ext (7,) [Nm]. The first call initialises at the measurement."""
+        """One sample: predict with the input of the last period,
+        ``P_prior = F P F^T + G diag(process_noise_torque) G^T + Q`` with ``G = df/dtau_ext``
+        (:func:`.kernels.chain_covariance_predict`), then update with z = [qd, q] in Joseph form
+        (:func:`.kernels.joseph_update`); returns tau_ext (7,) [Nm] (a view of the state,
+        overwritten by the next step). If S is not positive-definite the update is skipped
+        (``update_ok`` False), the prior is kept and y, S, K, nis stay those of the last
+        update. The first call initialises at the measurement."""
         if not self.initialized:
             self.reset(qd, q)
             return self.tau_ext
-        self.predict(u)
-        self._z[:N] = qd
-        self._z[N:] = q
-        self.update(self._z)
+        nis, ok = self._predict_update(qd, q, u)
+        self.update_ok = ok
+        if ok:
+            self.nis = nis
         return self.tau_ext
 
 
@@ -233,25 +227,36 @@ class PaperEKF(JointTorqueEKF):
         self.initialized = True
 
     # --- model ----------------------------------------------------------------------------
-    def transition(self, x: np.ndarray, u: np.ndarray, with_jacobian: bool = True):
-        """f(x, u) (28,) and, if asked, F = df/dx (28, 28) (see :func:`.kernels.ekf_transition`)."""
-        e = kernels.pid_acceleration(x, u, self._gains)
+    def _dynamics(self, x: np.ndarray, u: np.ndarray):
+        """What the transition needs of the model at x: ``(a, add_pid, Binv, BinvBc, da_dq)``
+        (see :func:`.kernels.paper_ekf_step`); with the controller's B the filter's own,
+        ``a = B^-1 tau_ext`` and the PID's acceleration is added in the kernel."""
         q = x[N:2 * N]
         if self.pid_model is None:
             # a = e + B^-1 tau_ext: its q-derivative is that of B^-1 tau_ext at fixed tau_ext.
             a_tau, Binv, da_dq = self.model.inverse_mass_times(q, x[3 * N:])
-            a = e + a_tau
-            BinvBc = _EYE
-        else:
-            Bc = self.pid_model.mass_matrix(q)
-            a, Binv, da_dq = self.model.inverse_mass_times(q, Bc @ e + x[3 * N:])
-            BinvBc = Binv @ Bc
-            pm = self.pid_model.model_nograv
-            dBe_dq, _, _ = pin.computeRNEADerivatives(pm, self._pid_data, q, _ZERO, e)
-            da_dq = da_dq + Binv @ dBe_dq
+            return a_tau, True, Binv, _EYE, da_dq
+        e = kernels.pid_acceleration(x, u, self._gains)
+        Bc = self.pid_model.mass_matrix(q)
+        a, Binv, da_dq = self.model.inverse_mass_times(q, Bc @ e + x[3 * N:])
+        pm = self.pid_model.model_nograv
+        dBe_dq, _, _ = pin.computeRNEADerivatives(pm, self._pid_data, q, _ZERO, e)
+        return a, False, Binv, Binv @ Bc, da_dq + Binv @ dBe_dq
+
+    def _predict_update(self, qd, q, u):
+        a, add_pid, Binv, BinvBc, da_dq = self._dynamics(self.x, u)
+        return kernels.paper_ekf_step(self.x, self.P, u, self._gains, a, add_pid, Binv, BinvBc,
+                                      da_dq, self.dt, qd, q, self._q_diag, self.torque_var,
+                                      self._r_diag, self.F, self.x_prior, self.P_prior, self.K,
+                                      self.S, self.y)
+
+    def transition(self, x: np.ndarray, u: np.ndarray, with_jacobian: bool = True):
+        """f(x, u) (28,) and, if asked, F = df/dx (28, 28), new arrays (see
+        :func:`.kernels.ekf_transition`; the filter's own step computes the same in
+        :func:`.kernels.paper_ekf_step`)."""
+        a, add_pid, Binv, BinvBc, da_dq = self._dynamics(x, u)
+        if add_pid:
+            a = kernels.pid_acceleration(x, u, self._gains) + a
         F = np.empty((NX, NX))
         xn = kernels.ekf_transition(x, a, Binv, BinvBc, da_dq, self._gains, self.dt, F)
-        if not with_jacobian:
-            return xn, None
-        self.F = F
-        return xn, F
+        return xn, (F if with_jacobian else None)

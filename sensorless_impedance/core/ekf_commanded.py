@@ -80,14 +80,31 @@ class CommandedTorqueEKF(JointTorqueEKF):
         self.initialized = True
 
     # --- model ----------------------------------------------------------------------------
+    def _applied(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The torque the model's joints take at x (7,) [Nm]: ``u - tau_f(qd) + tau_ext``."""
+        return u - self.model.friction(x[:N]) + x[2 * N:]
+
+    def _predict_update(self, qd, q, u):
+        x = self.x
+        qd_x = x[:N]
+        da_dq, da_dv, Binv = pin.computeABADerivatives(self._pin_model, self._pin_data,
+                                                       x[N:2 * N], qd_x, self._applied(x, u))
+        return kernels.commanded_ekf_step(x, self.P, self._pin_data.ddq, Binv, da_dq, da_dv,
+                                          self.model.friction_jacobian_diag(qd_x), self.dt, qd,
+                                          q, self._q_diag, self.torque_var, self._r_diag,
+                                          self.F, self.x_prior, self.P_prior, self.K, self.S,
+                                          self.y)
+
     def transition(self, x: np.ndarray, u: np.ndarray, with_jacobian: bool = True):
-        """f(x, u) (21,) for the applied torque u (7,) [Nm] and, if asked, F = df/dx (21, 21)."""
+        """f(x, u) (21,) for the applied torque u (7,) [Nm] and, if asked, F = df/dx (21, 21),
+        new arrays (the filter's own step computes the same in
+        :func:`.kernels.commanded_ekf_step`)."""
         dt = self.dt
-        qd, q, tau_ext = x[:N], x[N:2 * N], x[2 * N:]
-        tau = u - self.model.friction(qd) + tau_ext
-        xn = x.copy()
+        qd, q = x[:N], x[N:2 * N]
+        tau = self._applied(x, u)
         if not with_jacobian:
             a = pin.aba(self._pin_model, self._pin_data, q, qd, tau)
+            xn = x.copy()
             xn[:N] += dt * a
             xn[N:2 * N] += dt * xn[:N]
             return xn, None
@@ -95,5 +112,4 @@ class CommandedTorqueEKF(JointTorqueEKF):
         F = np.empty((NX, NX))
         xn = kernels.commanded_transition(x, self._pin_data.ddq, Binv, da_dq, da_dv,
                                           self.model.friction_jacobian_diag(qd), dt, F)
-        self.F = F
         return xn, F

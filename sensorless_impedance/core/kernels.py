@@ -8,8 +8,11 @@ fills it ahead of the first start). The executables import them compiled ahead o
 (:mod:`.aot`) where warm-cache built that module.
 Pinocchio calls (ABA derivatives, kinematics, Coriolis) stay in Python around them.
 
-Every kernel is pure (inputs are not modified unless named ``out``) and is tested against
-finite differences or a NumPy expression of the same formula.
+Every kernel is pure but for the arrays its docstring says it writes (named ``out``, or
+updated in place) and is tested against finite differences or a NumPy expression of the same
+formula. An EKF's sample is one call (:func:`paper_ekf_step`, :func:`commanded_ekf_step`) that
+writes into the filter's own arrays: each array a kernel returns to the interpreter is a new
+Python object, which costs more than the arithmetic of a small one.
 """
 
 from __future__ import annotations
@@ -89,20 +92,6 @@ def ekf_transition(x, a, Binv, BinvBc, da_dq, gains, dt, F):
 
 
 @kernel
-def covariance_predict(F, P, q_diag, torque_var, g_start):
-    """F P F^T + G diag(torque_var) G^T + diag(q_diag), with G = F[:, g_start:g_start + 7] =
-    df/dtau (the columns of the tau_ext state, through which a joint torque enters)."""
-    nx = P.shape[0]
-    Pn = (F @ P) @ F.T
-    G = np.ascontiguousarray(F[:, g_start:g_start + N])
-    Gs = G * torque_var
-    Pn += Gs @ G.T
-    for i in range(nx):
-        Pn[i, i] += q_diag[i]
-    return Pn
-
-
-@kernel
 def cholesky_into(A, L):
     """Lower Cholesky factor of A (n, n) (its lower triangle is read) into L (n, n, zeros above
     the diagonal); False (L partly written) when A is not positive-definite."""
@@ -154,40 +143,227 @@ def cholesky_solve(A, B):
 
 
 @kernel
-def measurement_update(x, P, z, r_diag):
-    """Kalman update with H = [I_nz 0] and R = diag(r_diag), Joseph form.
+def mirror_upper(A):
+    """A (n, n) made symmetric in place: its strict lower triangle set from the upper one."""
+    n = A.shape[0]
+    for r in range(n):
+        for c in range(r + 1, n):
+            A[c, r] = A[r, c]
 
-    Returns (x+, P+, K (nx, nz), S (nz, nz), innovation (nz,), NIS, ok); ok is False when S is
-    not positive-definite (then x+, P+ are the inputs).
+
+@kernel
+def chain_covariance_predict(F, P, q_diag, torque_var, n_chain, dt, out):
+    """``out = F P F^T + G diag(torque_var) G^T + diag(q_diag)`` (nx, nx), ``G = F[:, nx-7:]``
+    (df/dtau_ext, through which a joint torque enters), by the block structure of the EKFs' F
+    (:func:`ekf_transition`, :func:`commanded_transition`).
+
+    That F is ``T F0``: ``F0`` is the identity but for its first block row ``A = F[:7, :]``
+    (d qd+ / dx), and ``T`` the chain of integrators, block row k = 1..n_chain plus dt times block
+    row k - 1 (q+ = q + dt qd+, then int q+ = int q + dt q+); the last block (tau_ext, a random
+    walk) is the identity. So ``F P F^T = T (F0 P F0^T) T^T`` and ``G = T G0``, where
+    ``F0 P F0^T`` differs from P only in its first block row and column (``A P`` and
+    ``A P A^T``) and ``G0 = [A[:, nx-7:]; 0; ...; I]``: about ``7 nx^2`` multiplications instead of
+    the ``2 nx^3`` of the dense products. The upper triangle is kept and mirrored. P (nx, nx)
+    symmetric is read, ``out`` (nx, nx, not P) written.
     """
     nx = P.shape[0]
-    nz = z.shape[0]
-    y = z - x[:nz]
-    S = P[:nz, :nz].copy()
+    te = nx - N
+    out[:, :] = P
+    M = np.zeros((N, nx))  # A P, rows contiguous
+    At = np.empty((nx, N))  # A^T
+    for r in range(N):
+        Mr = M[r]
+        Fr = F[r]
+        for k in range(nx):
+            a = Fr[k]
+            At[k, r] = a
+            Pk = P[k]
+            for c in range(nx):
+                Mr[c] += a * Pk[c]
+    X00 = np.zeros((N, N))  # A P A^T + A_te diag(torque_var) A_te^T
+    for r in range(N):
+        Xr = X00[r]
+        Mr = M[r]
+        for k in range(nx):
+            m = Mr[k]
+            Ak = At[k]
+            for c in range(N):
+                Xr[c] += m * Ak[c]
+        for k in range(N):
+            m = F[r, te + k] * torque_var[k]
+            Ak = At[te + k]
+            for c in range(N):
+                Xr[c] += m * Ak[c]
+    for r in range(N):
+        out_r = out[r]
+        Mr = M[r]
+        for c in range(N, nx):
+            out_r[c] = Mr[c]
+            out[c, r] = Mr[c]
+        for c in range(r, N):
+            out_r[c] = X00[r, c]
+            out[c, r] = X00[r, c]
+        for c in range(N):  # A_te diag(torque_var): tau_ext's column of the first block row
+            v = F[r, te + c] * torque_var[c]
+            out_r[te + c] += v
+            out[te + c, r] += v
+        out[te + r, te + r] += torque_var[r]
+    # T X T^T: the integrators' rows, then their columns.
+    for b in range(1, n_chain + 1):
+        for r in range(b * N, (b + 1) * N):
+            out_r = out[r]
+            prev = out[r - N]
+            for c in range(nx):
+                out_r[c] += dt * prev[c]
+    for r in range(nx):
+        out_r = out[r]
+        for c in range(N, (n_chain + 1) * N):
+            out_r[c] += dt * out_r[c - N]
+    mirror_upper(out)
+    for r in range(nx):
+        out[r, r] += q_diag[r]
+
+
+@kernel
+def joseph_update(x, P, qd, q, r_diag, x_out, P_out, K, S, y):
+    """Kalman update with the measurement ``z = [qd; q]`` (nz = 14), ``H = [I_nz 0]`` (z picks
+    the first nz states) and ``R = diag(r_diag)``, Joseph form.
+
+    ``S = P[:nz, :nz] + R`` (Cholesky ``S = L L^T``), ``K = P[:, :nz] S^-1`` (no H product:
+    ``H P`` is the first nz rows of P), ``x+ = x + K y`` with ``y = z - x[:nz]``,
+    ``P+ = (I - K H) P (I - K H)^T + K R K^T = P - K HP - (K HP)^T + K S K^T`` with
+    ``K S K^T = V^T V``, ``V = L^T K^T``, summed as ``P - Q - Q^T``, ``Q = K HP - V^T V / 2``:
+    its upper triangle, mirrored.
+    ``NIS = y^T S^-1 y = |L^-1 y|^2``.
+
+    Reads x (nx,), P (nx, nx); writes x_out (nx,), P_out (nx, nx) (neither may be x or P) and,
+    when S is positive-definite, K (nx, nz), S (nz, nz) and y (nz,). Returns (NIS, ok): ok is
+    False when S is not positive-definite, and then x_out, P_out are copies of x, P and K, S, y
+    are left as they were (NIS NaN).
+    """
+    nx = P.shape[0]
+    nz = 2 * N
+    L = np.zeros((nz, nz))
+    Sl = np.empty((nz, nz))
     for i in range(nz):
-        S[i, i] += r_diag[i]
-    rhs = np.empty((nz, nx + 1))
-    rhs[:, :nx] = P[:nz, :]  # (P H^T)^T = H P, P symmetric
-    rhs[:, nx] = y
-    sol, ok = cholesky_solve(S, rhs)
-    if not ok:
-        return x.copy(), P.copy(), np.zeros((nx, nz)), S, y, np.nan, False
-    K = np.ascontiguousarray(sol[:, :nx].T)
+        for j in range(nz):
+            Sl[i, j] = P[i, j]
+        Sl[i, i] += r_diag[i]
+    if not cholesky_into(Sl, L):
+        x_out[:] = x
+        P_out[:, :] = P
+        return np.nan, False
+    # W = S^-1 [HP | y] (nz, nx + 1) by two triangular solves (row operations, contiguous
+    # along the right-hand sides): its first nx columns are K^T.
+    m = nx + 1
+    W = np.empty((nz, m))
+    yl = np.empty(nz)
+    for i in range(nz):
+        Wi = W[i]
+        Pi = P[i]
+        for c in range(nx):
+            Wi[c] = Pi[c]
+        yl[i] = (qd[i] if i < N else q[i - N]) - x[i]
+        Wi[nx] = yl[i]
+    for i in range(nz):  # L U = [HP | y]
+        Wi = W[i]
+        for k in range(i):
+            lik = L[i, k]
+            Wk = W[k]
+            for c in range(m):
+                Wi[c] -= lik * Wk[c]
+        inv = 1.0 / L[i, i]
+        for c in range(m):
+            Wi[c] *= inv
     nis = 0.0
     for i in range(nz):
-        nis += y[i] * sol[i, nx]
-    xn = x + K @ y
-    # Joseph form (I - K H) P (I - K H)^T + K R K^T = P - K HP - (K HP)^T + K S K^T.
-    HP = np.ascontiguousarray(P[:nz, :])
-    KHP = K @ HP
-    KSK = (K @ S) @ K.T
-    Pn = np.empty((nx, nx))
-    for i in range(nx):
-        for j in range(i, nx):
-            v = P[i, j] - KHP[i, j] - KHP[j, i] + 0.5 * (KSK[i, j] + KSK[j, i])
-            Pn[i, j] = v
-            Pn[j, i] = v
-    return xn, Pn, K, S, y, nis, True
+        nis += W[i, nx] * W[i, nx]
+    for i in range(nz - 1, -1, -1):  # L^T W = U
+        Wi = W[i]
+        for k in range(i + 1, nz):
+            lki = L[k, i]
+            Wk = W[k]
+            for c in range(m):
+                Wi[c] -= lki * Wk[c]
+        inv = 1.0 / L[i, i]
+        for c in range(m):
+            Wi[c] *= inv
+    for r in range(nx):  # x+ = x + K y
+        x_out[r] = x[r]
+    for i in range(nz):
+        yi = yl[i]
+        Wi = W[i]
+        for r in range(nx):
+            x_out[r] += Wi[r] * yi
+    V = np.zeros((nz, nx))  # L^T K^T
+    for i in range(nz):
+        Vi = V[i]
+        for k in range(i, nz):
+            lki = L[k, i]
+            Wk = W[k]
+            for c in range(nx):
+                Vi[c] += lki * Wk[c]
+    # P - K HP - (K HP)^T + K S K^T = P - Q - Q^T with Q = K HP - V^T V / 2 (nx, nx): one
+    # rank-2 row update per measurement, then the upper triangle of P - Q - Q^T.
+    Qm = np.zeros((nx, nx))
+    for k in range(nz):
+        Vk = V[k]
+        Pk = P[k]
+        Wk = W[k]
+        for r in range(nx):
+            a = Wk[r]  # K[r, k]
+            v = 0.5 * Vk[r]
+            row = Qm[r]
+            for c in range(nx):
+                row[c] += a * Pk[c] - v * Vk[c]
+    for r in range(nx):
+        Pr = P[r]
+        out_r = P_out[r]
+        Qr = Qm[r]
+        for c in range(r, nx):
+            out_r[c] = Pr[c] - Qr[c] - Qm[c, r]
+    mirror_upper(P_out)
+    for r in range(nx):
+        Kr = K[r]
+        for i in range(nz):
+            Kr[i] = W[i, r]
+    S[:, :] = Sl
+    y[:] = yl
+    return nis, True
+
+
+@kernel
+def paper_ekf_step(x, P, u, gains, a, add_pid, Binv, BinvBc, da_dq, dt, qd, q, q_diag,
+                   torque_var, r_diag, F, x_prior, P_prior, K, S, y):
+    """One sample of the paper's EKF (:class:`.ekf.PaperEKF`): the prediction with the input u
+    (21,) of the last period, then the update with ``[qd; q]``.
+
+    ``a`` (7,) is ``B^-1 (Bc e + tau_ext)`` when ``add_pid`` is False, else ``B^-1 tau_ext`` and
+    the PID's acceleration e (:func:`pid_acceleration`) is added here (the controller's B is
+    the filter's); Binv, BinvBc, da_dq, gains, dt as in :func:`ekf_transition`. Writes F, the
+    prior x_prior (28,), P_prior (28, 28) (:func:`chain_covariance_predict`), and the posterior
+    into x, P in place; K, S, y and the result as :func:`joseph_update`.
+    """
+    acc = a.copy()
+    if add_pid:
+        e = pid_acceleration(x, u, gains)
+        for i in range(N):
+            acc[i] = e[i] + a[i]
+    x_prior[:] = ekf_transition(x, acc, Binv, BinvBc, da_dq, gains, dt, F)
+    chain_covariance_predict(F, P, q_diag, torque_var, 2, dt, P_prior)
+    return joseph_update(x_prior, P_prior, qd, q, r_diag, x, P, K, S, y)
+
+
+@kernel
+def commanded_ekf_step(x, P, a, Binv, da_dq, da_dv, dfric, dt, qd, q, q_diag, torque_var,
+                       r_diag, F, x_prior, P_prior, K, S, y):
+    """One sample of the commanded-torque EKF (:class:`.ekf_commanded.CommandedTorqueEKF`): the
+    prediction (a, Binv, da_dq, da_dv, dfric, dt as in :func:`commanded_transition`), then the
+    update with ``[qd; q]``. Writes F, x_prior (21,), P_prior (21, 21) and the posterior into
+    x, P in place; K, S, y and the result as :func:`joseph_update`."""
+    x_prior[:] = commanded_transition(x, a, Binv, da_dq, da_dv, dfric, dt, F)
+    chain_covariance_predict(F, P, q_diag, torque_var, 1, dt, P_prior)
+    return joseph_update(x_prior, P_prior, qd, q, r_diag, x, P, K, S, y)
 
 
 # --- controller -------------------------------------------------------------------------------

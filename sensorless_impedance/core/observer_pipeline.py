@@ -22,6 +22,8 @@ a :class:`.faults.FaultCounter`), never logged: a caller reports them at its own
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 
 from .controller import wrench_from_joint_torques
@@ -188,26 +190,24 @@ class ObserverPipeline:
         out = np.empty((n, 6)) if wrench else None
         obs, health, faults = self.observer, self.health, self.faults
         rows = reference if self._takes_reference else effort
-        for k in range(n):
-            qk, qdk = q[k], qd[k]
-            if rows is None:
-                u = None
-            elif self._takes_reference:
-                u = rows[k - 1] if k > 0 else None
-            else:
-                u = rows[k]
-            if obs.initialized:
-                te = obs.step(qdk, qk, u)
-            else:
-                te = obs.reset(qdk, qk, u)
-            if health is not None:
-                reason = health.check(obs.filter, qdk, qk)
+        if rows is None:
+            inputs = itertools.repeat(None, n)
+        elif self._takes_reference:  # sample k takes row k - 1
+            inputs = itertools.chain((None,), rows[:n - 1])
+        else:
+            inputs = rows[:n]
+        step, check, jacobian = obs.step, None if health is None else health.check, \
+            self.kinematics.jacobian
+        for k, (qk, qdk, u) in enumerate(zip(q, qd, inputs, strict=True)):
+            te = step(qdk, qk, u) if obs.initialized else obs.reset(qdk, qk, u)
+            if check is not None:
+                reason = check(obs.filter, qdk, qk)
                 if reason is not None:
                     faults.count(health.kind, reason)
                     te = obs.current(qk, qdk)
             tau[k] = te
             if out is not None:
-                wrench_from_joint_torques(self.kinematics.jacobian(qk), te, out=out[k])
+                wrench_from_joint_torques(jacobian(qk), te, out=out[k])
         self.samples += n
         if n:
             est = self.estimate
