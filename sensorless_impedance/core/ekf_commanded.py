@@ -36,10 +36,10 @@ import numpy as np
 import pinocchio as pin
 
 from . import kernels
-from .conventions import N_JOINTS
+from .conventions import FRICTION_P1, FRICTION_P2, FRICTION_P3, N_JOINTS
 from .ekf import JointTorqueEKF
 from .params import EkfCommandedConfig
-from .robot_model import RobotModel
+from .robot_model import FRICTION_OFFSET, RobotModel
 
 N = N_JOINTS
 NX = 3 * N
@@ -62,6 +62,8 @@ class CommandedTorqueEKF(JointTorqueEKF):
     def __init__(self, model: RobotModel, config: EkfCommandedConfig, dt: float):
         self._pin_model = model.model
         self._pin_data = model.model.createData()
+        self._tau = np.zeros(N)
+        self._dfric = np.zeros(N)
         super().__init__(model, config, dt)
 
     def _process_noise_blocks(self, config: EkfCommandedConfig) -> list[np.ndarray]:
@@ -80,20 +82,31 @@ class CommandedTorqueEKF(JointTorqueEKF):
         self.initialized = True
 
     # --- model ----------------------------------------------------------------------------
-    def _applied(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """The torque the model's joints take at x (7,) [Nm]: ``u - tau_f(qd) + tau_ext``."""
-        return u - self.model.friction(x[:N]) + x[2 * N:]
+    def _applied(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The torque the model's joints take at x, ``u - tau_f(qd) + tau_ext`` (7,) [Nm], and
+        ``d tau_f / d qd`` (7,) [Nm s/rad], the model's friction (the nominal Gaz model in one
+        compiled call; a calibration's through its friction model). Arrays of the filter,
+        overwritten by the next call."""
+        tau, dfric = self._tau, self._dfric
+        m = self.model
+        if m.friction_model is None:
+            kernels.gaz_applied_torque(x, u, FRICTION_P1, FRICTION_P2, FRICTION_P3,
+                                       FRICTION_OFFSET, m.friction_scale, tau, dfric)
+        else:
+            qd = x[:N]
+            tau[:] = u - m.friction(qd) + x[2 * N:]
+            dfric[:] = m.friction_jacobian_diag(qd)
+        return tau, dfric
 
     def _predict_update(self, qd, q, u):
         x = self.x
-        qd_x = x[:N]
+        tau, dfric = self._applied(x, u)
         da_dq, da_dv, Binv = pin.computeABADerivatives(self._pin_model, self._pin_data,
-                                                       x[N:2 * N], qd_x, self._applied(x, u))
+                                                       x[N:2 * N], x[:N], tau)
         return kernels.commanded_ekf_step(x, self.P, self._pin_data.ddq, Binv, da_dq, da_dv,
-                                          self.model.friction_jacobian_diag(qd_x), self.dt, qd,
-                                          q, self._q_diag, self.torque_var, self._r_diag,
-                                          self.F, self.x_prior, self.P_prior, self.K, self.S,
-                                          self.y)
+                                          dfric, self.dt, qd, q, self._q_diag, self.torque_var,
+                                          self._r_diag, self.F, self.x_prior, self.P_prior,
+                                          self.K, self.S, self.y)
 
     def transition(self, x: np.ndarray, u: np.ndarray, with_jacobian: bool = True):
         """f(x, u) (21,) for the applied torque u (7,) [Nm] and, if asked, F = df/dx (21, 21),
@@ -101,7 +114,7 @@ class CommandedTorqueEKF(JointTorqueEKF):
         :func:`.kernels.commanded_ekf_step`)."""
         dt = self.dt
         qd, q = x[:N], x[N:2 * N]
-        tau = self._applied(x, u)
+        tau, dfric = self._applied(x, u)
         if not with_jacobian:
             a = pin.aba(self._pin_model, self._pin_data, q, qd, tau)
             xn = x.copy()
@@ -110,6 +123,5 @@ class CommandedTorqueEKF(JointTorqueEKF):
             return xn, None
         da_dq, da_dv, Binv = pin.computeABADerivatives(self._pin_model, self._pin_data, q, qd, tau)
         F = np.empty((NX, NX))
-        xn = kernels.commanded_transition(x, self._pin_data.ddq, Binv, da_dq, da_dv,
-                                          self.model.friction_jacobian_diag(qd), dt, F)
+        xn = kernels.commanded_transition(x, self._pin_data.ddq, Binv, da_dq, da_dv, dfric, dt, F)
         return xn, F

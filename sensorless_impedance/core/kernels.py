@@ -467,6 +467,19 @@ def gaz_friction(qd, p1, p2, p3, offset, scale):
 
 
 @kernel
+def gaz_applied_torque(x, u, p1, p2, p3, offset, scale, tau, dfric):
+    """What the commanded-torque EKF's model takes at its state x = [qd, q, tau_ext] (21,) and
+    applied torque u (7,) [Nm], with the Gaz friction of :func:`gaz_friction`: writes
+    ``tau = u - tau_f(qd) + tau_ext`` (7,) [Nm] and ``dfric = d tau_f / d qd`` (7,) [Nm s/rad]
+    ``= scale p1 p2 e / (1 + e)^2``, ``e = exp(-p2 (qd + p3))``."""
+    for i in range(N):
+        e = math.exp(-p2[i] * (x[i] + p3[i]))
+        f = scale * (p1[i] / (1.0 + e) - offset[i])
+        tau[i] = u[i] - f + x[2 * N + i]
+        dfric[i] = scale * p1[i] * p2[i] * e / (1.0 + e) ** 2
+
+
+@kernel
 def clik_pid(ref, meas, q, qd, p_c, R_c, twist, p, R, J, B, gains, k_pc, k_null, q_null, lam,
              dt, e_pc, tau_pid):
     """CLIK (eq. 4) and PID (eq. 5) of one sample; updates ref = [qd_d; q_d; iq_d] and
