@@ -231,9 +231,8 @@ def joseph_update(x, P, qd, q, r_diag, x_out, P_out, K, S, y):
 
     ``S = P[:nz, :nz] + R`` (Cholesky ``S = L L^T``), ``K = P[:, :nz] S^-1`` (no H product:
     ``H P`` is the first nz rows of P), ``x+ = x + K y`` with ``y = z - x[:nz]``,
-    ``P+ = (I - K H) P (I - K H)^T + K R K^T = P - K HP - (K HP)^T + K S K^T`` with
-    ``K S K^T = V^T V``, ``V = L^T K^T``, summed as ``P - Q - Q^T``, ``Q = K HP - V^T V / 2``:
-    its upper triangle, mirrored.
+    ``P+ = (I - K H) P (I - K H)^T + K R K^T = P - K HP - (K HP)^T + K S K^T``, summed as
+    ``P + K Y + (K Y)^T`` with ``Y = S K^T / 2 - HP``: its upper triangle, mirrored.
     ``NIS = y^T S^-1 y = |L^-1 y|^2``.
 
     Reads x (nx,), P (nx, nx); writes x_out (nx,), P_out (nx, nx) (neither may be x or P) and,
@@ -295,33 +294,34 @@ def joseph_update(x, P, qd, q, r_diag, x_out, P_out, K, S, y):
         Wi = W[i]
         for r in range(nx):
             x_out[r] += Wi[r] * yi
-    V = np.zeros((nz, nx))  # L^T K^T
-    for i in range(nz):
-        Vi = V[i]
-        for k in range(i, nz):
-            lki = L[k, i]
-            Wk = W[k]
-            for c in range(nx):
-                Vi[c] += lki * Wk[c]
-    # P - K HP - (K HP)^T + K S K^T = P - Q - Q^T with Q = K HP - V^T V / 2 (nx, nx): one
-    # rank-2 row update per measurement, then the upper triangle of P - Q - Q^T.
-    Qm = np.zeros((nx, nx))
+    # P - K HP - (K HP)^T + K S K^T = P + K Y + (K Y)^T with Y = S K^T / 2 - HP (nz, nx):
+    # one rank-1 row update per measurement, then the upper triangle, mirrored.
+    Y = np.empty((nz, nx))
     for k in range(nz):
-        Vk = V[k]
+        Yk = Y[k]
         Pk = P[k]
+        for c in range(nx):
+            Yk[c] = -Pk[c]
+        for j in range(nz):
+            s = 0.5 * Sl[k, j]
+            Wj = W[j]
+            for c in range(nx):
+                Yk[c] += s * Wj[c]
+    KY = np.zeros((nx, nx))
+    for k in range(nz):
+        Yk = Y[k]
         Wk = W[k]
         for r in range(nx):
             a = Wk[r]  # K[r, k]
-            v = 0.5 * Vk[r]
-            row = Qm[r]
+            row = KY[r]
             for c in range(nx):
-                row[c] += a * Pk[c] - v * Vk[c]
+                row[c] += a * Yk[c]
     for r in range(nx):
         Pr = P[r]
         out_r = P_out[r]
-        Qr = Qm[r]
+        KYr = KY[r]
         for c in range(r, nx):
-            out_r[c] = Pr[c] - Qr[c] - Qm[c, r]
+            out_r[c] = Pr[c] + KYr[c] + KY[c, r]
     mirror_upper(P_out)
     for r in range(nx):
         Kr = K[r]
