@@ -80,8 +80,8 @@ def _commanded_state(rng):
     return x, rng.uniform(-10, 10, N)
 
 
-@pytest.mark.parametrize("which, n_chain", [("paper", 2), ("commanded", 1)])
-def test_the_block_covariance_prediction_is_the_dense_one(which, n_chain):
+@pytest.mark.parametrize("which", ["paper", "commanded"])
+def test_the_block_covariance_prediction_is_the_dense_one(which):
     rng = np.random.default_rng(16)
     if which == "paper":
         ekf, (x, u) = _paper_ekf(), _paper_state(rng)
@@ -92,12 +92,12 @@ def test_the_block_covariance_prediction_is_the_dense_one(which, n_chain):
     _, F = ekf.transition(x, u)
     P = _random_covariance(rng, nx)
     out = np.empty((nx, nx))
-    kernels.chain_covariance_predict(F, P, ekf._q_diag, ekf.torque_var, n_chain, DT, out)
+    kernels.chain_covariance_predict(F, P, ekf._q_diag, ekf.torque_var, DT, out)
     dense = _dense_predict(F, P, ekf._q_diag, ekf.torque_var)
     assert np.array_equal(out, out.T)
     assert np.abs(_scaled(out - dense, dense)).max() < 1e-12
-    # Negative control: a chain one integrator short is another F, and the test sees it.
-    kernels.chain_covariance_predict(F, P, ekf._q_diag, ekf.torque_var, n_chain - 1, DT, out)
+    # Negative control: integrators of another period are another F, and the test sees it.
+    kernels.chain_covariance_predict(F, P, ekf._q_diag, ekf.torque_var, 1.01 * DT, out)
     assert np.abs(_scaled(out - dense, dense)).max() > 1e-6
 
 

@@ -152,15 +152,16 @@ def mirror_upper(A):
 
 
 @kernel
-def chain_covariance_predict(F, P, q_diag, torque_var, n_chain, dt, out):
+def chain_covariance_predict(F, P, q_diag, torque_var, dt, out):
     """``out = F P F^T + G diag(torque_var) G^T + diag(q_diag)`` (nx, nx), ``G = F[:, nx-7:]``
     (df/dtau_ext, through which a joint torque enters), by the block structure of the EKFs' F
     (:func:`ekf_transition`, :func:`commanded_transition`).
 
     That F is ``T F0``: ``F0`` is the identity but for its first block row ``A = F[:7, :]``
-    (d qd+ / dx), and ``T`` the chain of integrators, block row k = 1..n_chain plus dt times block
-    row k - 1 (q+ = q + dt qd+, then int q+ = int q + dt q+); the last block (tau_ext, a random
-    walk) is the identity. So ``F P F^T = T (F0 P F0^T) T^T`` and ``G = T G0``, where
+    (d qd+ / dx), and ``T`` the chain of integrators between qd and tau_ext (the blocks of 7 but
+    the first and the last, ``nx / 7 - 2`` of them): block row k plus dt times block row k - 1
+    (q+ = q + dt qd+, then int q+ = int q + dt q+); the last block (tau_ext, a random walk) is
+    the identity. So ``F P F^T = T (F0 P F0^T) T^T`` and ``G = T G0``, where
     ``F0 P F0^T`` differs from P only in its first block row and column (``A P`` and
     ``A P A^T``) and ``G0 = [A[:, nx-7:]; 0; ...; I]``: about ``7 nx^2`` multiplications instead of
     the ``2 nx^3`` of the dense products. The upper triangle is kept and mirrored. P (nx, nx)
@@ -168,6 +169,7 @@ def chain_covariance_predict(F, P, q_diag, torque_var, n_chain, dt, out):
     """
     nx = P.shape[0]
     te = nx - N
+    n_chain = nx // N - 2
     out[:, :] = P
     M = np.zeros((N, nx))  # A P, rows contiguous
     At = np.empty((nx, N))  # A^T
@@ -350,7 +352,7 @@ def paper_ekf_step(x, P, u, gains, a, add_pid, Binv, BinvBc, da_dq, dt, qd, q, q
         for i in range(N):
             acc[i] = e[i] + a[i]
     x_prior[:] = ekf_transition(x, acc, Binv, BinvBc, da_dq, gains, dt, F)
-    chain_covariance_predict(F, P, q_diag, torque_var, 2, dt, P_prior)
+    chain_covariance_predict(F, P, q_diag, torque_var, dt, P_prior)
     return joseph_update(x_prior, P_prior, qd, q, r_diag, x, P, K, S, y)
 
 
@@ -362,7 +364,7 @@ def commanded_ekf_step(x, P, a, Binv, da_dq, da_dv, dfric, dt, qd, q, q_diag, to
     update with ``[qd; q]``. Writes F, x_prior (21,), P_prior (21, 21) and the posterior into
     x, P in place; K, S, y and the result as :func:`joseph_update`."""
     x_prior[:] = commanded_transition(x, a, Binv, da_dq, da_dv, dfric, dt, F)
-    chain_covariance_predict(F, P, q_diag, torque_var, 1, dt, P_prior)
+    chain_covariance_predict(F, P, q_diag, torque_var, dt, P_prior)
     return joseph_update(x_prior, P_prior, qd, q, r_diag, x, P, K, S, y)
 
 
