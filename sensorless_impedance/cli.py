@@ -166,17 +166,15 @@ def _cmd_warm_cache(args) -> int:
         return 1
     if args.no_aot:
         return 0
-    if aot.module_file().is_file():
-        print(f"ahead-of-time kernels: {aot.module_file()} (built before)")
-        return 0
     t0 = time.monotonic()
     try:
-        path = kernel_cache.build_aot()
+        path, built = kernel_cache.build_aot()
     except Exception as e:  # e.g. no C compiler: the nodes use the JIT kernels
         print(f"ahead-of-time kernels not built ({type(e).__name__}: {e}); the executables "
               "load the JIT kernels from the cache instead", file=sys.stderr)
         return 0
-    print(f"ahead-of-time kernels: {path} built in {time.monotonic() - t0:.1f} s")
+    print(f"ahead-of-time kernels: {path} " + (f"built in {time.monotonic() - t0:.1f} s"
+                                                 if built else "(built before)"))
     return 0
 
 

@@ -3,13 +3,13 @@ bit, on the inputs the nodes give them; the module holds every kernel the packag
 Python; a process that asked for it imports the nodes without numba.
 
 The module is the one ``sensorless-impedance warm-cache`` builds in the shared cache (the set-up
-runs it); where it is missing the test builds it there, as warm-cache would.
+runs it); where it is missing, or lacks a kernel the warm-up compiles, the test builds it there,
+as warm-cache would.
 """
 
 from __future__ import annotations
 
 import copy
-import importlib.util
 import os
 import re
 import subprocess
@@ -29,11 +29,9 @@ def aot_module():
     if kernels.AOT is not None:
         pytest.fail("the test process must use the JIT kernels "
                     "(unset SENSORLESS_IMPEDANCE_KERNELS)")
-    if not aot.module_file().is_file():
-        kernel_cache.build_aot()
-    spec = importlib.util.spec_from_file_location(aot.MODULE, aot.module_file())
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    path, _ = kernel_cache.build_aot()  # the module warm-cache keeps or builds
+    module = aot.load_file(path)
+    assert module is not None, path
     return module
 
 

@@ -104,8 +104,12 @@ def load(source: Path = _KERNELS_PY):
     if os.environ.get(KERNELS_ENV, "jit") != "aot":
         return None
     path = module_file(source)
-    if not path.is_file():
-        return None
+    return load_file(path) if path.is_file() else None
+
+
+def load_file(path: Path):
+    """The extension module at ``path``, or None (with the reason on stderr) if it does not
+    load."""
     spec = importlib.util.spec_from_file_location(MODULE, path)
     module = importlib.util.module_from_spec(spec)
     try:

@@ -159,6 +159,11 @@ def warm_cache(steps: int = 20) -> list[str]:
     jacobian_transpose_pinv(model.jacobian(q0))
     is_spd(np.eye(3))
     kernels.cholesky_solve(np.eye(6), np.ones((6, 7)))
+    for name, entry in OBSERVERS.items():  # the EKFs' transition, off the step's path (the
+        kf = make_observer(name, make_config(entry.group), DT).filter  # stability check)
+        if kf is not None:
+            kf.reset(z, q0)
+            kf.transition(kf.x, np.concatenate((z, q0, z)) if kf.NX == 28 else z)
     return uncached()
 
 
@@ -178,12 +183,19 @@ def aot_signatures() -> dict:
     return out
 
 
-def build_aot() -> str:
-    """Compile the kernels the nodes call (:func:`warm_cache` first) into the ahead-of-time
-    module (:mod:`.aot`); its path."""
+def build_aot(rebuild: bool = False) -> tuple[str, bool]:
+    """The ahead-of-time module (:mod:`.aot`) of the kernels the nodes call (:func:`warm_cache`
+    first): its path, and whether it was built now. An existing module is kept if it holds
+    every kernel the warm-up compiled (one built by another warm-up may lack some)."""
     from . import aot
 
     left = warm_cache()
     if left:
         raise RuntimeError(f"kernels not compiled by the warm-up: {', '.join(left)}")
-    return str(aot.build(aot_signatures()))
+    signatures = aot_signatures()
+    path = aot.module_file()
+    if not rebuild and path.is_file():
+        module = aot.load_file(path)
+        if module is not None and all(hasattr(module, name) for name in signatures):
+            return str(path), False
+    return str(aot.build(signatures)), True
