@@ -66,10 +66,17 @@ class StopRequest:
     """SIGINT and SIGTERM as a request to stop (:mod:`.runtime`), between :meth:`install` and
     :meth:`restore`.
 
+    A signal while the process imports or builds its nodes is recorded, and the start stops at
+    its next step (:func:`stop_if_requested`: after the imports, after the nodes are built),
+    not inside it: an exception raised at an arbitrary point of a start can land in a compiled
+    kernel's call back into Python (numba's lookup of a LAPACK function, its cache writer),
+    which turns it into a fatal error. A second signal before that step raises
+    KeyboardInterrupt at once (a start that compiles kernels for tens of seconds).
+
     Attributes:
         signal: the signal received (None before one).
-        armed: False while the nodes are built: a signal then raises KeyboardInterrupt (stop at
-            once); True once they spin: a signal only sets :attr:`signal`.
+        armed: False while the nodes are built (see above); True once they spin: a signal only
+            sets :attr:`signal` and completes :attr:`future`.
     """
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM)
@@ -104,10 +111,19 @@ class StopRequest:
         self._previous.clear()
 
     def _handle(self, signum, frame) -> None:
+        again = self.signal is not None
         self.signal = signum
-        if not self.armed:
+        if self.armed:
+            self.finish()
+        elif again:
             raise KeyboardInterrupt
-        self.finish()
+
+
+def stop_if_requested(stop: StopRequest | None) -> None:
+    """Raise KeyboardInterrupt if a signal came while the process was starting (a step of the
+    start is done: :class:`StopRequest`)."""
+    if stop is not None and stop.requested and not stop.armed:
+        raise KeyboardInterrupt
 
 
 #: The stop request installed by :func:`early_start` (None before, or in a process that did
@@ -153,8 +169,9 @@ def early_start(argv: Sequence[str] | None = None) -> StopRequest | None:
 def _entry(module: str) -> Callable[[], int]:
     def main(argv: Sequence[str] | None = None) -> int:
         try:
-            early_start(argv)
+            stop = early_start(argv)
             node_main = importlib.import_module(module).main
+            stop_if_requested(stop)
         except KeyboardInterrupt:  # a signal while importing: stop at once, as while building
             _stop_now()
             return 0

@@ -9,7 +9,8 @@ more, the driver's hold or brake takes over), the nodes are destroyed in the rev
 their creation (the recorder closes its bag), and only then is the context shut down. The
 process exits with 0 and logs no error; a stop still running after 20 s (a middleware call
 that does not return) writes every thread's stack to stderr and exits with 1. A signal while
-the nodes are still being built (e.g. while kernels compile) stops at once. The executables
+the nodes are still being built stops the start once its current step is done (a second
+signal: at once; :class:`.launcher.StopRequest`). The executables
 start through :mod:`.launcher`, which installs the stop handlers and initialises rclpy before
 the node's imports; :func:`run` takes both over.
 
@@ -49,7 +50,7 @@ from rclpy.utilities import remove_ros_args
 from sensorless_impedance.core.config_file import section_specs
 
 from . import launcher
-from .launcher import REALTIME_ENV, StopRequest, apply_realtime_options
+from .launcher import REALTIME_ENV, StopRequest, apply_realtime_options, stop_if_requested
 
 __all__ = ["REALTIME_ENV", "StopRequest", "apply_realtime_options", "make_executor", "run",
            "stop_nodes"]
@@ -170,7 +171,9 @@ def run(make_nodes: Callable[[], list[Node]], argv: Sequence[str] | None = None)
         notice = _compile_notice()
         if notice is not None:
             rclpy.logging.get_logger("sensorless_impedance").warning(notice)
+        stop_if_requested(stop)
         nodes = make_nodes()
+        stop_if_requested(stop)
         apply_realtime_options(only=("gc",))
         executor = make_executor()
         for node in nodes:
