@@ -24,6 +24,7 @@ from ..core.reflex import Reflex
 from ..core.resources import default_params_file
 from ..core.robot_model import RobotModel
 from ..core.runner import ClosedLoop, RunSettings
+from ..core.series import Bag
 from ..formats.bag import REFLEX_RECORD
 from ..formats.recording import BagStream, config_yaml_text
 
@@ -112,9 +113,14 @@ def run_experiment(scenario: str = "paper", *, duration: float | None = None, se
                    wrench_source: str = "ekf", progress: bool = True,
                    calibration: str | Path | None = None, plant_overrides: dict | None = None,
                    render_dir: str | Path | None = None, settings: RunSettings | None = None,
-                   initial_configuration=None) -> dict:
+                   initial_configuration=None, records: bool = True) -> dict:
     """Run the closed loop on a scenario, write DIR/bag, DIR/metrics.json, the figures and
     DIR/report.html (:mod:`..analysis.report_html`).
+
+    ``records=False`` writes nothing (``out_dir`` is unused): no bag, metrics.json, figures,
+    report or reflex.json. The metrics are computed from the run's samples in memory
+    (:func:`run_bag`): the same numbers as from its bag, ``run.messages`` included, and an
+    empty ``files``. A study's trials run this way.
 
     ``calibration``: a calibration file for every observer; ``plant_overrides``: plant
     parameters (mismatch knobs); ``settings``: use these instead of building them from the
@@ -146,8 +152,9 @@ def run_experiment(scenario: str = "paper", *, duration: float | None = None, se
         raise ValueError(f"duration must be positive [s], got {duration}")
     n_steps = int(round(duration / 1e-3))
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    _clear_previous(out)
+    if records:
+        out.mkdir(parents=True, exist_ok=True)
+        _clear_previous(out)
 
     operator = ScriptedOperator(sc, settings.plant.max_applied_force,
                                 settings.plant.max_applied_torque)
@@ -160,11 +167,13 @@ def run_experiment(scenario: str = "paper", *, duration: float | None = None, se
 
         bar = tqdm(total=n_steps, unit="step", unit_scale=True, desc=f"{sc.name} ({duration:g} s)")
     t0 = time.perf_counter()
-    stream = BagStream(out / "bag", loop.prefixes, config_yaml_text(settings))
+    stream = BagStream(out / "bag", loop.prefixes, config_yaml_text(settings)) if records else None
     try:
         log = loop.run(n_steps, progress=bar.update if bar is not None else None,
-                       on_block=stream.send)
+                       on_block=stream.send if stream is not None else None)
     except Reflex as reflex:
+        if stream is None:
+            raise
         stream.add_metadata(REFLEX_RECORD, reflex.record())
         counts = stream.close()
         (out / "reflex.json").write_text(json.dumps({
@@ -180,13 +189,20 @@ def run_experiment(scenario: str = "paper", *, duration: float | None = None, se
         if bar is not None:
             bar.close()
     t_loop = time.perf_counter() - t0
-    counts = stream.close()
+    if stream is not None:
+        counts = stream.close()
+        bag = out / "bag"
+    else:
+        bag = run_bag(log, config_yaml_text(settings))
+        counts = bag.counts
     t_total = time.perf_counter() - t0
-    metrics = analyze_bag(out / "bag", out_dir=out)
+    metrics = analyze_bag(bag, out_dir=out if records else None)
+    if not records:
+        metrics["files"] = []
     if sc.surface is not None and sc.equilibrium_moves is not None:
         from ..analysis.interaction import interaction_metrics
 
-        metrics["interaction"] = interaction_metrics(out / "bag", sc)
+        metrics["interaction"] = interaction_metrics(bag, sc)
     if render_dir is not None:
         from ..core.render import render_run
 
@@ -208,12 +224,54 @@ def run_experiment(scenario: str = "paper", *, duration: float | None = None, se
         "rate_limited_steps": loop.plant.n_rate_limited,
         "torque_limited_steps": loop.plant.n_torque_limited,
     }
+    if not records:
+        return metrics
     _write_report(out, metrics, settings, sc.name, reproduce_command(
         scenario, duration=duration, seed=seed, out_dir=out, params_file=params_file,
         wrench_source=settings.wrench_source, calibration=calibration, render_dir=render_dir,
         initial_configuration=initial_configuration), render_dir)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics
+
+
+def run_bag(log, config_yaml: str = "") -> Bag:
+    """A run's recording (:class:`.core.runner.RunLog`) as :func:`..formats.bag.read_bag` reads
+    back the bag :func:`..formats.recording.write_run_bag` writes of it, without writing it: the
+    same topics, series, types, counts and configuration record. JointState fields a topic does
+    not carry are NaN, as the reader gives them."""
+    from ..core.conventions import BASE_FRAME, JOINT_NAMES, Topics
+    from ..core.series import ArraySeries, JointStateSeries, WrenchSeries
+    from ..formats.bag import CONFIG_KEY, CONFIG_RECORD
+    from ..formats.cdr import MsgType
+
+    n = log.n
+    stamp = np.asarray(log.stamp_ns[:n], dtype=np.int64)
+    empty = np.full((n, len(JOINT_NAMES)), np.nan)
+
+    def joints(position, velocity, effort) -> JointStateSeries:
+        return JointStateSeries(stamp, stamp, tuple(JOINT_NAMES), position, velocity, effort)
+
+    def wrench(w) -> WrenchSeries:
+        return WrenchSeries(stamp, stamp, BASE_FRAME, w[:n, :3].copy(), w[:n, 3:].copy())
+
+    entries = [
+        (Topics.JOINT_STATES, MsgType.JOINT_STATE, joints(log.q[:n], log.qd[:n], log.effort[:n])),
+        (Topics.EFFORT_COMMAND, MsgType.FLOAT64_MULTI_ARRAY, ArraySeries(stamp, log.command[:n])),
+        (Topics.REFERENCE, MsgType.FLOAT64_MULTI_ARRAY, ArraySeries(stamp, log.reference[:n])),
+        (Topics.TRUTH_TORQUES, MsgType.JOINT_STATE, joints(empty, empty, log.truth_tau[:n])),
+        (Topics.TRUTH_WRENCH, MsgType.WRENCH_STAMPED, wrench(log.truth_wrench)),
+    ]
+    for prefix, (tau, w) in log.estimates.items():
+        entries.append((Topics.estimate_torques(prefix), MsgType.JOINT_STATE,
+                        joints(empty, empty, tau[:n])))
+        if w is not None:
+            entries.append((Topics.estimate_wrench(prefix), MsgType.WRENCH_STAMPED, wrench(w)))
+    bag = Bag(metadata={CONFIG_RECORD: {CONFIG_KEY: config_yaml}} if config_yaml else {})
+    for topic, msg_type, series in entries:
+        bag.topics[topic] = series
+        bag.types[topic] = msg_type
+        bag.counts[topic] = n
+    return bag
 
 
 def reproduce_command(scenario, *, duration: float, seed: int, out_dir, params_file=None,

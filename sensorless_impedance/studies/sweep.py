@@ -40,7 +40,6 @@ import itertools
 import json
 import math
 import os
-import tempfile
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -50,6 +49,7 @@ import yaml
 
 from ..core.config_file import NODE_GROUPS, NODE_ONLY_PARAMS, load_params_file
 from ..core.params import SPECS
+from .engine import ray_engine, run_in_flight
 
 #: The journal and the table in a study's folder.
 JOURNAL = "journal.jsonl"
@@ -396,10 +396,9 @@ def run_trial(spec_fields: dict, trial: Trial) -> dict:
         if reason is not None:
             record["error"] = f"gains refused: {reason}"
         else:
-            with tempfile.TemporaryDirectory(prefix="sweep-trial-") as tmp:
-                metrics = run_experiment(spec_fields["scenario"],
-                                         duration=spec_fields["duration"], seed=trial.seed,
-                                         out_dir=tmp, settings=settings, progress=False)
+            metrics = run_experiment(spec_fields["scenario"], duration=spec_fields["duration"],
+                                     seed=trial.seed, settings=settings, progress=False,
+                                     records=False)
             record["metrics"] = flatten_metrics(metrics)
             record["wall"] = {k: metrics["run"][k] for k in WALL_CLOCK_KEYS}
             record["status"] = "ok"
@@ -580,31 +579,23 @@ def write_figures(out_dir: Path, spec: SweepSpec, columns: list[str], rows: list
 # --------------------------------------------------------------------------------------------------
 # The study
 # --------------------------------------------------------------------------------------------------
-def _ray_init(workers: int | None, address: str | None) -> tuple[int, str, int]:
-    """Start (or connect to) Ray; (trials in flight at once, where it runs, alive nodes)."""
-    import ray
+class _Best:
+    """The smallest value of the objective among the finished trials, kept as they arrive
+    (the progress bar's "best so far")."""
 
-    address = address or os.environ.get("RAY_ADDRESS") or None
-    if address is None:
-        cpus = workers or os.cpu_count() or 1
-        ray.init(address="local", num_cpus=cpus, include_dashboard=False,
-                 log_to_driver=False, configure_logging=False)
-        where = "local"
-    else:
-        ray.init(address=address, log_to_driver=False, configure_logging=False)
-        cpus = max(1, int(ray.cluster_resources().get("CPU", 1)))
-        cpus = min(cpus, workers) if workers else cpus
-        where = address
-    return cpus, where, sum(bool(n.get("Alive")) for n in ray.nodes())
+    def __init__(self, records: Iterable[dict], objective: str):
+        self.objective = objective
+        self.value: float | None = None
+        for r in records:
+            self.add(r)
 
+    def add(self, record: dict) -> None:
+        v = _number(record["metrics"].get(self.objective)) if record["status"] == "ok" else None
+        if v is not None and (self.value is None or v < self.value):
+            self.value = v
 
-def _objective_text(records: Iterable[dict], objective: str) -> str:
-    best = None
-    for r in records:
-        v = _number(r["metrics"].get(objective)) if r["status"] == "ok" else None
-        if v is not None and (best is None or v < best):
-            best = v
-    return "n/a" if best is None else f"{best:.4g}"
+    def text(self) -> str:
+        return "n/a" if self.value is None else f"{self.value:.4g}"
 
 
 def run_sweep(spec: SweepSpec, out_dir: str | os.PathLike, *, workers: int | None = None,
@@ -638,54 +629,41 @@ def run_sweep(spec: SweepSpec, out_dir: str | os.PathLike, *, workers: int | Non
     cpus, where, nodes = (workers or os.cpu_count() or 1), "none", 0
     engine_start_s = 0.0
     bar = None
+    short = spec.objective.rpartition(".")[2]
+    best = _Best(journal.records.values(), spec.objective)
+
+    def finished(trial: Trial, record: dict | None, error: BaseException | None) -> None:
+        if error is not None:  # the engine lost it: a row of this run, not journaled
+            record = {"key": trial.key, "index": trial.index, "seed": trial.seed,
+                      "params": trial.params, "status": "failed",
+                      "error": f"lost by the engine (rerun to retry): "
+                               f"{type(error).__name__}: {error}", "metrics": {}, "wall": {}}
+            lost[trial.key] = record
+        else:
+            journal.append(record)
+            best.add(record)
+        if on_record is not None:
+            on_record(record)
+        if bar is not None:
+            bar.set_postfix_str(f"best {short} {best.text()}", refresh=False)
+            bar.update(1)
+
     try:
         if todo:
-            import ray
+            with ray_engine(workers, address) as engine:
+                cpus, where, nodes = engine.slots, engine.where, engine.nodes
+                engine_start_s = time.perf_counter() - t_start
+                if progress:
+                    from tqdm import tqdm
 
-            cpus, where, nodes = _ray_init(workers, address)
-            engine_start_s = time.perf_counter() - t_start
-            remote = ray.remote(num_cpus=1, max_retries=2)(run_trial)
-            if progress:
-                from tqdm import tqdm
-
-                bar = tqdm(total=len(trials), initial=len(trials) - len(todo), unit="trial",
-                           desc=f"sweep {spec.path.name}")
-                bar.set_postfix_str(f"best {spec.objective.rpartition('.')[2]} "
-                                    f"{_objective_text(journal.records.values(), spec.objective)}")
-            pending = list(todo)
-            running: dict[Any, Trial] = {}
-            while pending or running:
-                while pending and len(running) < cpus:
-                    trial = pending.pop(0)
-                    running[remote.remote(spec_fields, trial)] = trial
-                done, _ = ray.wait(list(running), num_returns=1)
-                for ref in done:
-                    trial = running.pop(ref)
-                    try:
-                        record = ray.get(ref)
-                    except ray.exceptions.RayError as e:  # the engine lost it: not journaled
-                        record = {"key": trial.key, "index": trial.index, "seed": trial.seed,
-                                  "params": trial.params, "status": "failed",
-                                  "error": f"lost by the engine (rerun to retry): "
-                                           f"{type(e).__name__}: {e}", "metrics": {}, "wall": {}}
-                        lost[trial.key] = record
-                    else:
-                        journal.append(record)
-                    if on_record is not None:
-                        on_record(record)
-                    if bar is not None:
-                        bar.update(1)
-                        bar.set_postfix_str(
-                            f"best {spec.objective.rpartition('.')[2]} "
-                            f"{_objective_text(journal.records.values(), spec.objective)}")
+                    bar = tqdm(total=len(trials), initial=len(trials) - len(todo),
+                               unit="trial", desc=f"sweep {spec.path.name}")
+                    bar.set_postfix_str(f"best {short} {best.text()}")
+                run_in_flight(run_trial, ((t, (spec_fields, t)) for t in todo), cpus, finished)
     finally:
         if bar is not None:
             bar.close()
         journal.close()
-        if todo:
-            import ray
-
-            ray.shutdown()
     records = {**journal.records, **lost}
     columns, rows = table_rows(spec, trials, records)
     write_table(out / TABLE, columns, rows)
