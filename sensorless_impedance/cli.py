@@ -12,8 +12,8 @@ and the generated tables of the documents.
     sensorless-impedance params-file
     sensorless-impedance observe BAG --observer NAME [--calibration FILE] --out BAG2
     sensorless-impedance calibrate BAG --out FILE.yaml [--level LEVEL]
-    sensorless-impedance tune BAG --observer NAME [--trials N] [--workers N] [--no-truth]
-                              --out FILE.yaml [--json]
+    sensorless-impedance tune BAG --observer NAME [--trials N] [--workers N] [--address ADDR]
+                              [--no-truth] --out FILE.yaml [--json]
     sensorless-impedance mismatch-report [--out DIR] [--readme README.md]
     sensorless-impedance sweep SPEC.yaml --out DIR [--workers N] [--address ADDR] [--json]
     sensorless-impedance docs-tables [--check] [--root DIR]
@@ -180,7 +180,8 @@ def _cmd_tune(args) -> int:
     from .studies.tune import format_result, summary, tune, write_outputs
 
     result = tune(args.bag, args.observer, trials=args.trials, workers=args.workers,
-                  use_truth=not args.no_truth, seed=args.seed, max_delay_ms=args.max_delay_ms,
+                  address=args.address, use_truth=not args.no_truth, seed=args.seed,
+                  max_delay_ms=args.max_delay_ms,
                   params_file=args.params_file, progress=not args.no_progress and not args.json)
     files = write_outputs(result, args.out)
     if args.json:
@@ -367,8 +368,13 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("bag", help="bag directory or .mcap file")
     t.add_argument("--observer", required=True, choices=list(OBSERVERS))
     t.add_argument("--trials", type=int, default=60, help="trials of the study (default 60)")
-    t.add_argument("--workers", type=int, default=1,
-                   help="trials run at once in a local process pool (default 1)")
+    t.add_argument("--workers", type=int, default=None,
+                   help="trials evaluated at once: 1 (the default without a cluster) in this "
+                        "process, more as tasks of a local Ray with that many CPUs; with "
+                        "--address, at most this many on the cluster (default: its CPUs)")
+    t.add_argument("--address", default=None,
+                   help="an existing Ray cluster, e.g. 10.0.0.5:6379 (default: $RAY_ADDRESS, "
+                        "else this machine)")
     t.add_argument("--no-truth", action="store_true",
                    help="ignore the bag's ground truth: residual on free motion and injected "
                         "torque steps")

@@ -138,6 +138,25 @@ def test_flattened_metrics_keep_every_number_but_the_wall_clock():
         "stiffness.0": 2000.0, "stiffness.1": 100.0, "run.seed": 3}
 
 
+def test_a_trial_without_records_writes_nothing_and_gives_the_recorded_runs_row(tmp_path):
+    """records=False (what a trial runs): metrics from the samples in memory, equal to those
+    of the bag the recorded run writes, a hold's compliance included."""
+    from sensorless_impedance.studies.experiment import run_experiment
+
+    recorded = run_experiment("push_hold", seed=3, out_dir=tmp_path / "recorded",
+                              progress=False)
+    bare = run_experiment("push_hold", seed=3, out_dir=tmp_path / "bare", progress=False,
+                          records=False)
+    assert not (tmp_path / "bare").exists()
+    assert (tmp_path / "recorded" / "bag" / "metadata.yaml").is_file()
+    row = flatten_metrics(recorded)
+    assert len(recorded["holds"]) == 1 and recorded["run"]["messages"] > 0
+    assert flatten_metrics(bare) == row and bare["files"] == []
+    # Negative control: another seed, another row.
+    other = run_experiment("push_hold", duration=2.0, seed=4, progress=False, records=False)
+    assert flatten_metrics(other) != row
+
+
 def test_journal_drops_a_line_cut_short_and_appends_after_it(tmp_path):
     path = tmp_path / JOURNAL
     path.write_text(json.dumps({"key": "a", "status": "ok"}) + "\n" + '{"key": "b", "sta')

@@ -1,15 +1,19 @@
 """`tune`: an observer's parameters searched on a short bag, with and without ground truth; the
 params file it writes loads in the runner and in the observer node; the no-truth objective is
-not won by an observer that never moves."""
+not won by an observer that never moves; trials on a local Ray and on a real two-node Ray
+cluster on 127.0.0.1 give the local result."""
 
 from __future__ import annotations
 
 import json
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 import yaml
+from test_sweep import _env, ray_cluster  # noqa: F401 (the Ray cluster fixture of the sweep)
 
 from sensorless_impedance.cli import main
 from sensorless_impedance.core.config_file import load_params_file
@@ -128,15 +132,63 @@ def test_an_observer_that_never_moves_does_not_win_the_no_truth_objective(free_s
     assert abs(result["chosen"]["step_gain_error"]) <= tuning.STEP_GAIN_TOLERANCE
 
 
-def test_trials_run_in_a_process_pool_give_the_same_scores(free_series):
-    one = tuning.tune(free_series.path, "momentum", trials=3, use_truth=False,
+def _points(result: dict) -> list[tuple]:
+    return [(t["number"], t["factors"], t["rmse"], t["delay_ms"], t["feasible"])
+            for t in result["trials"]]
+
+
+def test_trials_on_a_local_ray_score_as_in_process_and_share_the_start_up_points(free_series):
+    trials = tuning.STARTUP_TRIALS + 2
+    one = tuning.tune(free_series.path, "momentum", trials=trials, use_truth=False,
                       series=free_series)
-    two = tuning.tune(free_series.path, "momentum", trials=3, use_truth=False,
+    two = tuning.tune(free_series.path, "momentum", trials=trials, use_truth=False,
                       series=free_series, workers=2)
-    # evaluate is deterministic: the configured first trial scores the same in a worker
-    assert two["trials"][0]["rmse"] == one["trials"][0]["rmse"]
-    assert two["trials"][0]["delay_ms"] == one["trials"][0]["delay_ms"]
-    assert len(two["trials"]) == 3
+    assert one["engine"] == {"workers": 1, "address": "in-process", "nodes": 0}
+    assert two["engine"] == {"workers": 2, "address": "local", "nodes": 1}
+    assert [t["number"] for t in two["trials"]] == list(range(trials))
+    # The configured point and the random start-up points do not depend on the worker count,
+    # and evaluate scores them the same in a Ray worker as in this process.
+    assert _points(two)[:tuning.STARTUP_TRIALS] == _points(one)[:tuning.STARTUP_TRIALS]
+    # Negative control: another seed draws other start-up points.
+    other = tuning.tune(free_series.path, "momentum", trials=3, use_truth=False,
+                        series=free_series, seed=1)
+    assert _points(other)[1:3] != _points(one)[1:3]
+
+
+#: Bound of a `tune` subprocess [s] (Ray's start is 10-40 s here).
+TUNE_TIMEOUT = 240.0
+
+
+def _run_tune(bag, out, *args: str, env: dict) -> tuple[dict, dict, str]:
+    """`tune` in a subprocess: (printed summary, every trial (FILE.json), the params file)."""
+    command = [sys.executable, "-m", "sensorless_impedance.cli", "tune", str(bag), "--observer",
+               "momentum", "--trials", str(tuning.STARTUP_TRIALS + 4), "--max-delay-ms",
+               "1000", "--json", "--no-progress", "--out", str(out), *args]
+    done = subprocess.run(command, env=env, capture_output=True, text=True,
+                          timeout=TUNE_TIMEOUT)
+    assert done.returncode == 0, done.stderr[-3000:]
+    every = json.loads(out.with_suffix(".json").read_text())
+    return json.loads(done.stdout), every, out.read_text()
+
+
+def test_tune_on_a_two_node_ray_cluster_gives_the_local_result(
+        push_bag, tmp_path, ray_cluster):  # noqa: F811 (the fixture imported above)
+    address, env = ray_cluster
+    cluster, cluster_all, cluster_file = _run_tune(push_bag, tmp_path / "cluster" / "m.yaml",
+                                                   "--address", address, env=env)
+    local, local_all, local_file = _run_tune(push_bag, tmp_path / "local" / "m.yaml",
+                                             "--workers", "2", env=_env())
+    assert cluster["engine"] == {"workers": 2, "address": address, "nodes": 2}
+    assert local["engine"] == {"workers": 2, "address": "local", "nodes": 1}
+    # Results are told in the trials' order: the same points after the start-up ones too,
+    # whichever node finished first, the same front and the same params file.
+    assert _points(cluster_all) == _points(local_all)
+    assert cluster_all["front"] == local_all["front"]
+    assert cluster["chosen"] == local["chosen"]
+    assert cluster_file == local_file
+    # Negative control: another seed is another study (so equal is not equal by construction).
+    other = tuning.tune(push_bag, "momentum", trials=3, seed=1, max_delay_ms=1000.0)
+    assert _points(other)[1:3] != _points(local_all)[1:3]
 
 
 def test_bad_arguments_exit_2_naming_them(push_bag, tmp_path, capsys):

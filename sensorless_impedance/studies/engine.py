@@ -69,35 +69,56 @@ def ray_engine(workers: int | None = None, address: str | None = None) -> Iterat
 
 
 def run_in_flight(task: Callable, jobs: Iterator[tuple[Any, tuple]], slots: int,
-                  on_done: Callable[[Any, Any, BaseException | None], None]) -> None:
+                  on_done: Callable[[Any, Any, BaseException | None], None], *,
+                  ordered: bool = False) -> None:
     """Run ``task(*args)`` as a Ray task (one CPU) for each ``(tag, args)`` of ``jobs``, at most
-    ``slots`` at once, and call ``on_done(tag, result, None)`` as each finishes, in the order
-    they finish (``on_done(tag, None, error)`` for a task Ray lost after its retries, a
-    ``ray.exceptions.RayError``). ``jobs`` is drawn from only when a slot is free, after the
-    ``on_done`` of the task that freed it: a generator may base its next job on the results
-    so far. Needs a started engine (:func:`ray_engine`)."""
+    ``slots`` at once, and call ``on_done(tag, result, None)`` for each (``on_done(tag, None,
+    error)`` for a task Ray lost after its retries or that raised: a
+    ``ray.exceptions.RayError``). Needs a started engine (:func:`ray_engine`).
+
+    ``jobs`` is drawn from one job at a time when a slot is free, after the ``on_done`` that
+    freed it, so a generator may base its next job on the results so far. ``ordered=False``:
+    ``on_done`` as each task finishes. ``ordered=True``: ``on_done`` in the jobs' order (a result
+    waits for those before it, its slot counted as busy until then), so that job ``k + slots``
+    is drawn right after the ``on_done`` of job ``k`` whatever order the tasks finish in: a
+    driver that decides its next job from the results gets the same jobs on every run with the
+    same ``slots``.
+    """
     import ray
 
     remote = ray.remote(num_cpus=1, max_retries=MAX_RETRIES)(task)
-    running: dict[Any, Any] = {}
     jobs = iter(jobs)
+    running: dict[Any, tuple[int, Any]] = {}  # ref -> (job number, tag)
+    waiting: dict[int, tuple[Any, Any, BaseException | None]] = {}  # finished, not delivered
+    submitted = delivered = 0
     exhausted = False
-    while True:
-        while not exhausted and len(running) < slots:
+
+    def fill() -> None:
+        nonlocal submitted, exhausted
+        while not exhausted and len(running) + len(waiting) < slots:
             item = next(jobs, None)
             if item is None:
                 exhausted = True
-                break
+                return
             tag, args = item
-            running[remote.remote(*args)] = tag
-        if not running:
-            return
+            running[remote.remote(*args)] = (submitted, tag)
+            submitted += 1
+
+    fill()
+    while running:
         done, _ = ray.wait(list(running), num_returns=1)
         for ref in done:
-            tag = running.pop(ref)
+            number, tag = running.pop(ref)
             try:
-                result = ray.get(ref)
+                outcome = (tag, ray.get(ref), None)
             except ray.exceptions.RayError as e:
-                on_done(tag, None, e)
+                outcome = (tag, None, e)
+            if not ordered:
+                on_done(*outcome)
+                fill()
             else:
-                on_done(tag, result, None)
+                waiting[number] = outcome
+        while delivered in waiting:
+            on_done(*waiting.pop(delivered))
+            delivered += 1
+            fill()

@@ -1,7 +1,8 @@
 """Tune an observer's parameters by replaying a bag: Optuna's multi-objective search.
 
-    sensorless-impedance tune BAG --observer NAME [--trials N] [--workers N] [--no-truth]
-                              [--max-delay-ms MS] [--seed S] --out FILE.yaml [--json]
+    sensorless-impedance tune BAG --observer NAME [--trials N] [--workers N] [--address ADDR]
+                              [--no-truth] [--max-delay-ms MS] [--seed S] --out FILE.yaml
+                              [--json]
 
 Each trial replays the bag's joint states (:class:`BagSeries`, read and decoded once) through
 the observer with one set of parameters, in the core's pipeline
@@ -44,15 +45,23 @@ chosen point (the lowest ``rmse`` on the front with ``delay_ms <= --max-delay-ms
 lowest delay) is written as a ROS params file (the observer node's section of
 config/panda.yaml, only the tuned parameters) for ``--params-file`` and ``ros2 run``.
 
-:func:`evaluate` is a plain top-level function of picklable arguments, so any engine can run the
-trials; ``--workers N`` runs them in a local process pool.
+Where trials run: with one worker and no cluster, in this process. With ``--workers N`` (N > 1)
+or a cluster (``--address``, else ``$RAY_ADDRESS``), each trial's :func:`evaluate` (a plain
+top-level function of picklable arguments) is a Ray task, N in flight, on the engine the sweep
+uses (:mod:`.engine`: a local Ray of N CPUs, or the cluster); the bag's series is put in Ray's
+object store once and every task reads it from there. The driver keeps the study (Optuna's
+ask and tell) and tells the results in the trials' order, so that the next point is asked
+after the same results whatever order the tasks finish in: the same seed and number of
+workers give the same trials and the same front, locally or on a cluster. With more workers
+more points are asked before the results of the earlier ones are known: the configured point
+and the sampler's random start-up trials (:data:`STARTUP_TRIALS`) are the same for any number
+of workers, the points TPE chooses after them are not.
 """
 
 from __future__ import annotations
 
 import json
 import math
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -65,6 +74,7 @@ from ..core.observer_pipeline import ObserverPipeline
 from ..core.observers import REFERENCE, make_observer, observer_entry
 from ..core.params import SPECS, make_config
 from ..core.series import JointStateSeries
+from .engine import cluster_address, ray_engine, run_in_flight
 
 #: Largest lag searched for a delay [s] (as ``analyze``).
 MAX_LAG_S = 0.2
@@ -78,6 +88,8 @@ STEP_START_S = 1.0
 STEP_GAIN_TOLERANCE = 0.2
 #: Factor range of the search around the configured value of each parameter.
 SEARCH_FACTOR = 1e3
+#: Trials Optuna's TPE draws at random before it models the results (its ``n_startup_trials``).
+STARTUP_TRIALS = 10
 #: Default bound on the chosen point's delay [ms].
 MAX_DELAY_MS = 15.0
 #: Node section of each observer group in a params file (config/panda.yaml).
@@ -336,17 +348,22 @@ def choose(front: list[dict], max_delay_ms: float) -> dict | None:
     return min(within, key=lambda t: t["rmse"]) if within else front[0]
 
 
-def tune(bag: str | Path, observer: str, *, trials: int = 60, workers: int = 1,
-         use_truth: bool = True, seed: int = 0, max_delay_ms: float = MAX_DELAY_MS,
-         params_file: str | Path | None = None, progress: bool = False,
-         series: BagSeries | None = None) -> dict:
+def tune(bag: str | Path, observer: str, *, trials: int = 60, workers: int | None = 1,
+         address: str | None = None, use_truth: bool = True, seed: int = 0,
+         max_delay_ms: float = MAX_DELAY_MS, params_file: str | Path | None = None,
+         progress: bool = False, series: BagSeries | None = None) -> dict:
     """Run the study (module docstring) and return its result.
+
+    ``workers``: trials evaluated at once (None: 1 on this machine, the cluster's CPUs on a
+    cluster). One worker and no cluster (``address``, else ``$RAY_ADDRESS``): in this process;
+    otherwise Ray tasks (:mod:`.engine`).
 
     Returns:
         ``{"bag", "observer", "objective", "trials": [{number, params, factors, rmse,
         delay_ms, feasible, ...}], "front": [...], "default": trial 0, "chosen": ...,
         "bank": [...] (momentum gains of the bag's bank, with truth), "dominates_bank",
-        "improves_default"}``.
+        "improves_default", "engine": {"workers", "address" ('in-process', 'local' or the
+        cluster's), "nodes"}}``.
 
     Raises:
         ValueError: bad arguments, or nothing to tune.
@@ -355,7 +372,7 @@ def tune(bag: str | Path, observer: str, *, trials: int = 60, workers: int = 1,
 
     if trials < 1:
         raise ValueError(f"--trials: need at least 1, got {trials}")
-    if workers < 1:
+    if workers is not None and workers < 1:
         raise ValueError(f"--workers: need at least 1, got {workers}")
     if series is None:
         series = load_bag_series(bag, observer, use_truth=use_truth, params_file=params_file)
@@ -363,7 +380,8 @@ def tune(bag: str | Path, observer: str, *, trials: int = 60, workers: int = 1,
     if not space:
         raise ValueError(f"observer {observer!r} has no tunable parameter")
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    sampler = optuna.samplers.TPESampler(seed=seed, multivariate=True)
+    sampler = optuna.samplers.TPESampler(seed=seed, multivariate=True,
+                                         n_startup_trials=STARTUP_TRIALS)
     study = optuna.create_study(directions=["minimize", "minimize"], sampler=sampler)
     study.enqueue_trial({name: 1.0 for name in space})  # the configured parameters first
     distributions = {name: optuna.distributions.FloatDistribution(lo, hi, log=True)
@@ -391,25 +409,37 @@ def tune(bag: str | Path, observer: str, *, trials: int = 60, workers: int = 1,
             bar.set_postfix_str(_best_text(front, max_delay_ms))
             bar.update(1)
 
-    if workers == 1:
-        for _ in range(trials):
-            trial = study.ask(distributions)
-            told(trial, evaluate(series, observer, _params(space, trial.params)))
-    else:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            running = {}
-            asked = 0
-            while asked < trials or running:
-                while asked < trials and len(running) < workers:
-                    trial = study.ask(distributions)
-                    running[pool.submit(evaluate, series, observer,
-                                        _params(space, trial.params))] = trial
-                    asked += 1
-                finished, _ = wait(running, return_when=FIRST_COMPLETED)
-                for future in finished:
-                    told(running.pop(future), future.result())
-    if bar is not None:
-        bar.close()
+    objective = "truth" if series.truth is not None else "injected_steps"
+
+    def lost(trial, result, error) -> None:
+        if error is not None:  # a task the engine lost (or that raised): a failed trial
+            result = {"rmse": math.inf, "delay_ms": math.inf, "feasible": False,
+                      "objective": objective, "error": f"{type(error).__name__}: {error}"}
+        told(trial, result)
+
+    engine = {"workers": 1, "address": "in-process", "nodes": 0}
+    try:
+        if (workers is None or workers == 1) and cluster_address(address) is None:
+            for _ in range(trials):
+                trial = study.ask(distributions)
+                told(trial, evaluate(series, observer, _params(space, trial.params)))
+        else:
+            import ray
+
+            with ray_engine(workers, address) as started:
+                engine = {"workers": started.slots, "address": started.where,
+                          "nodes": started.nodes}
+                series_ref = ray.put(series)  # once: every task reads it from the store
+
+                def jobs():
+                    for _ in range(trials):
+                        trial = study.ask(distributions)
+                        yield trial, (series_ref, observer, _params(space, trial.params))
+
+                run_in_flight(evaluate, jobs(), started.slots, lost, ordered=True)
+    finally:
+        if bar is not None:
+            bar.close()
     done.sort(key=lambda t: t["number"])
     front = pareto_front(done)
     chosen = choose(front, max_delay_ms)
@@ -420,6 +450,7 @@ def tune(bag: str | Path, observer: str, *, trials: int = 60, workers: int = 1,
         "duration_s": series.duration_s, "max_delay_ms": max_delay_ms, "seed": seed,
         "space": {k: [lo, hi] for k, (_, lo, hi) in space.items()},
         "trials": done, "front": front, "default": default, "chosen": chosen,
+        "engine": engine,
     }
     result["improves_default"] = bool(
         chosen is not None and chosen["rmse"] < default["rmse"]
