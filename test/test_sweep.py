@@ -153,7 +153,7 @@ def test_a_trial_without_records_writes_nothing_and_gives_the_recorded_runs_row(
     assert len(recorded["holds"]) == 1 and recorded["run"]["messages"] > 0
     assert flatten_metrics(bare) == row and bare["files"] == []
     # Negative control: another seed, another row.
-    other = run_experiment("push_hold", duration=2.0, seed=4, progress=False, records=False)
+    other = run_experiment("push_hold", seed=4, progress=False, records=False)
     assert flatten_metrics(other) != row
 
 
