@@ -342,15 +342,30 @@ def flatten_metrics(metrics: dict) -> dict[str, Any]:
     return out
 
 
-def trial_settings(spec_fields: dict, trial: Trial):
-    """(scenario, RunSettings) of a trial: the params file, the seed, then the grid's values."""
+def study_fields(spec: SweepSpec) -> dict:
+    """What every trial of the study shares, built once by the driver and sent with each
+    trial: the scenario, duration, wrench source, and ``settings``, the RunSettings of the
+    params file for the scenario (the params file is read here, not once per trial)."""
     from ..core.operator import load_scenario
-    from ..core.params import make_config
     from .experiment import build_settings
 
+    params_file = None if spec.params_file is None else str(spec.params_file)
+    settings = build_settings(params_file, wrench_source=spec.wrench_source,
+                              scenario=load_scenario(spec.scenario))
+    return {"scenario": spec.scenario, "duration": spec.duration, "params_file": params_file,
+            "wrench_source": spec.wrench_source, "settings": settings}
+
+
+def trial_settings(spec_fields: dict, trial: Trial):
+    """(scenario, RunSettings) of a trial: the study's settings (:func:`study_fields`), the
+    seed, then the grid's values."""
+    from ..core.operator import load_scenario
+    from ..core.params import make_config
+
     scenario = load_scenario(spec_fields["scenario"])
-    settings = build_settings(spec_fields["params_file"], seed=trial.seed,
-                              wrench_source=spec_fields["wrench_source"], scenario=scenario)
+    base = spec_fields["settings"]
+    settings = dataclasses.replace(base, plant=make_config("plant", {"seed": int(trial.seed)},
+                                                           base=base.plant))
     by_group: dict[str, dict[str, Any]] = {}
     for path, value in trial.params.items():
         _, group, spec = _spec_of(path)
@@ -622,9 +637,7 @@ def run_sweep(spec: SweepSpec, out_dir: str | os.PathLike, *, workers: int | Non
     trials = spec.trials()
     journal = Journal(out / JOURNAL)
     todo = [t for t in trials if t.key not in journal.records]
-    spec_fields = {"scenario": spec.scenario, "duration": spec.duration,
-                   "params_file": None if spec.params_file is None else str(spec.params_file),
-                   "wrench_source": spec.wrench_source}
+    spec_fields = study_fields(spec) if todo else {}
     lost: dict[str, dict] = {}
     cpus, where, nodes = (workers or os.cpu_count() or 1), "none", 0
     engine_start_s = 0.0
