@@ -13,7 +13,9 @@
   profile belongs in the environment of every process of the graph: the driver's too. The cost
   is one participant announcement (a few hundred bytes) per participant and peer every 0.5 s.
 
-  Use it in every shell that starts a node of the graph:
+  This package's executables use it unless the user configured Fast DDS
+  (sensorless_impedance/nodes/launcher.py: default_dds_profile). For other processes of the
+  graph (a robot's driver, tools), in the shell that starts them:
       export FASTRTPS_DEFAULT_PROFILES_FILE=/path/to/config/fastdds_discovery.xml
   Everything else (transports, ROS_AUTOMATIC_DISCOVERY_RANGE, ROS_STATIC_PEERS) stays as
   rmw_fastrtps sets it. config/fastdds_no_shm.xml carries the same period.

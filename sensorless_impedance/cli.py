@@ -335,8 +335,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="cold and warm start of each node (spawn to first output message) from a "
                         "fresh copy of the package, against the running graph")
     b.add_argument("--dds-profile", default=None, metavar="FILE",
-                   help="with --startup: a Fast DDS XML profile for every process of the run "
-                        "(e.g. config/fastdds_discovery.xml); default: the environment's")
+                   help="with --startup: a Fast DDS XML profile for every process of the run, "
+                        "or 'none' for Fast DDS's own configuration; default: what the "
+                        "executables choose (config/fastdds_discovery.xml unless the "
+                        "environment names a profile)")
     b.add_argument("--no-lockstep", action="store_true",
                    help="with --graph: skip the lockstep real-time-factor run")
     b.add_argument("--no-recorder", action="store_true",

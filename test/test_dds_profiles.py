@@ -69,3 +69,31 @@ def test_a_broken_profile_is_seen(ros_domain, tmp_path):
     broken.write_text(text.replace("<sec>0</sec>", "<sec>zero</sec>"))
     assert "XMLPARSER" in _exchange(broken)
 
+
+
+def test_the_executables_default_to_the_discovery_profile_unless_fast_dds_is_configured(
+        monkeypatch, tmp_path):
+    from sensorless_impedance.nodes import launcher
+
+    env = launcher.DDS_PROFILE_ENV
+    monkeypatch.chdir(tmp_path)
+    for var in (env, launcher.DEFAULT_PROFILE_ENV, "RMW_IMPLEMENTATION"):
+        monkeypatch.delenv(var, raising=False)
+    assert launcher.default_dds_profile() == str(config_dir() / "fastdds_discovery.xml")
+    assert os.environ[env] == str(config_dir() / "fastdds_discovery.xml")
+
+    mine = tmp_path / "mine.xml"
+    monkeypatch.setenv(env, str(mine))  # the user's profile stays
+    assert launcher.default_dds_profile() == str(mine) and os.environ[env] == str(mine)
+
+    monkeypatch.delenv(env)
+    monkeypatch.setenv(launcher.DEFAULT_PROFILE_ENV, "none")  # opted out
+    assert launcher.default_dds_profile() is None and env not in os.environ
+
+    monkeypatch.delenv(launcher.DEFAULT_PROFILE_ENV)
+    monkeypatch.setenv("RMW_IMPLEMENTATION", "rmw_cyclonedds_cpp")  # not Fast DDS
+    assert launcher.default_dds_profile() is None and env not in os.environ
+
+    monkeypatch.delenv("RMW_IMPLEMENTATION")
+    (tmp_path / "DEFAULT_FASTRTPS_PROFILES.xml").write_text("<profiles/>")  # Fast DDS loads it
+    assert launcher.default_dds_profile() is None and env not in os.environ

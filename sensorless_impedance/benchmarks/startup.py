@@ -20,10 +20,11 @@ them, and the nodes' logs say so).
 A start includes the discovery of the running graph: the measured node receives the others'
 first messages, and they receive its, once the participants have found each other, and a
 participant joining a running graph waits up to one announcement period of the participants
-already there (Fast DDS's default: 3 s). ``dds_profile`` (``--dds-profile FILE``) gives every
-process of the benchmark (the probe, the rest of the graph, the measured node) a Fast DDS
-profile, e.g. ``config/fastdds_discovery.xml`` (0.5 s); without it they run with the
-environment's middleware settings, and the result's ``dds_profile`` says which.
+already there (Fast DDS's default: 3 s). Every process of the benchmark (the probe, the rest of
+the graph, the measured node) runs with the profile the executables choose
+(:func:`..nodes.launcher.default_dds_profile`: the package's ``config/fastdds_discovery.xml``,
+0.5 s, unless the environment names one), or with ``--dds-profile FILE``, or with Fast DDS's own
+configuration (``--dds-profile none``); the result's ``dds_profile`` says which.
 """
 
 from __future__ import annotations
@@ -40,7 +41,9 @@ from pathlib import Path
 from sensorless_impedance.core import kernel_cache
 from sensorless_impedance.core.conventions import OBSERVER_PREFIX, Topics
 from sensorless_impedance.core.resources import config_dir
+from sensorless_impedance.nodes import launcher
 from sensorless_impedance.nodes.domains import held_domain_id
+from sensorless_impedance.nodes.launcher import DDS_PROFILE_ENV
 
 #: Executable (an entry point of :mod:`..nodes.launcher`) -> the topic of its first output.
 MEASURED = {
@@ -56,8 +59,6 @@ SUPPORT = {
     "ekf_observer": ("panda_sim", "impedance_controller"),
     "bringup": (),
 }
-#: The environment variable naming Fast DDS's XML profile file (Fast DDS 2.x, Jazzy).
-DDS_PROFILE_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"
 _TIMEOUT_S = 180.0  # longest wait for a first output (a start that compiles every kernel) [s]
 _SETTLE_S = 3.0  # wall time the support graph runs before a measured start [s]
 _QUIET_S = 1.0  # silence on the measured topic before a start [s]
@@ -175,11 +176,16 @@ def run_startup_benchmark(nodes: tuple[str, ...] = tuple(MEASURED),
                           keep: str | None = None, dds_profile: str | None = None) -> dict:
     """Cold and warm start [s] of each of ``nodes`` (see the module docstring); ``dds_profile``:
     a Fast DDS XML profile for every process (default: the environment's)."""
-    if dds_profile is not None:
+    if dds_profile == "none":  # Fast DDS's own configuration in every process
+        os.environ.pop(DDS_PROFILE_ENV, None)
+        os.environ[launcher.DEFAULT_PROFILE_ENV] = "none"
+    elif dds_profile is not None:
         if not Path(dds_profile).is_file():
             raise FileNotFoundError(f"--dds-profile: no such file {dds_profile}")
         # read by Fast DDS at this process's first participant (the probe's, below)
         os.environ[DDS_PROFILE_ENV] = str(Path(dds_profile).resolve())
+    else:  # what the executables do: the package's profile unless the user has one
+        launcher.default_dds_profile()
     import rclpy
 
     from sensorless_impedance.nodes.runtime import make_executor

@@ -6,7 +6,8 @@ loading of its kernels; a node that joins a running graph (a controller started 
 running driver) also waits for discovery, which Fast DDS does in its own threads. So an entry
 point first installs the stop handlers (:class:`StopRequest`: a SIGINT or SIGTERM from here on
 stops the process with exit code 0, also while it imports), applies the scheduler options of
-``$SENSORLESS_IMPEDANCE_REALTIME`` (inherited by the middleware's threads), calls
+``$SENSORLESS_IMPEDANCE_REALTIME`` (inherited by the middleware's threads), gives Fast DDS the
+package's discovery profile where the user configured none (:func:`default_dds_profile`), calls
 ``rclpy.init`` (this process's DDS participant is created and discovers the running graph
 meanwhile), asks for the kernels compiled ahead of time (:mod:`..core.aot`: no numba to import
 and load where ``sensorless-impedance warm-cache`` built them), and only then imports the node's
@@ -27,6 +28,33 @@ import sys
 from collections.abc import Callable, Sequence
 
 REALTIME_ENV = "SENSORLESS_IMPEDANCE_REALTIME"
+#: Fast DDS's (2.x, Jazzy) variable naming its XML profile file.
+DDS_PROFILE_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"
+#: ``none``: the executables leave Fast DDS's configuration alone (:func:`default_dds_profile`).
+DEFAULT_PROFILE_ENV = "SENSORLESS_IMPEDANCE_DDS_PROFILE"
+_FAST_DDS = ("rmw_fastrtps_cpp", "rmw_fastrtps_dynamic_cpp")
+
+
+def default_dds_profile() -> str | None:
+    """Give this process the package's discovery profile (``config/fastdds_discovery.xml``:
+    the participant re-announces itself every 0.5 s instead of 3 s, so that a node joining a
+    running graph of these executables finds it within a fraction of a second) unless the
+    user configured Fast DDS: ``$FASTRTPS_DEFAULT_PROFILES_FILE`` set (to anything), a
+    ``DEFAULT_FASTRTPS_PROFILES.xml`` in the working directory (which Fast DDS loads by
+    itself), another rmw, or ``$SENSORLESS_IMPEDANCE_DDS_PROFILE=none``. The profile in force
+    (None: the user's or Fast DDS's own)."""
+    if DDS_PROFILE_ENV in os.environ or os.environ.get(DEFAULT_PROFILE_ENV, "") == "none":
+        return os.environ.get(DDS_PROFILE_ENV) or None
+    if os.environ.get("RMW_IMPLEMENTATION", _FAST_DDS[0]) not in _FAST_DDS or os.path.isfile(
+            "DEFAULT_FASTRTPS_PROFILES.xml"):
+        return None
+    from sensorless_impedance.core.resources import config_dir
+
+    profile = config_dir() / "fastdds_discovery.xml"
+    if not profile.is_file():
+        return None
+    os.environ[DDS_PROFILE_ENV] = str(profile)
+    return str(profile)
 
 
 def apply_realtime_options(spec: str | None = None,
@@ -147,6 +175,7 @@ def early_start(argv: Sequence[str] | None = None) -> StopRequest | None:
     from sensorless_impedance.core import aot
 
     aot.request()  # the kernels compiled ahead of time, where they exist: no numba to import
+    default_dds_profile()  # before rclpy creates this process's participant
     import rclpy
     from rclpy.signals import SignalHandlerOptions
     from rclpy.utilities import remove_ros_args
