@@ -363,13 +363,25 @@ def params_file_text() -> str:
     return "\n".join(lines)
 
 
-def _key_lines(text: str) -> dict[tuple[str, str], int]:
-    """(node, parameter) -> 1-based line of the parameter's key in a params file."""
-    out: dict[tuple[str, str], int] = {}
+#: PyYAML's safe loader, LibYAML's (C) where PyYAML has it: several times faster on a params
+#: file, which every replay and every trial of a study reads.
+YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
+def parse_yaml(text: str):
+    """(the document's data, its node tree) of a YAML text, from one parse; raises
+    ``yaml.YAMLError`` with the problem's mark."""
+    loader = YAML_LOADER(text)
     try:
-        root = yaml.compose(text)
-    except yaml.YAMLError:
-        return out
+        root = loader.get_single_node()
+        return (loader.construct_document(root) if root is not None else None), root
+    finally:
+        loader.dispose()
+
+
+def _key_lines(root) -> dict[tuple[str, str], int]:
+    """(node, parameter) -> 1-based line of the parameter's key in a params file's node tree."""
+    out: dict[tuple[str, str], int] = {}
     if not isinstance(root, yaml.MappingNode):
         return out
     for node_key, section in root.value:
@@ -393,12 +405,12 @@ def load_params_file(path: str | Path) -> dict[str, dict[str, Any]]:
         raise FileNotFoundError(f"parameter file {path} does not exist")
     text = path.read_text()
     try:
-        data = yaml.safe_load(text)
+        data, root = parse_yaml(text)
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         where = f"{path}:{mark.line + 1}" if mark is not None else str(path)
         raise ValueError(f"{where}: not valid YAML: {getattr(e, 'problem', e)}") from None
-    lines = _key_lines(text)
+    lines = _key_lines(root)
     if data is None:
         data = {}
     if not isinstance(data, dict):

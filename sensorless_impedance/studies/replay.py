@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from ..core.config_file import YAML_LOADER
 from ..core.conventions import BASE_FRAME, JOINT_NAMES, Topics
 from ..core.observer_pipeline import ObserverPipeline
 from ..core.observers import OBSERVERS as REGISTRY
@@ -59,7 +60,7 @@ def run_config(metadata: dict) -> dict:
     if not text:
         return {}
     try:
-        data = yaml.safe_load(text)
+        data = yaml.load(text, Loader=YAML_LOADER)
     except yaml.YAMLError:
         return {}
     return data if isinstance(data, dict) else {}
