@@ -32,7 +32,7 @@ from pathlib import Path
 
 from numba.core.caching import CompileResultCacheImpl, FunctionCache, _CacheLocator
 
-from .aot import CACHE_ENV, cache_root  # noqa: F401 (this module's names too)
+from .aot import cache_root
 
 #: Rough compile time of one kernel on a desktop CPU [s], for the start-up's notice.
 COMPILE_S_PER_KERNEL = 1.2

@@ -129,9 +129,12 @@ class StopRequest:
     def requested(self) -> bool:
         return self.signal is not None
 
-    def install(self) -> None:
+    def install(self, previous: dict | None = None) -> None:
+        """Take SIGINT and SIGTERM; :meth:`restore` puts back ``previous`` (signal -> handler)
+        if given, else the handlers found now."""
         for sig in self.SIGNALS:
-            self._previous[sig] = signal.signal(sig, self._handle)
+            found = signal.signal(sig, self._handle)
+            self._previous[sig] = found if previous is None else previous[sig]
 
     def restore(self) -> None:
         for sig, handler in self._previous.items():
@@ -187,8 +190,7 @@ def early_start(argv: Sequence[str] | None = None) -> StopRequest | None:
             signal.signal(sig, handler)
         return None
     stop = StopRequest()
-    stop.install()
-    stop._previous = original  # restore() puts back the handlers found at the entry
+    stop.install(previous=original)  # restore() puts back the handlers found at the entry
     apply_realtime_options(only=("fifo", "cpu"))
     rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     EARLY = stop
