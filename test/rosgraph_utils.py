@@ -16,6 +16,7 @@ from std_msgs.msg import Float64MultiArray
 
 from sensorless_impedance.core.conventions import DT, OBSERVER_PREFIX, Topics
 from sensorless_impedance.nodes import qos
+from sensorless_impedance.nodes.qos_events import WithoutQosEventHandlers
 
 NS_PER_SAMPLE = int(round(DT * 1e9))
 
@@ -39,7 +40,7 @@ def _stamp(msg) -> int:
     return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
 
 
-class Probe(Node):
+class Probe(WithoutQosEventHandlers, Node):
     """Subscribes the 1 kHz streams (lockstep QoS) and keeps every sample.
 
     Attributes (lists in arrival order): ``js`` (stamp, q, qd, effort), ``commands``,
@@ -124,7 +125,7 @@ def params_of(**values):
     return [Parameter(k, value=v) for k, v in values.items()]
 
 
-class FaultyController(Node):
+class FaultyController(WithoutQosEventHandlers, Node):
     """Answers each joint state k with ``commands(k)`` (any list of floats)."""
 
     def __init__(self, context, commands):

@@ -69,6 +69,7 @@ from . import qos
 from .controller_gains import ControllerGains
 from .driver_interface import MappedJointStateDecoder, driver_qos, read_driver_params
 from .parameters import ParameterSet, descriptor
+from .qos_events import WithoutQosEventHandlers
 from .reporting import Reporter
 from .runtime import parse_args, run
 from .scheduling import StepScheduler, reader
@@ -82,7 +83,7 @@ GROUP = {kind: NODE_GROUPS[section] for kind, section in SECTION.items()}
 DIAGNOSTICS_DIMS = (("innovation_norm_qd,innovation_norm_q,nis", 3, 3),)
 
 
-class ObserverNode(Node):
+class ObserverNode(WithoutQosEventHandlers, Node):
     """The observer node. The default of ``observer`` comes from the node's name.
 
     Attributes:

@@ -45,6 +45,7 @@ from sensorless_impedance.formats import cdr
 from . import qos
 from .driver_interface import RELIABLE_DRIVER, CommanderGuard
 from .parameters import ParameterSet
+from .qos_events import WithoutQosEventHandlers
 from .runtime import Throttle, parse_args, run, take_waiting
 from .sim_services import ErrorRecovery, apply_wrench_message, build_loop, make_reporter
 
@@ -52,7 +53,7 @@ NODE = "franka_standin"
 SPECS = STANDIN_SPECS
 
 
-class FrankaStandin(Node):
+class FrankaStandin(WithoutQosEventHandlers, Node):
     """The stand-in driver node.
 
     Attributes:

@@ -26,8 +26,10 @@ from __future__ import annotations
 
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 
+from .qos_events import WithoutQosEventHandlers
 
-class ManagedNode(LifecycleNode):
+
+class ManagedNode(WithoutQosEventHandlers, LifecycleNode):
     """Base of this package's lifecycle-managed nodes (see the module docstring).
 
     Attributes:

@@ -51,6 +51,7 @@ from sensorless_impedance.formats import cdr
 from . import qos
 from .driver_interface import CommanderGuard, read_driver_params
 from .parameters import ParameterSet
+from .qos_events import WithoutQosEventHandlers
 from .runtime import Throttle, parse_args, run, take_waiting
 from .scheduling import TickScheduler
 from .sim_services import (
@@ -67,7 +68,7 @@ from .timing import SavesTiming, timing_log
 NODE = "panda_sim"
 
 
-class PandaSim(SavesTiming, Node):
+class PandaSim(WithoutQosEventHandlers, SavesTiming, Node):
     """The simulated robot node. ``finished`` is a Future done at the end of the run when
     ``exit_when_done`` is set (``main()`` then returns)."""
 

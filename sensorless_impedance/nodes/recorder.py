@@ -51,6 +51,7 @@ from sensorless_impedance.formats.interfaces import split_type
 
 from . import qos
 from .parameters import ParameterSet
+from .qos_events import WithoutQosEventHandlers
 from .runtime import parse_args, run, take_waiting
 
 NODE = "recorder"
@@ -81,7 +82,7 @@ def message_class(msg_type: str) -> type:
     return cls
 
 
-class Recorder(Node):
+class Recorder(WithoutQosEventHandlers, Node):
     """Records to ``output`` (parameter, or the ``output`` argument, which overrides it).
 
     Attributes:

@@ -51,6 +51,7 @@ from sensorless_impedance.core.config_file import section_specs
 
 from . import launcher
 from .launcher import REALTIME_ENV, StopRequest, apply_realtime_options, stop_if_requested
+from .qos_events import IncompatibleQosWatch
 
 __all__ = ["REALTIME_ENV", "StopRequest", "apply_realtime_options", "make_executor", "run",
            "stop_nodes"]
@@ -173,6 +174,8 @@ def run(make_nodes: Callable[[], list[Node]], argv: Sequence[str] | None = None)
             rclpy.logging.get_logger("sensorless_impedance").warning(notice)
         stop_if_requested(stop)
         nodes = make_nodes()
+        for node in nodes:  # the warnings of rclpy's QoS event handlers, which they lack
+            IncompatibleQosWatch(node)
         stop_if_requested(stop)
         apply_realtime_options(only=("gc",))
         executor = make_executor()

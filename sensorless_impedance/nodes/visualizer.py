@@ -47,6 +47,7 @@ from sensorless_impedance.formats import cdr
 
 from . import qos
 from .parameters import ParameterSet
+from .qos_events import WithoutQosEventHandlers
 from .runtime import Throttle, parse_args, run, set_stamp
 from .streams import raw_subscription
 
@@ -72,7 +73,7 @@ def marker_message(marker, stamp_ns: int) -> MarkerMsg:
     return m
 
 
-class Visualizer(Node):
+class Visualizer(WithoutQosEventHandlers, Node):
     """The 3-D view node (see the module docstring).
 
     Attributes:
