@@ -368,6 +368,237 @@ def commanded_ekf_step(x, P, a, Binv, da_dq, da_dv, dfric, dt, qd, q, q_diag, to
     return joseph_update(x_prior, P_prior, qd, q, r_diag, x, P, K, S, y)
 
 
+# --- rigid-body dynamics of a revolute chain ----------------------------------------------------
+#: Columns of one joint's row in the chain parameters of :func:`chain_dynamics` (built by
+#: :meth:`.robot_model.RobotModel.refresh_dynamics` from the Pinocchio model): the joint's axis
+#: (0, 1, 2: x, y, z of its own frame), its placement in its parent joint's frame at q = 0
+#: (rotation, row-major, and translation [m]), its link's mass [kg], centre of mass in the joint
+#: frame [m] and rotational inertia about the centre of mass in the joint frame [kg m^2]
+#: (row-major), and the rotor armature on B's diagonal [kg m^2].
+CHAIN_AXIS, CHAIN_ROTATION, CHAIN_TRANSLATION = 0, 1, 10
+CHAIN_MASS, CHAIN_COM, CHAIN_INERTIA, CHAIN_ARMATURE = 13, 14, 17, 26
+CHAIN_WIDTH = 27
+
+
+@kernel
+def chain_dynamics(q, y, chain, a, Binv, da_dq):
+    """``a = B(q)^-1 y`` (n,), ``B(q)^-1`` (n, n) and ``d a / d q`` at fixed y (n, n) of a serial
+    chain of n revolute joints at rest (qd = 0) without gravity: what Pinocchio's
+    ``computeABADerivatives(model, data, q, 0, y)`` gives on the gravity-free model as
+    ``(data.ddq, Minv, ddq_dq)``, written into ``a``, ``Binv``, ``da_dq``. Returns False (the
+    outputs partly written) when B(q) is not positive-definite (q not finite, or inertias that
+    are not physical).
+
+    q (n,) [rad], y (n,) [Nm], chain (n, :data:`CHAIN_WIDTH`) the joints' parameters (the
+    ``CHAIN_*`` columns), joint i's parent joint i - 1 (joint 0's the base). B includes the
+    armature on its diagonal, as Pinocchio's does.
+
+    Everything is computed in the base frame, spatial vectors at its origin: joint i's motion
+    subspace ``S_i = (p_i x z_i, z_i)`` (linear; angular) for its axis z_i through its origin
+    p_i, the link inertias I_k and the composite inertias ``Ic_i = sum_{k >= i} I_k``. B by the
+    composite-rigid-body algorithm, ``B_ij = S_i . (Ic_j S_j)`` for ``j >= i``, its inverse by
+    Cholesky. For the derivative, ``B(q) a = RNEA(q, 0, a)`` (the velocity terms and their
+    q-derivatives vanish at qd = 0), with the accelerations ``A_k = sum_{l <= k} S_l a_l`` and
+    the forces ``F_i = sum_{k >= i} I_k A_k``: turning joint j moves every ``S_k``, ``I_k`` of
+    k >= j by ``d/dq_j = S_j x``, which gives, with ``w_j = S_j x A_{j-1}``,
+
+        d (B a)_i / d q_j = -(Ic_i S_i) . w_j                  for j <= i,
+                          =  S_i . (S_j x* F_j - Ic_j w_j)      for j > i,
+
+    and ``da/dq = -B^-1 d(B a)/dq``: a few thousand flops for 7 joints. It exists because
+    Pinocchio's ABA derivatives, through its Python binding, cost several times as much per
+    call in the paper EKF's per-sample prediction (:class:`.ekf.PaperEKF`, the replay's hot
+    path).
+    """
+    n = q.shape[0]
+    # Forward kinematics (world rotation R, origin p, axis z) and the links' inertias about
+    # the base origin: mass, first moment h = m c [kg m], rotational inertia Io [kg m^2].
+    # A few allocations, sliced (each allocation costs about as much as a joint's arithmetic).
+    vec = np.empty((12, n, 3))
+    sv, sw = vec[0], vec[1]  # S_i: linear part p_i x z_i, angular part z_i
+    h, hc = vec[2], vec[3]
+    fl, fa = vec[4], vec[5]
+    wv, ww = vec[6], vec[7]
+    Av, Aw = vec[8], vec[9]
+    phl, pha = vec[10], vec[11]
+    Fs = np.zeros((2, n + 1, 3))  # row n: no links beyond the tip
+    Fl, Fa = Fs[0], Fs[1]
+    inertias = np.empty((2, n, 3, 3))
+    Io, Ioc = inertias[0], inertias[1]
+    masses = np.empty((2, n))
+    mass, mc = masses[0], masses[1]
+    mats = np.zeros((4, n, n))
+    B, L, W, dtau = mats[0], mats[1], mats[2], mats[3]
+    small = np.zeros((6, 3))
+    p, c, gl, ga, av, aw = small[0], small[1], small[2], small[3], small[4], small[5]
+    rot = np.zeros((5, 3, 3))
+    R, Rp, Rj, Rq, T = rot[0], rot[1], rot[2], rot[3], rot[4]
+    for r in range(3):
+        R[r, r] = 1.0
+    for i in range(n):
+        row = chain[i]
+        ax = int(row[CHAIN_AXIS])
+        for r in range(3):  # p += R t, Rp = R R_placement
+            p[r] += (R[r, 0] * row[CHAIN_TRANSLATION] + R[r, 1] * row[CHAIN_TRANSLATION + 1]
+                     + R[r, 2] * row[CHAIN_TRANSLATION + 2])
+            for k in range(3):
+                Rp[r, k] = (R[r, 0] * row[CHAIN_ROTATION + k]
+                            + R[r, 1] * row[CHAIN_ROTATION + 3 + k]
+                            + R[r, 2] * row[CHAIN_ROTATION + 6 + k])
+        cq, sq = math.cos(q[i]), math.sin(q[i])
+        Rq[:, :] = 0.0
+        Rq[ax, ax] = 1.0
+        u1, u2 = (ax + 1) % 3, (ax + 2) % 3
+        Rq[u1, u1] = cq
+        Rq[u1, u2] = -sq
+        Rq[u2, u1] = sq
+        Rq[u2, u2] = cq
+        for r in range(3):
+            for k in range(3):
+                Rj[r, k] = Rp[r, 0] * Rq[0, k] + Rp[r, 1] * Rq[1, k] + Rp[r, 2] * Rq[2, k]
+        R[:, :] = Rj
+        for r in range(3):
+            sw[i, r] = R[r, ax]
+        sv[i, 0] = p[1] * sw[i, 2] - p[2] * sw[i, 1]
+        sv[i, 1] = p[2] * sw[i, 0] - p[0] * sw[i, 2]
+        sv[i, 2] = p[0] * sw[i, 1] - p[1] * sw[i, 0]
+        m = row[CHAIN_MASS]
+        mass[i] = m
+        for r in range(3):
+            c[r] = p[r] + (R[r, 0] * row[CHAIN_COM] + R[r, 1] * row[CHAIN_COM + 1]
+                           + R[r, 2] * row[CHAIN_COM + 2])
+            h[i, r] = m * c[r]
+        for r in range(3):  # T = R I_c
+            for k in range(3):
+                T[r, k] = (R[r, 0] * row[CHAIN_INERTIA + k] + R[r, 1] * row[CHAIN_INERTIA + 3 + k]
+                           + R[r, 2] * row[CHAIN_INERTIA + 6 + k])
+        cc = c[0] * c[0] + c[1] * c[1] + c[2] * c[2]
+        for r in range(3):  # Io = R I_c R^T + m (|c|^2 1 - c c^T)
+            for k in range(3):
+                Io[i, r, k] = (T[r, 0] * R[k, 0] + T[r, 1] * R[k, 1] + T[r, 2] * R[k, 2]
+                               - m * c[r] * c[k])
+            Io[i, r, r] += m * cc
+    # Composite inertias Ic_i of links i..n-1.
+    mc[:] = mass
+    hc[:, :] = h
+    Ioc[:, :, :] = Io
+    for i in range(n - 2, -1, -1):
+        mc[i] += mc[i + 1]
+        for r in range(3):
+            hc[i, r] += hc[i + 1, r]
+            for k in range(3):
+                Ioc[i, r, k] += Ioc[i + 1, r, k]
+    # fS_i = Ic_i S_i.
+    for i in range(n):
+        _inertia_times(mc[i], hc[i], Ioc[i], sv[i], sw[i], fl[i], fa[i])
+    for i in range(n):
+        for j in range(i, n):
+            b = 0.0
+            for r in range(3):
+                b += sv[i, r] * fl[j, r] + sw[i, r] * fa[j, r]
+            B[i, j] = b
+            B[j, i] = b
+        B[i, i] += chain[i, CHAIN_ARMATURE]
+    if not cholesky_into(B, L):
+        return False
+    # Binv = L^-T L^-1 from W = L^-1 (lower triangular), then a = Binv y.
+    for j in range(n):
+        W[j, j] = 1.0 / L[j, j]
+        for i in range(j + 1, n):
+            s = 0.0
+            for k in range(j, i):
+                s += L[i, k] * W[k, j]
+            W[i, j] = -s / L[i, i]
+    for i in range(n):
+        for j in range(i, n):
+            s = 0.0
+            for k in range(j, n):
+                s += W[k, i] * W[k, j]
+            Binv[i, j] = s
+            Binv[j, i] = s
+    for i in range(n):
+        s = 0.0
+        for k in range(n):
+            s += Binv[i, k] * y[k]
+        a[i] = s
+    # A_{j-1} (prefix sums of S_l a_l) and w_j = S_j x A_{j-1}; the links' forces I_k A_k,
+    # their suffix sums F_j, and phi_j = S_j x* F_j - Ic_j w_j.
+    for j in range(n):
+        _motion_cross(sv[j], sw[j], av, aw, wv[j], ww[j])
+        for r in range(3):
+            av[r] += sv[j, r] * a[j]
+            aw[r] += sw[j, r] * a[j]
+            Av[j, r] = av[r]
+            Aw[j, r] = aw[r]
+    for k in range(n - 1, -1, -1):
+        _inertia_times(mass[k], h[k], Io[k], Av[k], Aw[k], gl, ga)
+        for r in range(3):
+            Fl[k, r] = gl[r] + Fl[k + 1, r]
+            Fa[k, r] = ga[r] + Fa[k + 1, r]
+    for j in range(n):
+        _inertia_times(mc[j], hc[j], Ioc[j], wv[j], ww[j], gl, ga)
+        _force_cross(sv[j], sw[j], Fl[j], Fa[j], phl[j], pha[j])
+        for r in range(3):
+            phl[j, r] -= gl[r]
+            pha[j, r] -= ga[r]
+    for i in range(n):
+        for j in range(n):
+            s = 0.0
+            if j <= i:
+                for r in range(3):
+                    s -= fl[i, r] * wv[j, r] + fa[i, r] * ww[j, r]
+            else:
+                for r in range(3):
+                    s += sv[i, r] * phl[j, r] + sw[i, r] * pha[j, r]
+            dtau[i, j] = s
+    for i in range(n):
+        for j in range(n):
+            s = 0.0
+            for k in range(n):
+                s -= Binv[i, k] * dtau[k, j]
+            da_dq[i, j] = s
+    return True
+
+
+@kernel
+def _inertia_times(m, h, Io, v, w, fl, fa):
+    """The spatial force (fl, fa) = (m v - h x w, h x v + Io w) (3,) each [N, Nm] of a rigid
+    body of mass m, first moment h = m c (3,) and rotational inertia Io (3, 3) about the origin,
+    for the motion (v, w) (3,) each at the origin (spatial inertia times motion)."""
+    fl[0] = m * v[0] - (h[1] * w[2] - h[2] * w[1])
+    fl[1] = m * v[1] - (h[2] * w[0] - h[0] * w[2])
+    fl[2] = m * v[2] - (h[0] * w[1] - h[1] * w[0])
+    for r in range(3):
+        fa[r] = Io[r, 0] * w[0] + Io[r, 1] * w[1] + Io[r, 2] * w[2]
+    fa[0] += h[1] * v[2] - h[2] * v[1]
+    fa[1] += h[2] * v[0] - h[0] * v[2]
+    fa[2] += h[0] * v[1] - h[1] * v[0]
+
+
+@kernel
+def _motion_cross(v1, w1, v2, w2, ov, ow):
+    """The motion cross product (v1, w1) x (v2, w2) = (w1 x v2 + v1 x w2, w1 x w2) into
+    (ov, ow) (3,) each."""
+    ov[0] = w1[1] * v2[2] - w1[2] * v2[1] + v1[1] * w2[2] - v1[2] * w2[1]
+    ov[1] = w1[2] * v2[0] - w1[0] * v2[2] + v1[2] * w2[0] - v1[0] * w2[2]
+    ov[2] = w1[0] * v2[1] - w1[1] * v2[0] + v1[0] * w2[1] - v1[1] * w2[0]
+    ow[0] = w1[1] * w2[2] - w1[2] * w2[1]
+    ow[1] = w1[2] * w2[0] - w1[0] * w2[2]
+    ow[2] = w1[0] * w2[1] - w1[1] * w2[0]
+
+
+@kernel
+def _force_cross(v, w, fl, fa, ol, oa):
+    """The force cross product (v, w) x* (fl, fa) = (w x fl, w x fa + v x fl) into (ol, oa)
+    (3,) each."""
+    ol[0] = w[1] * fl[2] - w[2] * fl[1]
+    ol[1] = w[2] * fl[0] - w[0] * fl[2]
+    ol[2] = w[0] * fl[1] - w[1] * fl[0]
+    oa[0] = w[1] * fa[2] - w[2] * fa[1] + v[1] * fl[2] - v[2] * fl[1]
+    oa[1] = w[2] * fa[0] - w[0] * fa[2] + v[2] * fl[0] - v[0] * fl[2]
+    oa[2] = w[0] * fa[1] - w[1] * fa[0] + v[0] * fl[1] - v[1] * fl[0]
+
+
 # --- controller -------------------------------------------------------------------------------
 @kernel
 def euler_xyz_matrix(a, b, c):

@@ -120,6 +120,37 @@ def friction_derivative(qd: np.ndarray, scale: float | np.ndarray = 1.0) -> np.n
     return scale * FRICTION_P1 * FRICTION_P2 * e / (1.0 + e) ** 2
 
 
+#: Pinocchio joint types of a revolute joint about its frame's x, y or z axis, by axis index.
+_REVOLUTE_AXES = {"JointModelRX": 0, "JointModelRY": 1, "JointModelRZ": 2}
+
+
+def chain_parameters(model: pin.Model) -> np.ndarray | None:
+    """The rows of :func:`.kernels.chain_dynamics` (nv, ``kernels.CHAIN_WIDTH``) for a Pinocchio
+    model whose joints form a serial chain (joint i's parent is i - 1, the first's the base) of
+    revolute joints about an axis of their frame (RX, RY, RZ), one coordinate each: each
+    joint's axis, placement in its parent's frame, link inertia (mass, centre of mass and
+    rotational inertia about it, in the joint frame) and armature. None for any other model."""
+    n = model.njoints - 1
+    if n < 1 or model.nq != n or model.nv != n:
+        return None
+    rows = np.zeros((n, kernels.CHAIN_WIDTH))
+    armature = np.asarray(model.armature, dtype=float)
+    for i in range(1, n + 1):
+        axis = _REVOLUTE_AXES.get(model.joints[i].shortname())
+        if axis is None or model.parents[i] != i - 1 or model.idx_vs[i] != i - 1:
+            return None
+        placement, inertia = model.jointPlacements[i], model.inertias[i]
+        row = rows[i - 1]
+        row[kernels.CHAIN_AXIS] = axis
+        row[kernels.CHAIN_ROTATION:kernels.CHAIN_ROTATION + 9] = placement.rotation.ravel()
+        row[kernels.CHAIN_TRANSLATION:kernels.CHAIN_TRANSLATION + 3] = placement.translation
+        row[kernels.CHAIN_MASS] = inertia.mass
+        row[kernels.CHAIN_COM:kernels.CHAIN_COM + 3] = inertia.lever
+        row[kernels.CHAIN_INERTIA:kernels.CHAIN_INERTIA + 9] = inertia.inertia.ravel()
+        row[kernels.CHAIN_ARMATURE] = armature[i - 1]
+    return rows
+
+
 class RobotModel:
     """Pinocchio model of the 7-DoF Panda arm with the TCP ``panda_hand_tcp``.
 
@@ -150,15 +181,30 @@ class RobotModel:
 
             apply_to_pinocchio(calibration, self.model)
             self.friction_model = calibration.friction_model()
-        self.data = self.model.createData()
         self.tcp_id = self.model.getFrameId(TCP_FRAME)
+        self._zero = np.zeros(N_JOINTS)
+        # inverse_mass_times' outputs when the compiled chain dynamics compute them.
+        self._a = np.zeros(N_JOINTS)
+        self._Binv = np.zeros((N_JOINTS, N_JOINTS))
+        self._da_dq = np.zeros((N_JOINTS, N_JOINTS))
+        self.refresh_dynamics()
+        self.q_min = self.model.lowerPositionLimit.copy()
+        self.q_max = self.model.upperPositionLimit.copy()
+
+    def refresh_dynamics(self) -> None:
+        """Take up a change of ``self.model``'s dynamic parameters (link inertias, armature,
+        joint placements): rebuild ``data``, the gravity-free copy ``model_nograv`` (and its
+        data) and :attr:`chain`. Call it after mutating ``self.model``; until then
+        :meth:`inverse_mass_times` computes the old model's dynamics."""
+        self.data = self.model.createData()
         # A copy without gravity: ABA there is B^-1 tau, used by the EKF's Jacobian.
         self.model_nograv = self.model.copy()
         self.model_nograv.gravity = pin.Motion.Zero()
         self.data_nograv = self.model_nograv.createData()
-        self._zero = np.zeros(N_JOINTS)
-        self.q_min = self.model.lowerPositionLimit.copy()
-        self.q_max = self.model.upperPositionLimit.copy()
+        #: The joints' parameters for :func:`.kernels.chain_dynamics` (7, CHAIN_WIDTH), or
+        #: None when the model is not a chain of revolute joints about a frame axis (then
+        #: :meth:`inverse_mass_times` uses Pinocchio).
+        self.chain = chain_parameters(self.model)
 
     # --- dynamics -----------------------------------------------------------------------
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
@@ -192,11 +238,17 @@ class RobotModel:
         return friction_derivative(qd, self.friction_scale)
 
     def inverse_mass_times(self, q: np.ndarray, y: np.ndarray):
-        """``a = B(q)^-1 y``, ``B(q)^-1`` and ``d a / d q`` at fixed ``y`` (all via ABA).
+        """``a = B(q)^-1 y`` [rad/s^2], ``B(q)^-1`` and ``d a / d q`` at fixed ``y`` [Nm] (the
+        gravity-free ABA and its derivatives at qd = 0), for q (7,) [rad] and y (7,) float64.
 
-        Returns (a (7,), Binv (7, 7), da_dq (7, 7)): views into Pinocchio's data, valid until
-        the next call (copy them to keep them).
+        By the compiled :func:`.kernels.chain_dynamics` where :attr:`chain` qualifies (and B
+        is positive-definite), else by Pinocchio's ``computeABADerivatives``. Returns
+        (a (7,), Binv (7, 7), da_dq (7, 7)): arrays this model overwrites at the next call
+        (copy them to keep them).
         """
+        if self.chain is not None and kernels.chain_dynamics(q, y, self.chain, self._a,
+                                                             self._Binv, self._da_dq):
+            return self._a, self._Binv, self._da_dq
         da_dq, _, Minv = pin.computeABADerivatives(self.model_nograv, self.data_nograv, q,
                                                    self._zero, y)
         return self.data_nograv.ddq, Minv, da_dq
