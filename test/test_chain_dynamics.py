@@ -180,3 +180,35 @@ def test_a_non_finite_q_is_refused_and_left_to_pinocchio():
     ref = _pinocchio(model.model, q, np.ones(7))
     for g, r in zip(got, ref, strict=True):
         assert np.array_equal(g, r, equal_nan=True)
+
+
+def test_the_paper_ekf_on_the_compiled_dynamics_is_the_one_on_pinocchio():
+    """The filter's one-call step (kernels.paper_ekf_chain_step) against the same filter whose
+    model is left to Pinocchio (no chain parameters), over a pushed closed-loop run."""
+    from sensorless_impedance.core.conventions import DT, Q_READY
+    from sensorless_impedance.core.ekf import PaperEKF
+    from sensorless_impedance.core.params import make_config
+
+    c = make_config("controller")
+    gains = (c.kp, c.kd, c.ki)
+    compiled = PaperEKF(RobotModel(armature=c.armature), make_config("ekf"), gains, DT)
+    reference = RobotModel(armature=c.armature)
+    reference.chain = None
+    on_pinocchio = PaperEKF(reference, make_config("ekf"), gains, DT)
+    rng = np.random.default_rng(4)
+    t = np.arange(400) * DT
+    q = Q_READY + 0.1 * np.sin(2.0 * np.pi * np.outer(t, np.linspace(0.5, 1.5, 7)))
+    qd = np.gradient(q, DT, axis=0) + rng.normal(scale=1e-3, size=q.shape)
+    u = np.concatenate([qd + 0.02, q + 0.01, np.cumsum(q, axis=0) * DT], axis=1)
+    a = np.array([compiled.step(qd[k], q[k], u[k - 1]).copy() for k in range(len(t))])
+    b = np.array([on_pinocchio.step(qd[k], q[k], u[k - 1]).copy() for k in range(len(t))])
+    assert np.abs(a).max() > 1.0  # the offset reference is a torque the filter sees
+    assert np.abs(a - b).max() < 1e-9
+    assert np.abs(compiled.P - on_pinocchio.P).max() < 1e-9 * np.abs(on_pinocchio.P).max()
+    # Negative control: the filter whose link is heavier is not within the bound.
+    _heavier_link(reference, 4, 1.5)
+    reference.refresh_dynamics()
+    reference.chain = None
+    heavy = PaperEKF(reference, make_config("ekf"), gains, DT)
+    c_ = np.array([heavy.step(qd[k], q[k], u[k - 1]).copy() for k in range(len(t))])
+    assert np.abs(a - c_).max() > 1e-3

@@ -17,7 +17,9 @@ discretisation at the control period is semi-implicit Euler, as the plant integr
     int q+  = int q + dt q+
     tau_ext+ = tau_ext  (+ w)
 
-The analytic Jacobian F uses d(B^-1 y)/dq from Pinocchio's ABA derivatives.
+The analytic Jacobian F uses d(B^-1 y)/dq at rest
+(:meth:`.robot_model.RobotModel.inverse_mass_times`: the compiled chain dynamics of
+:func:`.kernels.chain_dynamics`, Pinocchio's ABA derivatives for another chain).
 ``int q`` is not observable from [qd, q] (an offset in it looks like a constant tau_ext of Ki
 times the offset): the filter starts it equal to the controller's (0 before the first sample
 plus dt q_0 at it, see :meth:`reset`) and the controller integrates the same way.
@@ -182,6 +184,11 @@ class PaperEKF(JointTorqueEKF):
         self.set_pid_gains(*pid_gains)
         super().__init__(model, config, dt)
         self.set_pid_model(pid_model)
+        # The filter's dynamics of the last step (a = B^-1 tau_ext, B^-1, da/dq), when the
+        # compiled step computes them (kernels.paper_ekf_chain_step).
+        self._a = np.zeros(N)
+        self._Binv = np.zeros((N, N))
+        self._da_dq = np.zeros((N, N))
 
     def set_pid_model(self, pid_model: RobotModel | None) -> None:
         """The controller's model, whose B(q) shapes its PID (None: the filter's own)."""
@@ -244,6 +251,15 @@ class PaperEKF(JointTorqueEKF):
         return a, False, Binv, Binv @ Bc, da_dq + Binv @ dBe_dq
 
     def _predict_update(self, qd, q, u):
+        chain = self.model.chain
+        if self.pid_model is None and chain is not None:
+            # The filter's dynamics compiled with the step (kernels.chain_dynamics): one call.
+            nis, ok, dynamics_ok = kernels.paper_ekf_chain_step(
+                self.x, self.P, u, self._gains, chain, self.dt, qd, q, self._q_diag,
+                self.torque_var, self._r_diag, self.F, self.x_prior, self.P_prior, self.K,
+                self.S, self.y, self._a, self._Binv, self._da_dq)
+            if dynamics_ok:
+                return nis, ok
         a, add_pid, Binv, BinvBc, da_dq = self._dynamics(self.x, u)
         return kernels.paper_ekf_step(self.x, self.P, u, self._gains, a, add_pid, Binv, BinvBc,
                                       da_dq, self.dt, qd, q, self._q_diag, self.torque_var,

@@ -357,6 +357,28 @@ def paper_ekf_step(x, P, u, gains, a, add_pid, Binv, BinvBc, da_dq, dt, qd, q, q
 
 
 @kernel
+def paper_ekf_chain_step(x, P, u, gains, chain, dt, qd, q, q_diag, torque_var, r_diag, F,
+                         x_prior, P_prior, K, S, y, a, Binv, da_dq):
+    """One sample of the paper's EKF whose controller's B is the filter's own, with the
+    filter's dynamics from :func:`chain_dynamics` (chain (7, CHAIN_WIDTH)): ``a = B^-1 tau_ext``,
+    Binv and da_dq at the state's q and tau_ext, written into ``a``, ``Binv``, ``da_dq``, then
+    :func:`paper_ekf_step` with the PID's acceleration added (``B^-1 Bc = I``). One call from
+    Python instead of two. Returns (nis, ok, dynamics_ok): dynamics_ok False (B(q) not
+    positive-definite, e.g. a non-finite state) leaves x, P and the step's other outputs
+    untouched (nis NaN, ok False)."""
+    qs = np.empty(N)
+    tau = np.empty(N)
+    for i in range(N):
+        qs[i] = x[N + i]
+        tau[i] = x[3 * N + i]
+    if not chain_dynamics(qs, tau, chain, a, Binv, da_dq):
+        return np.nan, False, False
+    nis, ok = paper_ekf_step(x, P, u, gains, a, True, Binv, np.eye(N), da_dq, dt, qd, q,
+                             q_diag, torque_var, r_diag, F, x_prior, P_prior, K, S, y)
+    return nis, ok, True
+
+
+@kernel
 def commanded_ekf_step(x, P, a, Binv, da_dq, da_dv, dfric, dt, qd, q, q_diag, torque_var,
                        r_diag, F, x_prior, P_prior, K, S, y):
     """One sample of the commanded-torque EKF (:class:`.ekf_commanded.CommandedTorqueEKF`): the
