@@ -412,8 +412,9 @@ def chain_dynamics(q, y, chain, a, Binv, da_dq):
     are not physical).
 
     q (n,) [rad], y (n,) [Nm], chain (n, :data:`CHAIN_WIDTH`) the joints' parameters (the
-    ``CHAIN_*`` columns), joint i's parent joint i - 1 (joint 0's the base). B includes the
-    armature on its diagonal, as Pinocchio's does.
+    ``CHAIN_*`` columns), joint i's parent joint i - 1 (joint 0's the base); a [rad/s^2],
+    Binv [1/(kg m^2)], da_dq [1/s^2]. B includes the armature on its diagonal, as Pinocchio's
+    does.
 
     Everything is computed in the base frame, spatial vectors at its origin: joint i's motion
     subspace ``S_i = (p_i x z_i, z_i)`` (linear; angular) for its axis z_i through its origin
@@ -427,14 +428,13 @@ def chain_dynamics(q, y, chain, a, Binv, da_dq):
         d (B a)_i / d q_j = -(Ic_i S_i) . w_j                  for j <= i,
                           =  S_i . (S_j x* F_j - Ic_j w_j)      for j > i,
 
-    and ``da/dq = -B^-1 d(B a)/dq``: a few thousand flops for 7 joints. It exists because
-    Pinocchio's ABA derivatives, through its Python binding, cost several times as much per
-    call in the paper EKF's per-sample prediction (:class:`.ekf.PaperEKF`, the replay's hot
-    path).
+    and ``da/dq = -B^-1 d(B a)/dq``: a few thousand flops for 7 joints. It exists for the
+    paper EKF's per-sample prediction (:class:`.ekf.PaperEKF`, the replay's hot path), where
+    Pinocchio's ABA derivatives cost more per call, through its Python binding, than this
+    arithmetic, and where the filter's step compiled with it (:func:`paper_ekf_chain_step`) is
+    one call from Python.
     """
     n = q.shape[0]
-    # Forward kinematics (world rotation R, origin p, axis z) and the links' inertias about
-    # the base origin: mass, first moment h = m c [kg m], rotational inertia Io [kg m^2].
     # A few allocations, sliced (each allocation costs about as much as a joint's arithmetic).
     vec = np.empty((12, n, 3))
     sv, sw = vec[0], vec[1]  # S_i: linear part p_i x z_i, angular part z_i
@@ -457,6 +457,9 @@ def chain_dynamics(q, y, chain, a, Binv, da_dq):
     R, Rp, Rj, Rq, T = rot[0], rot[1], rot[2], rot[3], rot[4]
     for r in range(3):
         R[r, r] = 1.0
+    # Forward kinematics (base-frame rotation R, origin p, axis z of each joint) and the links'
+    # inertias about the base origin: mass, first moment h = m c [kg m], rotational inertia Io
+    # [kg m^2].
     for i in range(n):
         row = chain[i]
         ax = int(row[CHAIN_AXIS])
