@@ -351,6 +351,16 @@ def paper_ekf_step(x, P, u, gains, a, add_pid, Binv, BinvBc, da_dq, dt, qd, q, q
         e = pid_acceleration(x, u, gains)
         for i in range(N):
             acc[i] = e[i] + a[i]
+    return _paper_ekf_predict_update(x, P, acc, Binv, BinvBc, da_dq, gains, dt, qd, q, q_diag,
+                                     torque_var, r_diag, F, x_prior, P_prior, K, S, y)
+
+
+@kernel
+def _paper_ekf_predict_update(x, P, acc, Binv, BinvBc, da_dq, gains, dt, qd, q, q_diag,
+                              torque_var, r_diag, F, x_prior, P_prior, K, S, y):
+    """The prediction with the acceleration ``acc = qdd`` (7,) (:func:`ekf_transition`,
+    :func:`chain_covariance_predict`) and the update (:func:`joseph_update`) of
+    :func:`paper_ekf_step` and :func:`paper_ekf_chain_step` (the arguments as there)."""
     x_prior[:] = ekf_transition(x, acc, Binv, BinvBc, da_dq, gains, dt, F)
     chain_covariance_predict(F, P, q_diag, torque_var, dt, P_prior)
     return joseph_update(x_prior, P_prior, qd, q, r_diag, x, P, K, S, y)
@@ -362,8 +372,8 @@ def paper_ekf_chain_step(x, P, u, gains, chain, dt, qd, q, q_diag, torque_var, r
     """One sample of the paper's EKF whose controller's B is the filter's own, with the
     filter's dynamics from :func:`chain_dynamics` (chain (7, CHAIN_WIDTH)): ``a = B^-1 tau_ext``,
     Binv and da_dq at the state's q and tau_ext, written into ``a``, ``Binv``, ``da_dq``, then
-    :func:`paper_ekf_step` with the PID's acceleration added (``B^-1 Bc = I``). One call from
-    Python instead of two. Returns (nis, ok, dynamics_ok): dynamics_ok False (B(q) not
+    the sample of :func:`paper_ekf_step` with the PID's acceleration added (``B^-1 Bc = I``),
+    the other arguments as there. One call from Python instead of two. Returns (nis, ok, dynamics_ok): dynamics_ok False (B(q) not
     positive-definite, e.g. a non-finite state) leaves x, P and the step's other outputs
     untouched (nis NaN, ok False)."""
     qs = np.empty(N)
@@ -373,8 +383,12 @@ def paper_ekf_chain_step(x, P, u, gains, chain, dt, qd, q, q_diag, torque_var, r
         tau[i] = x[3 * N + i]
     if not chain_dynamics(qs, tau, chain, a, Binv, da_dq):
         return np.nan, False, False
-    nis, ok = paper_ekf_step(x, P, u, gains, a, True, Binv, np.eye(N), da_dq, dt, qd, q,
-                             q_diag, torque_var, r_diag, F, x_prior, P_prior, K, S, y)
+    acc = pid_acceleration(x, u, gains)
+    for i in range(N):
+        acc[i] += a[i]
+    nis, ok = _paper_ekf_predict_update(x, P, acc, Binv, np.eye(N), da_dq, gains, dt, qd, q,
+                                        q_diag, torque_var, r_diag, F, x_prior, P_prior, K, S,
+                                        y)
     return nis, ok, True
 
 
