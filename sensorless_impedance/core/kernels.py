@@ -373,9 +373,9 @@ def paper_ekf_chain_step(x, P, u, gains, chain, dt, qd, q, q_diag, torque_var, r
     filter's dynamics from :func:`chain_dynamics` (chain (7, CHAIN_WIDTH)): ``a = B^-1 tau_ext``,
     Binv and da_dq at the state's q and tau_ext, written into ``a``, ``Binv``, ``da_dq``, then
     the sample of :func:`paper_ekf_step` with the PID's acceleration added (``B^-1 Bc = I``),
-    the other arguments as there. One call from Python instead of two. Returns (nis, ok, dynamics_ok): dynamics_ok False (B(q) not
-    positive-definite, e.g. a non-finite state) leaves x, P and the step's other outputs
-    untouched (nis NaN, ok False)."""
+    the other arguments as there. One call from Python instead of two. Returns (nis, ok,
+    dynamics_ok): dynamics_ok False (B(q) not positive-definite, e.g. a non-finite state)
+    leaves x, P and the step's other outputs untouched (nis NaN, ok False)."""
     qs = np.empty(N)
     tau = np.empty(N)
     for i in range(N):
