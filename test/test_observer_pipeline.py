@@ -7,7 +7,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sensorless_impedance.core.controller import wrench_from_joint_torques
+from sensorless_impedance.core.controller import (
+    wrench_from_joint_torques,
+    wrenches_from_joint_torques,
+)
 from sensorless_impedance.core.conventions import DT, JOINT_NAMES, OBSERVER_PREFIX, Q_READY
 from sensorless_impedance.core.ekf import PaperEKF
 from sensorless_impedance.core.ekf_commanded import CommandedTorqueEKF
@@ -89,6 +92,22 @@ def test_each_registry_entry_matches_its_bare_filter_bit_for_bit(run, name):
     assert np.abs(est.tau_ext).max() > 1.0  # it sees the push
     assert not pipeline.faults and pipeline.samples == N_SAMPLES
     assert OBSERVERS[name].prefix == OBSERVER_PREFIX[name]
+
+
+def test_the_wrenches_of_a_recording_in_one_call_are_those_of_one_sample_at_a_time(rng):
+    """ObserverPipeline.run's wrenches (one compiled call) against the per-sample function of
+    the node's step, bit for bit, at configurations across the joint range and one near a
+    singularity (the elbow stretched)."""
+    model = RobotModel()
+    q = rng.uniform(model.q_min, model.q_max, size=(40, 7))
+    q[0] = np.array(Q_READY)
+    q[1, 3] = -0.07  # panda_joint4 near its upper limit: the arm nearly stretched
+    Js = np.stack([model.jacobian(qk) for qk in q])
+    tau = rng.normal(0.0, 3.0, size=(40, 7))
+    bulk = wrenches_from_joint_torques(Js, tau)
+    one = np.stack([wrench_from_joint_torques(J, t) for J, t in zip(Js, tau, strict=True)])
+    assert np.array_equal(bulk, one)
+    assert np.all(np.isfinite(bulk)) and np.abs(bulk).max() > 1.0
 
 
 def test_the_paper_ekf_is_fed_the_reference_of_the_previous_sample(run):

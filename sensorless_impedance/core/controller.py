@@ -37,6 +37,20 @@ def wrench_from_joint_torques(J: np.ndarray, tau: np.ndarray, damping: float = 1
     return out
 
 
+def wrenches_from_joint_torques(Js: np.ndarray, tau: np.ndarray, damping: float = 1e-6,
+                                out: np.ndarray | None = None) -> np.ndarray:
+    """:func:`wrench_from_joint_torques` of every row (the same numbers): Js (N, 6, 7), tau (N, 7)
+    [Nm] -> h (N, 6) [N, Nm], in one compiled call; into ``out`` if given."""
+    Js = np.ascontiguousarray(Js, dtype=float)
+    tau = np.ascontiguousarray(tau, dtype=float)
+    out = np.empty(Js.shape[:2]) if out is None else out
+    ok = np.empty(len(Js), dtype=bool)
+    kernels.damped_wrenches(Js, tau, damping * damping, out, ok)
+    for k in np.flatnonzero(~ok):
+        out[k] = jacobian_transpose_pinv(Js[k], damping) @ tau[k]
+    return out
+
+
 def wrench_conditioning(J: np.ndarray, sigma_threshold: float) -> np.ndarray:
     """C (6, 6) = U diag(min(1, (s_i / sigma_threshold)^2)) U^T for J = U diag(s) V^T (6, 7).
 

@@ -148,6 +148,9 @@ def warm_cache(steps: int = 20) -> list[str]:
         pipeline = ObserverPipeline(make_observer(name, make_config(entry.group), DT))
         for _ in range(3):
             pipeline.step(q0, z, z, np.concatenate((z, q0, z)))
+        ObserverPipeline(make_observer(name, make_config(entry.group), DT)).run(  # a replay's
+            np.stack((q0, q0)), np.stack((z, z)), np.stack((z, z)),
+            np.stack((np.concatenate((z, q0, z)),) * 2))
     for mode in ("lockstep", "realtime"):
         SimLoop.for_scenario(None, make_config("plant"), mode).warm_up()
     # called from Python only off the warm-up's path (the stability check of a gain change,

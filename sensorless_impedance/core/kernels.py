@@ -988,6 +988,15 @@ def damped_wrench(J, tau, damping2, out):
 
 
 @kernel
+def damped_wrenches(Js, tau, damping2, out, ok):
+    """:func:`damped_wrench` of every row: ``out[k]`` (N, m) from ``Js[k]`` (N, m, n) and ``tau[k]``
+    (N, n), ``ok[k]`` (N,) bool whether it succeeded (``out[k]`` undefined where not). The same
+    arithmetic as one call per row, in one call."""
+    for k in range(Js.shape[0]):
+        ok[k] = damped_wrench(Js[k], tau[k], damping2, out[k])
+
+
+@kernel
 def singular_values_above(J, s0, buf):
     """Whether every singular value of J (m, n), m <= n, is above s0: J J^T - s0^2 I is
     positive-definite (a Cholesky factorisation into ``buf`` (m, m) succeeds: far cheaper than an

@@ -26,7 +26,7 @@ import itertools
 
 import numpy as np
 
-from .controller import wrench_from_joint_torques
+from .controller import wrench_from_joint_torques, wrenches_from_joint_torques
 from .faults import FaultCounter
 from .observers import REFERENCE, Observer
 from .robot_model import RobotModel
@@ -187,7 +187,7 @@ class ObserverPipeline:
         """
         n = len(q)
         tau = np.empty((n, 7))
-        out = np.empty((n, 6)) if wrench else None
+        Js = np.empty((n, 6, 7)) if wrench else None  # the wrenches in one call after the loop
         obs, health, faults = self.observer, self.health, self.faults
         rows = reference if self._takes_reference else effort
         if rows is None:
@@ -206,8 +206,9 @@ class ObserverPipeline:
                     faults.count(health.kind, reason)
                     te = obs.current(qk, qdk)
             tau[k] = te
-            if out is not None:
-                wrench_from_joint_torques(jacobian(qk), te, out=out[k])
+            if Js is not None:
+                Js[k] = jacobian(qk)
+        out = None if Js is None else wrenches_from_joint_torques(Js, tau)
         self.samples += n
         if n:
             est = self.estimate
