@@ -16,6 +16,14 @@ handlers installed. This module imports nothing of the package's core but :mod:`
 
 ``--help`` and ``-h`` skip the early start (nothing to discover); a ``--ros-args`` that rclpy
 refuses is left to the node's ``main``, which names it and exits with code 2.
+
+When the node's ``main`` returns (its ordered stop done: :func:`.runtime.stop_nodes`, the
+context shut down), the process ends at once with its exit code (:func:`end_process`), without
+the interpreter's finalization. That finalization would only delete what is left of the
+middleware, this process's DDS participant, by garbage collection, and a Fast DDS teardown while
+every peer of the graph tears down at the same moment (one Ctrl-C on a graph) now and then does
+not return. The graph has already seen the nodes and their publishers and subscriptions go (each
+destroyed in the ordered stop); the peers drop the participant itself at the end of its lease.
 """
 
 from __future__ import annotations
@@ -206,12 +214,26 @@ def _entry(module: str) -> Callable[[], int]:
         except KeyboardInterrupt:  # a signal while importing: stop at once, as while building
             _stop_now()
             return 0
-        return node_main(argv)
+        end_process(node_main(argv))
 
     main.__name__ = module.rsplit(".", 1)[1]
     main.__doc__ = f"The ``{main.__name__}`` executable: :func:`early_start`, then " \
-                   f"``{module}.main``."
+                   f"``{module}.main``, then :func:`end_process` with its exit code."
     return main
+
+
+def end_process(code: int) -> None:
+    """End the process with exit ``code`` now: Python's and C's output streams flushed, no
+    interpreter finalization (see the module docstring)."""
+    import ctypes
+
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed or broken stream: nothing more to write
+            pass
+    ctypes.CDLL(None).fflush(None)  # rcutils' log lines (stderr, or a buffered stream)
+    os._exit(int(code))
 
 
 def _stop_now() -> None:
