@@ -121,25 +121,42 @@ def cholesky_solve(A, B):
     if not cholesky_into(A, L):
         return np.empty_like(B), False
     X = B.copy()
-    m = B.shape[1]
-    # Row operations, contiguous along the right-hand sides.
-    for i in range(n):  # L W = B
+    forward_substitute(L, X)  # L W = B
+    back_substitute(L, X)  # L^T X = W
+    return X, True
+
+
+@kernel
+def forward_substitute(L, X):
+    """X (n, m) replaced by L^-1 X for lower-triangular L (n, n), in place: row operations,
+    contiguous along the right-hand sides."""
+    n, m = X.shape
+    for i in range(n):
+        Xi = X[i]
         for k in range(i):
             lik = L[i, k]
+            Xk = X[k]
             for c in range(m):
-                X[i, c] -= lik * X[k, c]
+                Xi[c] -= lik * Xk[c]
         inv = 1.0 / L[i, i]
         for c in range(m):
-            X[i, c] *= inv
-    for i in range(n - 1, -1, -1):  # L^T X = W
+            Xi[c] *= inv
+
+
+@kernel
+def back_substitute(L, X):
+    """X (n, m) replaced by L^-T X for lower-triangular L (n, n), in place (row operations)."""
+    n, m = X.shape
+    for i in range(n - 1, -1, -1):
+        Xi = X[i]
         for k in range(i + 1, n):
             lki = L[k, i]
+            Xk = X[k]
             for c in range(m):
-                X[i, c] -= lki * X[k, c]
+                Xi[c] -= lki * Xk[c]
         inv = 1.0 / L[i, i]
         for c in range(m):
-            X[i, c] *= inv
-    return X, True
+            Xi[c] *= inv
 
 
 @kernel
@@ -266,29 +283,11 @@ def joseph_update(x, P, qd, q, r_diag, x_out, P_out, K, S, y):
             Wi[c] = Pi[c]
         yl[i] = (qd[i] if i < N else q[i - N]) - x[i]
         Wi[nx] = yl[i]
-    for i in range(nz):  # L U = [HP | y]
-        Wi = W[i]
-        for k in range(i):
-            lik = L[i, k]
-            Wk = W[k]
-            for c in range(m):
-                Wi[c] -= lik * Wk[c]
-        inv = 1.0 / L[i, i]
-        for c in range(m):
-            Wi[c] *= inv
+    forward_substitute(L, W)  # L U = [HP | y]
     nis = 0.0
     for i in range(nz):
         nis += W[i, nx] * W[i, nx]
-    for i in range(nz - 1, -1, -1):  # L^T W = U
-        Wi = W[i]
-        for k in range(i + 1, nz):
-            lki = L[k, i]
-            Wk = W[k]
-            for c in range(m):
-                Wi[c] -= lki * Wk[c]
-        inv = 1.0 / L[i, i]
-        for c in range(m):
-            Wi[c] *= inv
+    back_substitute(L, W)  # L^T W = U
     for r in range(nx):  # x+ = x + K y
         x_out[r] = x[r]
     for i in range(nz):
