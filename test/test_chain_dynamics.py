@@ -212,3 +212,151 @@ def test_the_paper_ekf_on_the_compiled_dynamics_is_the_one_on_pinocchio():
     heavy = PaperEKF(reference, make_config("ekf"), gains, DT)
     c_ = np.array([heavy.step(qd[k], q[k], u[k - 1]).copy() for k in range(len(t))])
     assert np.abs(a - c_).max() > 1e-3
+
+
+# --- in motion, under gravity: the commanded-torque EKF's dynamics and the momentum terms ------
+def _moving(model: RobotModel, seed: int):
+    """Configurations within the limits, velocities up to the Panda's 2.6 rad/s and torques."""
+    rng = np.random.default_rng(seed)
+    for _ in range(N_CONFIGURATIONS):
+        yield (rng.uniform(model.q_min, model.q_max), rng.uniform(-2.6, 2.6, 7),
+               rng.normal(scale=20.0, size=7))
+
+
+def _aba(model: RobotModel, q, qd, tau):
+    """(a, Binv, da_dq, da_dv) of the chain kernel (new arrays); asserts it accepted q."""
+    out = np.empty(7), np.empty((7, 7)), np.empty((7, 7)), np.empty((7, 7))
+    assert kernels.chain_aba_derivatives(q, qd, tau, model.chain, model.gravity_vector, *out)
+    return out
+
+
+@pytest.mark.parametrize("which", MODELS)
+def test_the_moving_chain_kernel_is_pinocchios_aba_derivatives(which):
+    model = MODELS[which]()
+    data = model.model.createData()
+    worst = np.zeros(4)
+    for q, qd, tau in _moving(model, 6):
+        da_dq, da_dv, Minv = pin.computeABADerivatives(model.model, data, q, qd, tau)
+        Minv = np.triu(Minv) + np.triu(Minv, 1).T  # Pinocchio fills the upper triangle
+        ref = (data.ddq, Minv, da_dq, da_dv)
+        got = _aba(model, q, qd, tau)
+        worst = np.maximum(worst, [_relative_error(g, r) for g, r in zip(got, ref, strict=True)])
+    assert worst.max() < REL_TOL, dict(zip(("a", "Binv", "da_dq", "da_dv"), worst, strict=True))
+
+
+def test_the_moving_kernels_derivatives_are_the_central_differences_of_its_a():
+    model = MODELS["calibrated"]()
+    step = 1e-6  # [rad], [rad/s]
+    for q, qd, tau in list(_moving(model, 7))[:10]:
+        _, _, da_dq, da_dv = _aba(model, q, qd, tau)
+        for analytic, moved in ((da_dq, lambda d: (q + d, qd)), (da_dv, lambda d: (q, qd + d))):
+            fd = np.empty((7, 7))
+            for j in range(7):
+                d = np.zeros(7)
+                d[j] = step
+                fd[:, j] = (_aba(model, *moved(d), tau)[0] - _aba(model, *moved(-d), tau)[0]) \
+                    / (2.0 * step)
+            assert _relative_error(analytic, fd) < 1e-6
+
+
+def test_at_rest_without_gravity_the_moving_kernel_is_the_resting_one():
+    model = MODELS["armature"]()
+    resting = [np.empty(7), np.empty((7, 7)), np.empty((7, 7))]
+    moving = [np.empty(7), np.empty((7, 7)), np.empty((7, 7)), np.empty((7, 7))]
+    for q, _, tau in list(_moving(model, 8))[:10]:
+        assert kernels.chain_dynamics(q, tau, model.chain, *resting)
+        assert kernels.chain_aba_derivatives(q, np.zeros(7), tau, model.chain, np.zeros(3),
+                                             *moving)
+        for r, m in zip(resting, moving[:3], strict=True):
+            assert _relative_error(m, r) < REL_TOL
+        # ...and gravity is what makes them differ (the kernel reads the vector it is given).
+        assert kernels.chain_aba_derivatives(q, np.zeros(7), tau, model.chain,
+                                             model.gravity_vector, *moving)
+        assert _relative_error(moving[0], resting[0]) > 1e-3
+
+
+def test_a_non_finite_state_is_refused_by_the_moving_kernel():
+    model = RobotModel()
+    q = (model.q_min + model.q_max) / 2.0
+    q[4] = np.inf
+    out = np.empty(7), np.empty((7, 7)), np.empty((7, 7)), np.empty((7, 7))
+    assert not kernels.chain_aba_derivatives(q, np.zeros(7), np.ones(7), model.chain,
+                                             model.gravity_vector, *out)
+
+
+@pytest.mark.parametrize("which", MODELS)
+def test_the_momentum_kernel_is_pinocchios_b_qd_and_c_transpose_qd_minus_g(which):
+    model = MODELS[which]()
+    p, beta = np.empty(7), np.empty(7)
+    worst = np.zeros(2)
+    for q, qd, _ in _moving(model, 9):
+        kernels.chain_momentum(q, qd, model.chain, model.gravity_vector, p, beta)
+        ref_p = model.mass_matrix(q) @ qd
+        ref_beta = model.coriolis_matrix(q, qd).T @ qd - model.gravity(q)
+        worst = np.maximum(worst, [_relative_error(p, ref_p), _relative_error(beta, ref_beta)])
+    assert worst.max() < REL_TOL, dict(zip(("p", "beta"), worst, strict=True))
+
+
+def test_the_momentum_kernels_terms_are_the_rate_of_the_momentum():
+    """dp/dt = tau + C^T qd - g along the motion under tau (B qdd + C qd + g = tau): the
+    momentum observer's equation, checked by differentiating the kernel's own p along a
+    trajectory of the moving kernel's accelerations (no C from anywhere else)."""
+    model = MODELS["calibrated"]()
+    h = 1e-6  # [s]
+    p_plus, p_minus, p0, beta = (np.empty(7) for _ in range(4))
+    for q, qd, tau in list(_moving(model, 10))[:10]:
+        a = _aba(model, q, qd, tau)[0]
+        kernels.chain_momentum(q, qd, model.chain, model.gravity_vector, p0, beta)
+        kernels.chain_momentum(q + h * qd, qd + h * a, model.chain, model.gravity_vector,
+                               p_plus, np.empty(7))
+        kernels.chain_momentum(q - h * qd, qd - h * a, model.chain, model.gravity_vector,
+                               p_minus, np.empty(7))
+        rate = (p_plus - p_minus) / (2.0 * h)
+        assert _relative_error(tau + beta, rate) < 1e-6
+
+
+def test_momentum_terms_on_the_kernel_are_those_on_pinocchio():
+    from sensorless_impedance.core.momentum_observer import momentum_terms
+
+    for which in ("nominal", "calibrated"):  # the Gaz friction, and a calibration's
+        model = MODELS[which]()
+        reference = MODELS[which]()
+        reference.chain = None
+        for q, qd, _ in list(_moving(model, 11))[:10]:
+            for got, ref in zip(momentum_terms(model, q, qd), momentum_terms(reference, q, qd),
+                                strict=True):
+                assert _relative_error(got, ref) < REL_TOL
+
+
+@pytest.mark.parametrize("which", ("armature", "calibrated"))
+def test_the_commanded_ekf_on_the_compiled_dynamics_is_the_one_on_pinocchio(which):
+    """The commanded-torque EKF's one-call step (kernels.commanded_ekf_chain_step, with the
+    nominal friction compiled in or a calibration's computed first) against the same filter
+    whose model is left to Pinocchio, over a moving run with a torque the filter must see."""
+    from sensorless_impedance.core.conventions import DT, Q_READY
+    from sensorless_impedance.core.ekf_commanded import CommandedTorqueEKF
+    from sensorless_impedance.core.params import make_config
+
+    config = make_config("ekf_commanded")
+    model = MODELS[which]()
+    compiled = CommandedTorqueEKF(model, config, DT)
+    reference = MODELS[which]()
+    reference.chain = None
+    on_pinocchio = CommandedTorqueEKF(reference, config, DT)
+    rng = np.random.default_rng(12)
+    t = np.arange(400) * DT
+    q = Q_READY + 0.2 * np.sin(2.0 * np.pi * np.outer(t, np.linspace(0.5, 1.5, 7)))
+    qd = np.gradient(q, DT, axis=0) + rng.normal(scale=1e-3, size=q.shape)
+    u = np.array([model.gravity(qk) + 2.0 for qk in q])  # 2 Nm more than gravity on each joint
+    a = np.array([compiled.step(qd[k], q[k], u[k]).copy() for k in range(len(t))])
+    b = np.array([on_pinocchio.step(qd[k], q[k], u[k]).copy() for k in range(len(t))])
+    assert np.abs(a).max() > 1.0
+    assert np.abs(a - b).max() < 1e-9
+    assert np.abs(compiled.P - on_pinocchio.P).max() < 1e-9 * np.abs(on_pinocchio.P).max()
+    # Negative control: the filter whose link is heavier is not within the bound.
+    _heavier_link(reference, 4, 1.5)
+    reference.refresh_dynamics()
+    reference.chain = None
+    heavy = CommandedTorqueEKF(reference, config, DT)
+    c_ = np.array([heavy.step(qd[k], q[k], u[k]).copy() for k in range(len(t))])
+    assert np.abs(a - c_).max() > 1e-3

@@ -17,8 +17,11 @@ discretised at the control period by semi-implicit Euler, as the plant integrate
     q+       = q + dt qd+
     tau_ext+ = tau_ext  (+ w, a random walk)
 
-Analytic Jacobian ``F = df/dx`` from Pinocchio's ABA derivatives on the full model (with C and
-g): ``da/dq``, ``da/dqd`` and ``da/dtau = B^-1``, and the friction term ``-B^-1 diag(tau_f')``.
+Analytic Jacobian ``F = df/dx`` from the ABA derivatives on the full model (with C and g):
+``da/dq``, ``da/dqd`` and ``da/dtau = B^-1``, and the friction term ``-B^-1 diag(tau_f')``. For
+a chain of revolute joints (the Panda's model, calibrated or not) the sample is one compiled
+call, its dynamics from :func:`.kernels.chain_aba_derivatives`; for any other model they come
+from Pinocchio's ``computeABADerivatives``.
 The process noise is that of :class:`.ekf.PaperEKF`: a diagonal Q per block plus a torque
 variance entering through ``G = df/dtau_ext`` (``dt B^-1`` on qd); the update is Joseph-form.
 
@@ -64,6 +67,12 @@ class CommandedTorqueEKF(JointTorqueEKF):
         self._pin_data = model.model.createData()
         self._tau = np.zeros(N)
         self._dfric = np.zeros(N)
+        # The dynamics of the last step when the compiled step computes them
+        # (kernels.commanded_ekf_chain_step): a, B^-1, da/dq, da/dqd.
+        self._a = np.zeros(N)
+        self._Binv = np.zeros((N, N))
+        self._da_dq = np.zeros((N, N))
+        self._da_dv = np.zeros((N, N))
         super().__init__(model, config, dt)
 
     def _process_noise_blocks(self, config: EkfCommandedConfig) -> list[np.ndarray]:
@@ -100,6 +109,21 @@ class CommandedTorqueEKF(JointTorqueEKF):
 
     def _predict_update(self, qd, q, u):
         x = self.x
+        m = self.model
+        if m.chain is not None:
+            # The dynamics (kernels.chain_aba_derivatives) and the nominal friction compiled
+            # with the step: one call (a calibration's friction computed here first).
+            gaz = m.friction_model is None
+            if not gaz:
+                self._applied(x, u)
+            nis, ok, dynamics_ok = kernels.commanded_ekf_chain_step(
+                x, self.P, u, m.chain, m.gravity_vector, gaz, FRICTION_P1, FRICTION_P2,
+                FRICTION_P3, FRICTION_OFFSET, m.friction_scale, self.dt, qd, q, self._q_diag,
+                self.torque_var, self._r_diag, self.F, self.x_prior, self.P_prior, self.K,
+                self.S, self.y, self._tau, self._dfric, self._a, self._Binv, self._da_dq,
+                self._da_dv)
+            if dynamics_ok:
+                return nis, ok
         tau, dfric = self._applied(x, u)
         da_dq, da_dv, Binv = pin.computeABADerivatives(self._pin_model, self._pin_data,
                                                        x[N:2 * N], x[:N], tau)

@@ -167,9 +167,11 @@ def warm_cache(steps: int = 20) -> list[str]:
         if kf is not None:
             kf.reset(z, q0)
             kf.transition(kf.x, np.concatenate((z, q0, z)) if kf.NX == 28 else z)
-    # the paper EKF's step on dynamics from Pinocchio (a controller's model other than the
-    # filter's, a chain kernels.chain_dynamics does not cover): paper_ekf_step from Python
+    # the EKFs' steps on dynamics from Pinocchio (a controller's model other than the
+    # filter's, a chain the chain kernels do not cover): paper_ekf_step and
+    # commanded_ekf_step from Python
     from .ekf import PaperEKF
+    from .ekf_commanded import CommandedTorqueEKF
 
     pinocchio_model = RobotModel(armature=controller.armature)
     pinocchio_model.chain = None
@@ -177,6 +179,9 @@ def warm_cache(steps: int = 20) -> list[str]:
                                                         controller.ki), DT)
     kf.reset(z, q0)
     kf.step(z, q0, np.concatenate((z, q0, DT * q0)))
+    kf = CommandedTorqueEKF(pinocchio_model, make_config("ekf_commanded"), DT)
+    kf.reset(z, q0)
+    kf.step(z, q0, z)
     return uncached()
 
 

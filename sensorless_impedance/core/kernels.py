@@ -403,6 +403,34 @@ def commanded_ekf_step(x, P, a, Binv, da_dq, da_dv, dfric, dt, qd, q, q_diag, to
     return joseph_update(x_prior, P_prior, qd, q, r_diag, x, P, K, S, y)
 
 
+
+@kernel
+def commanded_ekf_chain_step(x, P, u, chain, gravity, gaz, p1, p2, p3, offset, scale, dt, qd,
+                             q, q_diag, torque_var, r_diag, F, x_prior, P_prior, K, S, y, tau,
+                             dfric, a, Binv, da_dq, da_dv):
+    """One sample of the commanded-torque EKF whose model is a revolute chain: with ``gaz``
+    True the applied torque and friction derivative of the nominal Gaz friction
+    (:func:`gaz_applied_torque`, p1, p2, p3, offset, scale as there) into tau, dfric (7,),
+    with ``gaz`` False tau, dfric as the caller computed them (``u - tau_f(qd) + tau_ext`` and
+    ``d tau_f / d qd`` of another friction model); the dynamics of
+    :func:`chain_aba_derivatives` (chain, gravity as there) at the state's q, qd and tau into
+    a, Binv, da_dq, da_dv; then the sample of :func:`commanded_ekf_step` (the other arguments
+    as there). One call from Python. Returns (nis, ok, dynamics_ok): dynamics_ok False (B(q)
+    not positive-definite, e.g. a non-finite state) leaves x, P and the step's other outputs
+    untouched (nis NaN, ok False)."""
+    if gaz:
+        gaz_applied_torque(x, u, p1, p2, p3, offset, scale, tau, dfric)
+    state = np.empty((2, N))
+    qds, qs = state[0], state[1]
+    for i in range(N):
+        qds[i] = x[i]
+        qs[i] = x[N + i]
+    if not chain_aba_derivatives(qs, qds, tau, chain, gravity, a, Binv, da_dq, da_dv):
+        return np.nan, False, False
+    nis, ok = commanded_ekf_step(x, P, a, Binv, da_dq, da_dv, dfric, dt, qd, q, q_diag,
+                                 torque_var, r_diag, F, x_prior, P_prior, K, S, y)
+    return nis, ok, True
+
 # --- rigid-body dynamics of a revolute chain ----------------------------------------------------
 #: Columns of one joint's row in the chain parameters of :func:`chain_dynamics` (built by
 #: :meth:`.robot_model.RobotModel.refresh_dynamics` from the Pinocchio model): the joint's axis
@@ -448,31 +476,94 @@ def chain_dynamics(q, y, chain, a, Binv, da_dq):
     one call from Python.
     """
     n = q.shape[0]
-    # A few allocations, sliced (each allocation costs about as much as a joint's arithmetic).
-    vec = np.empty((12, n, 3))
-    sv, sw = vec[0], vec[1]  # S_i: linear part p_i x z_i, angular part z_i
-    h, hc = vec[2], vec[3]
-    fl, fa = vec[4], vec[5]
-    wv, ww = vec[6], vec[7]
-    Av, Aw = vec[8], vec[9]
-    phl, pha = vec[10], vec[11]
+    ok, sv, sw, mass, h, Io, mc, hc, Ioc, fl, fa = _chain_bodies(q, chain, Binv)
+    if not ok:
+        return False
+    for i in range(n):
+        s = 0.0
+        for k in range(n):
+            s += Binv[i, k] * y[k]
+        a[i] = s
+    # A_{j-1} (prefix sums of S_l a_l) and w_j = S_j x A_{j-1}; the links' forces I_k A_k,
+    # their suffix sums F_j, and phi_j = S_j x* F_j - Ic_j w_j.
+    vec = np.empty((6, n, 3))
+    wv, ww, Av, Aw, phl, pha = vec[0], vec[1], vec[2], vec[3], vec[4], vec[5]
     Fs = np.zeros((2, n + 1, 3))  # row n: no links beyond the tip
     Fl, Fa = Fs[0], Fs[1]
+    small = np.zeros((4, 3))
+    gl, ga, av, aw = small[0], small[1], small[2], small[3]
+    dtau = np.empty((n, n))
+    for j in range(n):
+        _motion_cross(sv[j], sw[j], av, aw, wv[j], ww[j])
+        for r in range(3):
+            av[r] += sv[j, r] * a[j]
+            aw[r] += sw[j, r] * a[j]
+            Av[j, r] = av[r]
+            Aw[j, r] = aw[r]
+    for k in range(n - 1, -1, -1):
+        _inertia_times(mass[k], h[k], Io[k], Av[k], Aw[k], gl, ga)
+        for r in range(3):
+            Fl[k, r] = gl[r] + Fl[k + 1, r]
+            Fa[k, r] = ga[r] + Fa[k + 1, r]
+    for j in range(n):
+        _inertia_times(mc[j], hc[j], Ioc[j], wv[j], ww[j], gl, ga)
+        _force_cross(sv[j], sw[j], Fl[j], Fa[j], phl[j], pha[j])
+        for r in range(3):
+            phl[j, r] -= gl[r]
+            pha[j, r] -= ga[r]
+    for i in range(n):
+        for j in range(n):
+            s = 0.0
+            if j <= i:
+                for r in range(3):
+                    s -= fl[i, r] * wv[j, r] + fa[i, r] * ww[j, r]
+            else:
+                for r in range(3):
+                    s += sv[i, r] * phl[j, r] + sw[i, r] * pha[j, r]
+            dtau[i, j] = s
+    for i in range(n):
+        for j in range(n):
+            s = 0.0
+            for k in range(n):
+                s -= Binv[i, k] * dtau[k, j]
+            da_dq[i, j] = s
+    return True
+
+
+@kernel
+def _chain_bodies(q, chain, Binv):
+    """The rigid bodies of a revolute chain at q (q, chain as in :func:`chain_dynamics`) and
+    B(q)^-1 (n, n) written into Binv: returns (ok, sv, sw, mass, h, Io, mc, hc, Ioc, fl, fa),
+    new arrays: the motion subspaces and links of :func:`_chain_links`, the composite inertias
+    of :func:`_chain_composites` and ``Ic_i S_i`` of :func:`_chain_inverse_mass`; ok False
+    when B is not positive-definite (Binv, fl, fa partly written)."""
+    n = q.shape[0]
+    vec = np.empty((6, n, 3))
+    sv, sw, h, hc, fl, fa = vec[0], vec[1], vec[2], vec[3], vec[4], vec[5]
     inertias = np.empty((2, n, 3, 3))
     Io, Ioc = inertias[0], inertias[1]
     masses = np.empty((2, n))
     mass, mc = masses[0], masses[1]
-    mats = np.zeros((4, n, n))
-    B, L, W, dtau = mats[0], mats[1], mats[2], mats[3]
-    small = np.zeros((6, 3))
-    p, c, gl, ga, av, aw = small[0], small[1], small[2], small[3], small[4], small[5]
+    _chain_links(q, chain, sv, sw, mass, h, Io)
+    _chain_composites(mass, h, Io, mc, hc, Ioc)
+    ok = _chain_inverse_mass(chain, sv, sw, mc, hc, Ioc, fl, fa, Binv)
+    return ok, sv, sw, mass, h, Io, mc, hc, Ioc, fl, fa
+
+
+@kernel
+def _chain_links(q, chain, sv, sw, mass, h, Io):
+    """The forward kinematics of a revolute chain (q (n,) [rad], chain as in
+    :func:`chain_dynamics`) in the base frame, spatial vectors at its origin: writes each
+    joint's motion subspace ``S_i = (p_i x z_i, z_i)`` into sv, sw (n, 3) (its axis z_i through
+    its origin p_i), and each link's inertia about the base origin: mass (n,) [kg], first moment
+    ``h = m c`` (n, 3) [kg m] and rotational inertia Io (n, 3, 3) [kg m^2]."""
+    n = q.shape[0]
+    small = np.zeros((2, 3))
+    p, c = small[0], small[1]
     rot = np.zeros((5, 3, 3))
     R, Rp, Rj, Rq, T = rot[0], rot[1], rot[2], rot[3], rot[4]
     for r in range(3):
         R[r, r] = 1.0
-    # Forward kinematics (base-frame rotation R, origin p, axis z of each joint) and the links'
-    # inertias about the base origin: mass, first moment h = m c [kg m], rotational inertia Io
-    # [kg m^2].
     for i in range(n):
         row = chain[i]
         ax = int(row[CHAIN_AXIS])
@@ -516,7 +607,14 @@ def chain_dynamics(q, y, chain, a, Binv, da_dq):
                 Io[i, r, k] = (T[r, 0] * R[k, 0] + T[r, 1] * R[k, 1] + T[r, 2] * R[k, 2]
                                - m * c[r] * c[k])
             Io[i, r, r] += m * cc
-    # Composite inertias Ic_i of links i..n-1.
+
+
+@kernel
+def _chain_composites(mass, h, Io, mc, hc, Ioc):
+    """The composite inertias ``Ic_i = sum_{k >= i} I_k`` of links i..n-1 (mass (n,), first
+    moment (n, 3), rotational inertia (n, 3, 3), as :func:`_chain_links` writes them) into mc,
+    hc, Ioc."""
+    n = mass.shape[0]
     mc[:] = mass
     hc[:, :] = h
     Ioc[:, :, :] = Io
@@ -526,7 +624,18 @@ def chain_dynamics(q, y, chain, a, Binv, da_dq):
             hc[i, r] += hc[i + 1, r]
             for k in range(3):
                 Ioc[i, r, k] += Ioc[i + 1, r, k]
-    # fS_i = Ic_i S_i.
+
+
+@kernel
+def _chain_inverse_mass(chain, sv, sw, mc, hc, Ioc, fl, fa, Binv):
+    """B(q)^-1 (n, n) into Binv from the motion subspaces and composite inertias of
+    :func:`_chain_links` and :func:`_chain_composites`: B by the composite-rigid-body
+    algorithm, ``B_ij = S_i . (Ic_j S_j)`` for ``j >= i`` plus the armature on the diagonal,
+    inverted by Cholesky. Writes ``fS_i = Ic_i S_i`` into fl, fa (n, 3). False (Binv partly
+    written) when B is not positive-definite."""
+    n = sv.shape[0]
+    mats = np.zeros((3, n, n))
+    B, L, W = mats[0], mats[1], mats[2]
     for i in range(n):
         _inertia_times(mc[i], hc[i], Ioc[i], sv[i], sw[i], fl[i], fa[i])
     for i in range(n):
@@ -539,7 +648,7 @@ def chain_dynamics(q, y, chain, a, Binv, da_dq):
         B[i, i] += chain[i, CHAIN_ARMATURE]
     if not cholesky_into(B, L):
         return False
-    # Binv = L^-T L^-1 from W = L^-1 (lower triangular), then a = Binv y.
+    # Binv = L^-T L^-1 from W = L^-1 (lower triangular).
     for j in range(n):
         W[j, j] = 1.0 / L[j, j]
         for i in range(j + 1, n):
@@ -554,48 +663,235 @@ def chain_dynamics(q, y, chain, a, Binv, da_dq):
                 s += W[k, i] * W[k, j]
             Binv[i, j] = s
             Binv[j, i] = s
+    return True
+
+
+@kernel
+def _chain_motion(qd, gravity, sv, sw, mass, h, Io, vv, vw, uv, uw, Hv, Hw, Av, Aw,
+                  dh, dIo):
+    """The velocity terms of each link k of a revolute chain in motion (the links of
+    :func:`_chain_links`, qd (n,) [rad/s], gravity (3,) [m/s^2]), rows of (n, 3) arrays: its
+    velocity ``v_k = sum_{l <= k} S_l qd_l`` (vv, vw), ``u_k = S_k x v_k`` (uv, uw), its momentum
+    ``H_k = I_k v_k`` (Hv, Hw), its acceleration at qdd = 0, ``A_k = a_g - sum_{l <= k} u_l qd_l``
+    with ``a_g = (-gravity, 0)`` (Av, Aw), and the time derivative of its inertia
+    ``dI_k/dt = v_k x* I_k - I_k v_k x``, a symmetric spatial inertia of zero mass: first moment
+    ``dh = m v + w x h`` (n, 3) and rotational part ``dIo = [w x, Io] + 2 (h . v) 1 - v h^T -
+    h v^T`` (n, 3, 3), for ``v_k = (v, w)``."""
+    n = qd.shape[0]
+    W = np.zeros((3, 3))
+    for k in range(n):
+        for r in range(3):
+            vv[k, r] = (vv[k - 1, r] if k > 0 else 0.0) + sv[k, r] * qd[k]
+            vw[k, r] = (vw[k - 1, r] if k > 0 else 0.0) + sw[k, r] * qd[k]
+        _motion_cross(sv[k], sw[k], vv[k], vw[k], uv[k], uw[k])
+        for r in range(3):
+            Av[k, r] = (Av[k - 1, r] if k > 0 else -gravity[r]) - uv[k, r] * qd[k]
+            Aw[k, r] = (Aw[k - 1, r] if k > 0 else 0.0) - uw[k, r] * qd[k]
+        _inertia_times(mass[k], h[k], Io[k], vv[k], vw[k], Hv[k], Hw[k])
+        v, w, hk, Ik = vv[k], vw[k], h[k], Io[k]
+        dh[k, 0] = mass[k] * v[0] + w[1] * hk[2] - w[2] * hk[1]
+        dh[k, 1] = mass[k] * v[1] + w[2] * hk[0] - w[0] * hk[2]
+        dh[k, 2] = mass[k] * v[2] + w[0] * hk[1] - w[1] * hk[0]
+        W[0, 1], W[0, 2], W[1, 2] = -w[2], w[1], -w[0]
+        W[1, 0], W[2, 0], W[2, 1] = w[2], -w[1], w[0]
+        hv2 = 2.0 * (hk[0] * v[0] + hk[1] * v[1] + hk[2] * v[2])
+        for r in range(3):
+            for c in range(3):
+                s = -v[r] * hk[c] - hk[r] * v[c]
+                for m in range(3):
+                    s += W[r, m] * Ik[m, c] - Ik[r, m] * W[m, c]
+                dIo[k, r, c] = s
+            dIo[k, r, r] += hv2
+
+
+@kernel
+def chain_aba_derivatives(q, qd, tau, chain, gravity, a, Binv, da_dq, da_dv):
+    """The forward dynamics ``a = B(q)^-1 (tau - C(q, qd) qd - g(q))`` (n,) of a revolute chain
+    in motion under gravity, ``B(q)^-1`` (n, n) and ``d a / d q``, ``d a / d qd`` at fixed tau
+    (n, n) each: what Pinocchio's ``computeABADerivatives(model, data, q, qd, tau)`` gives as
+    ``(data.ddq, Minv, ddq_dq, ddq_dv)``, written into ``a``, ``Binv``, ``da_dq``, ``da_dv``.
+    Returns False (the outputs partly written) when B(q) is not positive-definite.
+
+    q (n,) [rad], qd (n,) [rad/s], tau (n,) [Nm], chain as in :func:`chain_dynamics`, gravity
+    (3,) the base frame's gravitational acceleration [m/s^2] (Pinocchio's
+    ``model.gravity.linear``); a [rad/s^2], Binv [1/(kg m^2)], da_dq [1/s^2], da_dv [1/s].
+
+    In the base frame, spatial vectors at its origin, with the links' terms of
+    :func:`_chain_links` and :func:`_chain_motion`: the accelerations ``A_k += sum_{l <= k} S_l
+    a_l``, the forces ``f_k = I_k A_k + v_k x* H_k`` and the suffix sums ``F``, ``Hc``, ``Ic``,
+    ``Bc`` of f, H, I and dI/dt over links i..n-1. RNEA is ``tau_i = S_i . F_i + armature_i
+    a_i``. Turning joint j turns every link k >= j about ``S_j`` (each of their motion, force
+    and inertia by ``S_j x``), but for the parts of v_k and A_k that come from the joints up to
+    j; with ``w_j = S_j x A_j + v_j x u_j`` that gives
+
+        d tau_i / d q_j  = -(Ic_i S_i) . w_j + (S_i x* Hc_i - Bc_i S_i) . u_j    for j <= i,
+                         =  S_i . (S_j x* F_j - Ic_j w_j - u_j x* Hc_j - Bc_j u_j)  for j > i,
+        d tau_i / d qd_j = (Bc_i S_i - S_i x* Hc_i) . S_j - 2 (Ic_i S_i) . u_j    for j <= i,
+                         =  S_i . (Bc_j S_j - 2 Ic_j u_j + S_j x* Hc_j)             for j > i,
+
+    and ``da/dx = -B^-1 d tau/dx`` at the acceleration a. At qd = 0 without gravity the q
+    derivative is that of :func:`chain_dynamics`. It exists for the commanded-torque EKF's
+    per-sample prediction (:class:`.ekf_commanded.CommandedTorqueEKF`), compiled with the
+    filter's step (:func:`commanded_ekf_chain_step`).
+    """
+    n = q.shape[0]
+    ok, sv, sw, mass, h, Io, mc, hc, Ioc, fl, fa = _chain_bodies(q, chain, Binv)
+    if not ok:
+        return False
+    inertias = np.empty((2, n, 3, 3))
+    dIo, dIoc = inertias[0], inertias[1]
+    motion = np.empty((10, n, 3))
+    vv, vw, uv, uw = motion[0], motion[1], motion[2], motion[3]
+    Hv, Hw, Av, Aw, dh, dhc = motion[4], motion[5], motion[6], motion[7], motion[8], motion[9]
+    _chain_motion(qd, gravity, sv, sw, mass, h, Io, vv, vw, uv, uw, Hv, Hw, Av, Aw, dh,
+                  dIo)
+    zero = np.zeros(n)
+    _chain_composites(zero, dh, dIo, zero, dhc, dIoc)
+    # The bias forces and torques n = C qd + g (RNEA at a = 0), the momenta's suffix sums.
+    sums = np.zeros((4, n + 1, 3))  # row n: no links beyond the tip
+    Fl, Fa, Hcl, Hca = sums[0], sums[1], sums[2], sums[3]
+    small = np.zeros((8, 3))
+    gl, ga, bl, ba, cl, ca, xv, xw = (small[0], small[1], small[2], small[3], small[4],
+                                      small[5], small[6], small[7])
+    nb = np.empty(n)
+    for k in range(n - 1, -1, -1):
+        _inertia_times(mass[k], h[k], Io[k], Av[k], Aw[k], gl, ga)
+        _force_cross(vv[k], vw[k], Hv[k], Hw[k], bl, ba)
+        s = 0.0
+        for r in range(3):
+            Fl[k, r] = Fl[k + 1, r] + gl[r] + bl[r]
+            Fa[k, r] = Fa[k + 1, r] + ga[r] + ba[r]
+            Hcl[k, r] = Hcl[k + 1, r] + Hv[k, r]
+            Hca[k, r] = Hca[k + 1, r] + Hw[k, r]
+            s += sv[k, r] * Fl[k, r] + sw[k, r] * Fa[k, r]
+        nb[k] = s
     for i in range(n):
         s = 0.0
         for k in range(n):
-            s += Binv[i, k] * y[k]
+            s += Binv[i, k] * (tau[k] - nb[k])
         a[i] = s
-    # A_{j-1} (prefix sums of S_l a_l) and w_j = S_j x A_{j-1}; the links' forces I_k A_k,
-    # their suffix sums F_j, and phi_j = S_j x* F_j - Ic_j w_j.
-    for j in range(n):
-        _motion_cross(sv[j], sw[j], av, aw, wv[j], ww[j])
+    # At the acceleration a: A_k += sum_{l <= k} S_l a_l, and F_k += sum_{l >= k} I_l (that).
+    for k in range(n):
         for r in range(3):
-            av[r] += sv[j, r] * a[j]
-            aw[r] += sw[j, r] * a[j]
-            Av[j, r] = av[r]
-            Aw[j, r] = aw[r]
+            xv[r] += sv[k, r] * a[k]
+            xw[r] += sw[k, r] * a[k]
+            Av[k, r] += xv[r]
+            Aw[k, r] += xw[r]
+        _inertia_times(mass[k], h[k], Io[k], xv, xw, gl, ga)
+        for r in range(3):
+            Hv[k, r] = gl[r]  # H_k is not needed any more: I_k sum_{l <= k} S_l a_l
+            Hw[k, r] = ga[r]
+    for r in range(3):
+        bl[r] = 0.0
+        ba[r] = 0.0
     for k in range(n - 1, -1, -1):
-        _inertia_times(mass[k], h[k], Io[k], Av[k], Aw[k], gl, ga)
         for r in range(3):
-            Fl[k, r] = gl[r] + Fl[k + 1, r]
-            Fa[k, r] = ga[r] + Fa[k + 1, r]
+            bl[r] += Hv[k, r]
+            ba[r] += Hw[k, r]
+            Fl[k, r] += bl[r]
+            Fa[k, r] += ba[r]
+    # Per joint: w_j, psi_j = Bc_j S_j - 2 Ic_j u_j + S_j x* Hc_j (the qd derivative, i < j),
+    # chi_j = S_j x* F_j - Ic_j w_j - u_j x* Hc_j - Bc_j u_j (the q derivative, i < j), and
+    # beta_j = Bc_j S_j, gamma_j = S_j x* Hc_j (both derivatives, i >= j).
+    per = np.empty((10, n, 3))
+    wv, ww, psl, psa, chl, cha = per[0], per[1], per[2], per[3], per[4], per[5]
+    btl, bta, gml, gma = per[6], per[7], per[8], per[9]
     for j in range(n):
-        _inertia_times(mc[j], hc[j], Ioc[j], wv[j], ww[j], gl, ga)
-        _force_cross(sv[j], sw[j], Fl[j], Fa[j], phl[j], pha[j])
+        _motion_cross(sv[j], sw[j], Av[j], Aw[j], wv[j], ww[j])
+        _motion_cross(vv[j], vw[j], uv[j], uw[j], gl, ga)
         for r in range(3):
-            phl[j, r] -= gl[r]
-            pha[j, r] -= ga[r]
+            wv[j, r] += gl[r]
+            ww[j, r] += ga[r]
+        _inertia_times(0.0, dhc[j], dIoc[j], sv[j], sw[j], btl[j], bta[j])
+        _force_cross(sv[j], sw[j], Hcl[j], Hca[j], gml[j], gma[j])
+        _inertia_times(mc[j], hc[j], Ioc[j], uv[j], uw[j], gl, ga)
+        for r in range(3):
+            psl[j, r] = btl[j, r] - 2.0 * gl[r] + gml[j, r]
+            psa[j, r] = bta[j, r] - 2.0 * ga[r] + gma[j, r]
+        _force_cross(sv[j], sw[j], Fl[j], Fa[j], chl[j], cha[j])
+        _inertia_times(mc[j], hc[j], Ioc[j], wv[j], ww[j], gl, ga)
+        _force_cross(uv[j], uw[j], Hcl[j], Hca[j], bl, ba)
+        _inertia_times(0.0, dhc[j], dIoc[j], uv[j], uw[j], cl, ca)
+        for r in range(3):
+            chl[j, r] -= gl[r] + bl[r] + cl[r]
+            cha[j, r] -= ga[r] + ba[r] + ca[r]
+    dtau = np.empty((2, n, n))
+    dq, dv = dtau[0], dtau[1]
     for i in range(n):
         for j in range(n):
-            s = 0.0
+            sq = 0.0
+            sd = 0.0
             if j <= i:
                 for r in range(3):
-                    s -= fl[i, r] * wv[j, r] + fa[i, r] * ww[j, r]
+                    sq += ((gml[i, r] - btl[i, r]) * uv[j, r] + (gma[i, r] - bta[i, r]) * uw[j, r]
+                           - fl[i, r] * wv[j, r] - fa[i, r] * ww[j, r])
+                    sd += ((btl[i, r] - gml[i, r]) * sv[j, r] + (bta[i, r] - gma[i, r]) * sw[j, r]
+                           - 2.0 * (fl[i, r] * uv[j, r] + fa[i, r] * uw[j, r]))
             else:
                 for r in range(3):
-                    s += sv[i, r] * phl[j, r] + sw[i, r] * pha[j, r]
-            dtau[i, j] = s
+                    sq += sv[i, r] * chl[j, r] + sw[i, r] * cha[j, r]
+                    sd += sv[i, r] * psl[j, r] + sw[i, r] * psa[j, r]
+            dq[i, j] = sq
+            dv[i, j] = sd
     for i in range(n):
         for j in range(n):
             s = 0.0
+            t = 0.0
             for k in range(n):
-                s -= Binv[i, k] * dtau[k, j]
+                s -= Binv[i, k] * dq[k, j]
+                t -= Binv[i, k] * dv[k, j]
             da_dq[i, j] = s
+            da_dv[i, j] = t
     return True
+
+
+@kernel
+def chain_momentum(q, qd, chain, gravity, p, beta):
+    """The generalised momentum ``p = B(q) qd`` (n,) [Nm s] and ``beta = C(q, qd)^T qd - g(q)``
+    (n,) [Nm] of a revolute chain (q, qd, chain, gravity as in :func:`chain_aba_derivatives`),
+    written into p and beta: the terms of the momentum observer
+    (:func:`.momentum_observer.momentum_terms`, whose friction is added outside).
+
+    With the links' momenta ``H_k = I_k v_k`` and their suffix sums Hc (:func:`_chain_motion`),
+    ``p_i = S_i . Hc_i + armature_i qd_i``; ``C^T qd = dB/dt qd - C qd`` (B's time derivative is
+    ``C + C^T``), and the time derivative of ``S_i . Hc_i`` at qdd = 0 without gravity is
+    ``(v_i x S_i) . Hc_i + (C qd)_i``, so ``(C^T qd)_i = -u_i . Hc_i``; ``g_i = S_i . (Ic_i
+    a_g)``. No matrix is formed: a few hundred flops for 7 joints.
+    """
+    n = q.shape[0]
+    links = np.empty((3, n, 3))
+    sv, sw, h = links[0], links[1], links[2]
+    inertias = np.empty((2, n, 3, 3))
+    Io, dIo = inertias[0], inertias[1]
+    mass = np.empty(n)
+    _chain_links(q, chain, sv, sw, mass, h, Io)
+    motion = np.empty((9, n, 3))
+    vv, vw, uv, uw = motion[0], motion[1], motion[2], motion[3]
+    Hv, Hw, Av, Aw, dh = motion[4], motion[5], motion[6], motion[7], motion[8]
+    _chain_motion(qd, gravity, sv, sw, mass, h, Io, vv, vw, uv, uw, Hv, Hw, Av, Aw, dh,
+                  dIo)
+    sums = np.zeros((5, 3))
+    Hl, Ha, hg, gl, ga = sums[0], sums[1], sums[2], sums[3], sums[4]
+    mg = 0.0
+    for i in range(n - 1, -1, -1):
+        mg += mass[i]
+        for r in range(3):
+            Hl[r] += Hv[i, r]
+            Ha[r] += Hw[i, r]
+            hg[r] += h[i, r]
+        # Ic_i a_g with a_g = (-gravity, 0): (-mc gravity, -hc x gravity)
+        for r in range(3):
+            gl[r] = -mg * gravity[r]
+        ga[0] = -(hg[1] * gravity[2] - hg[2] * gravity[1])
+        ga[1] = -(hg[2] * gravity[0] - hg[0] * gravity[2])
+        ga[2] = -(hg[0] * gravity[1] - hg[1] * gravity[0])
+        s = chain[i, CHAIN_ARMATURE] * qd[i]
+        b = 0.0
+        for r in range(3):
+            s += sv[i, r] * Hl[r] + sw[i, r] * Ha[r]
+            b -= uv[i, r] * Hl[r] + uw[i, r] * Ha[r] + sv[i, r] * gl[r] + sw[i, r] * ga[r]
+        p[i] = s
+        beta[i] = b
 
 
 @kernel

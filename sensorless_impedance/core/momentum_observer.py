@@ -13,15 +13,25 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import kernels
 from .conventions import N_JOINTS
 from .robot_model import RobotModel
 
 
 def momentum_terms(model: RobotModel, q: np.ndarray, qd: np.ndarray):
-    """(p, beta) at the measured state: p = B qd (7,) [Nm s], beta = C^T qd - g - tau_f (7,) [Nm].
+    """(p, beta) at the measured state: p = B qd (7,) [Nm s], beta = C^T qd - g - tau_f (7,) [Nm],
+    new arrays.
 
-    Computed once per sample and shared by every observer on the same model.
+    Computed once per sample and shared by every observer on the same model. For a chain of
+    revolute joints (:attr:`.robot_model.RobotModel.chain`) by the compiled
+    :func:`.kernels.chain_momentum`, which forms neither B nor C; else from Pinocchio's B, C
+    and g.
     """
+    if model.chain is not None:
+        p, beta = np.empty(N_JOINTS), np.empty(N_JOINTS)
+        kernels.chain_momentum(q, qd, model.chain, model.gravity_vector, p, beta)
+        beta -= model.friction(qd)
+        return p, beta
     B = model.mass_matrix(q)
     C = model.coriolis_matrix(q, qd)
     return B @ qd, C.T @ qd - model.gravity(q) - model.friction(qd)

@@ -205,6 +205,9 @@ class RobotModel:
         #: None when the model is not a chain of revolute joints about a frame axis (then
         #: :meth:`inverse_mass_times` uses Pinocchio).
         self.chain = chain_parameters(self.model)
+        #: The model's gravitational acceleration in the base frame (3,) [m/s^2], as the chain
+        #: kernels take it.
+        self.gravity_vector = np.array(self.model.gravity.linear, dtype=float)
 
     # --- dynamics -----------------------------------------------------------------------
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
