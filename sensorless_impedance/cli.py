@@ -5,7 +5,7 @@ and the generated tables of the documents.
     sensorless-impedance analyze BAG [--out DIR]
     sensorless-impedance benchmark [--json]
     sensorless-impedance benchmark --graph [--seconds 60] [--json]
-    sensorless-impedance benchmark --replay [--bag BAG] [--json]
+    sensorless-impedance benchmark --replay [--bag BAG] [--repeat N] [--json]
     sensorless-impedance benchmark --startup [--dds-profile FILE] [--json]
     sensorless-impedance warm-cache
     sensorless-impedance stability [--q Q] [--sample N] [--params-file F] [--json]
@@ -42,6 +42,14 @@ OBSERVERS = tuple(OBSERVER_PREFIX)
 
 #: Exit code of a run stopped by a reflex (and of ``analyze`` of its bag).
 EXIT_REFLEX = 3
+
+
+def _positive_int(text: str) -> int:
+    """argparse type: an integer of at least 1."""
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer of at least 1, got {text}")
+    return value
 
 
 def _configuration(text: str | None):
@@ -121,7 +129,7 @@ def _cmd_benchmark(args) -> int:
     if args.replay:
         from .benchmarks.replay import format_replay_benchmark, run_replay_benchmark
 
-        result = run_replay_benchmark(bag=args.bag, seconds=args.seconds)
+        result = run_replay_benchmark(bag=args.bag, seconds=args.seconds, repeat=args.repeat)
         print(json.dumps(result, indent=2) if args.json else format_replay_benchmark(result))
         return 0
     if args.startup:
@@ -350,6 +358,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="real-time factors of `observe` (each observer) and `analyze` on a bag "
                         "(--bag, default a paper-scenario run of --seconds recorded first)")
     b.add_argument("--bag", default=None, help="with --replay: the bag to replay")
+    b.add_argument("--repeat", type=_positive_int, default=3, metavar="N",
+                   help="with --replay: runs of each step, the fastest reported (default 3)")
     b.set_defaults(func=_cmd_benchmark)
     w = sub.add_parser("warm-cache", help="compile the numba kernels into the shared cache "
                                           "and the executables' ahead-of-time module (after "

@@ -249,13 +249,14 @@ def test_the_moving_kernels_derivatives_are_the_central_differences_of_its_a():
     step = 1e-6  # [rad], [rad/s]
     for q, qd, tau in list(_moving(model, 7))[:10]:
         _, _, da_dq, da_dv = _aba(model, q, qd, tau)
-        for analytic, moved in ((da_dq, lambda d: (q + d, qd)), (da_dv, lambda d: (q, qd + d))):
+        for analytic, of_q in ((da_dq, True), (da_dv, False)):
             fd = np.empty((7, 7))
             for j in range(7):
                 d = np.zeros(7)
                 d[j] = step
-                fd[:, j] = (_aba(model, *moved(d), tau)[0] - _aba(model, *moved(-d), tau)[0]) \
-                    / (2.0 * step)
+                plus = _aba(model, q + d, qd, tau) if of_q else _aba(model, q, qd + d, tau)
+                minus = _aba(model, q - d, qd, tau) if of_q else _aba(model, q, qd - d, tau)
+                fd[:, j] = (plus[0] - minus[0]) / (2.0 * step)
             assert _relative_error(analytic, fd) < 1e-6
 
 

@@ -28,6 +28,9 @@ from sensorless_impedance.studies.replay import (
 )
 
 N_STEPS = 1500
+#: The wrench of a replay against the per-sample pipeline's: their Jacobians are two double
+#: precision evaluations (a few 1e-16 apart), through J^-T of a condition number below 1e3.
+WRENCH_RTOL, WRENCH_ATOL = 1e-12, 1e-12  # [-], [N, Nm]
 
 
 @pytest.fixture(scope="module")
@@ -137,7 +140,10 @@ def test_the_pipelines_run_equals_its_step_one_sample_at_a_time(run_bag, observe
     for k in range(len(q)):
         est = pipeline.step(q[k], qd[k], effort[k], u[k - 1] if u is not None and k else None)
         tau[k], wrench[k] = est.tau_ext, est.wrench
-    assert np.array_equal(fast["tau"], tau) and np.array_equal(fast["wrench"], wrench)
+    assert np.array_equal(fast["tau"], tau)
+    # The run's Jacobians come from the compiled chain kinematics in one call, the step's from
+    # Pinocchio: the same wrench to rounding.
+    np.testing.assert_allclose(fast["wrench"], wrench, rtol=WRENCH_RTOL, atol=WRENCH_ATOL)
     assert np.any(tau != 0.0)  # a real estimate, not zeros on both sides
 
 
@@ -162,12 +168,24 @@ def test_benchmark_replay_prints_the_realtime_factors_of_every_observer_and_anal
 
     from sensorless_impedance.cli import main
 
-    assert main(["benchmark", "--replay", "--bag", str(run_bag), "--json"]) == 0
+    assert main(["benchmark", "--replay", "--bag", str(run_bag), "--repeat", "2", "--json"]) == 0
     r = json.loads(capsys.readouterr().out)
+    assert r["repeat"] == 2
     assert set(r["observe_realtime_factor"]) == set(OBSERVERS)
     assert set(r["observe_command_realtime_factor"]) == set(OBSERVERS)
     assert r["duration_s"] == pytest.approx(N_STEPS * 1e-3) and r["samples"] == N_STEPS
-    for name in OBSERVERS:  # the factor is the bag's duration over the step's wall time
+    for name in OBSERVERS:  # the factor is the bag's duration over its fastest run's time
         x, wall = r["observe_realtime_factor"][name], r["wall_s"]["observe"][name]
         assert math.isfinite(x) and x == pytest.approx(r["duration_s"] / wall)
+        assert len(r["wall_s_runs"]["observe"][name]) == 2
+        assert wall == min(r["wall_s_runs"]["observe"][name])
     assert r["analyze_realtime_factor"] == pytest.approx(r["duration_s"] / r["wall_s"]["analyze"])
+
+
+def test_benchmark_replay_refuses_a_repeat_below_one(capsys):
+    from sensorless_impedance.cli import main
+
+    with pytest.raises(SystemExit) as exit_:
+        main(["benchmark", "--replay", "--repeat", "0"])
+    assert exit_.value.code == 2
+    assert "--repeat" in capsys.readouterr().err

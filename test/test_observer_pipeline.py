@@ -110,6 +110,35 @@ def test_the_wrenches_of_a_recording_in_one_call_are_those_of_one_sample_at_a_ti
     assert np.all(np.isfinite(bulk)) and np.abs(bulk).max() > 1.0
 
 
+@pytest.mark.parametrize("name", [n for n in OBSERVERS if n != "momentum"])
+def test_a_recordings_run_recovers_as_its_steps_do(run, name):
+    """ObserverPipeline.run (the compiled run of the EKFs, back in Python at each recovery)
+    against ObserverPipeline.step one sample at a time, on a recording that trips the health
+    monitor: a measurement 0.3 rad off for 60 samples (the windowed NIS trips: divergence), and
+    a non-finite position (the state not finite: reset at that measurement; at the next sample
+    the compiled dynamics refuse the non-finite q, Pinocchio's step it, and the filter is reset
+    again at the next, finite, measurement)."""
+    q, qd, effort, ref = (a.copy() for a in run)
+    q[100:160, 1] += 0.3
+    q[300, 2] = np.nan
+    by_run = _pipeline(name)
+    tau, wrench = by_run.run(q, qd, effort, ref)
+    by_step = _pipeline(name)
+    for k in range(N_SAMPLES):
+        est = by_step.step(q[k], qd[k], effort[k], ref[k - 1] if k else None)
+        np.testing.assert_array_equal(tau[k], est.tau_ext, err_msg=f"sample {k}")
+        np.testing.assert_allclose(wrench[k], est.wrench, rtol=1e-12, atol=1e-12,
+                                   err_msg=f"sample {k}")  # J in bulk: equal to rounding
+    assert np.all(np.isnan(wrench[300])) and np.all(np.isfinite(tau[301:]))
+    assert by_run.faults.counts == by_step.faults.counts
+    assert by_run.faults.counts["divergence"] >= 1 and by_run.faults.counts["reset"] >= 2
+    h_run, h_step = by_run.health, by_step.health
+    assert np.array_equal(h_run.nis_window, h_step.nis_window)
+    assert np.array_equal(h_run.window_state, h_step.window_state)
+    kf_run, kf_step = by_run.observer.filter, by_step.observer.filter
+    assert np.array_equal(kf_run.P, kf_step.P) and kf_run.nis == kf_step.nis
+
+
 def test_the_paper_ekf_is_fed_the_reference_of_the_previous_sample(run):
     """Negative control of the comparison above: the reference of the same sample as input
     gives other estimates."""

@@ -352,3 +352,30 @@ def test_plant_limits_torque_rate_and_magnitude(model):
         plant.limit_command(np.full(N_JOINTS, np.nan))
     with pytest.raises(ValueError, match="7 finite values"):
         plant.limit_command(np.zeros(6))
+
+
+def test_the_jacobians_in_one_call_are_the_jacobian_of_each_configuration(model):
+    """RobotModel.jacobians (the compiled chain kinematics, a replay's wrenches) against
+    Pinocchio's frame Jacobian of each configuration, across the joint range."""
+    rng = np.random.default_rng(21)
+    q = rng.uniform(model.q_min, model.q_max, size=(200, N_JOINTS))
+    assert model.tool is not None, "the Panda's TCP is fixed to its last link"
+    bulk = model.jacobians(q)
+    one = np.stack([model.jacobian(qk) for qk in q])
+    assert np.abs(bulk - one).max() < 1e-14 and np.abs(one).max() > 0.5
+    # A TCP frame the kernel does not cover (on another link) is left to Pinocchio.
+    other = RobotModel()
+    other.tool = None
+    assert np.array_equal(other.jacobians(q[:5]), one[:5])
+
+
+def test_a_tcp_on_another_link_has_no_compiled_jacobian():
+    import pinocchio as pin
+
+    from sensorless_impedance.core.robot_model import tool_parameters
+
+    model = RobotModel()
+    assert tool_parameters(model.model, model.tcp_id) is not None
+    on_link4 = model.model.addFrame(pin.Frame("on_link4", 4, 0, pin.SE3.Identity(),
+                                              pin.FrameType.OP_FRAME))
+    assert tool_parameters(model.model, on_link4) is None

@@ -12,10 +12,14 @@ For a bag of ``duration_s`` seconds of joint states each factor is ``duration_s 
 - ``analyze_realtime_factor``: ``analyze`` without figures (:func:`.analysis.report.analyze_bag`
   on the bag's path: the topics it needs read and decoded, every metric).
 
-Without ``--bag`` the paper scenario is run in closed loop (``--seconds``, default the
-scenario's) and recorded first, as ``experiment`` records it. One small replay of each
-observer before the timing loads the compiled kernels and the robot model once, as a tuner that
-replays many times does. Figures only; nothing here asserts a time.
+Each step is timed ``--repeat`` times (default 3), the rounds one after the other over every
+step, and its factor is that of its fastest run, as ``timeit`` reports: on a shared machine
+whose speed drifts within minutes a run is only ever slowed, by what else the machine did
+meanwhile (``wall_s_runs`` keeps every run's time). Without ``--bag`` the paper scenario is run
+in closed loop (``--seconds``, default the scenario's) and recorded first, as ``experiment``
+records it. One small replay of each observer before the timing loads the compiled kernels and
+the robot model once, as a tuner that replays many times does. Figures only; nothing here
+asserts a time.
 """
 
 from __future__ import annotations
@@ -68,7 +72,7 @@ def _head(series, n: int):
 
 
 def run_replay_benchmark(bag: str | Path | None = None, seconds: float | None = None,
-                         observers=None, command: bool = True) -> dict:
+                         observers=None, command: bool = True, repeat: int = 3) -> dict:
     """Real-time factors of ``observe`` (each observer) and ``analyze`` on one bag.
 
     Args:
@@ -76,14 +80,19 @@ def run_replay_benchmark(bag: str | Path | None = None, seconds: float | None = 
         seconds: length of that run [s] (default the scenario's); ignored with ``bag``.
         observers: observer names (default all of :data:`.studies.replay.OBSERVERS`).
         command: also time the whole ``observe`` command (output bag written).
+        repeat: runs of each step (at least 1); each factor is that of the fastest.
 
     Returns:
-        ``{"bag", "duration_s", "samples", "observe_realtime_factor": {name: x},
+        ``{"bag", "duration_s", "samples", "repeat", "observe_realtime_factor": {name: x},
         "observe_command_realtime_factor": {name: x}, "analyze_realtime_factor", "wall_s":
-        {...}, "cpu_s": {...}}``; each factor is ``duration_s`` / the wall time of that
-        step; ``cpu_s`` is the process's CPU time of each step (on a shared machine, wall time
-        much above it means the step waited for a core).
+        {...}, "cpu_s": {...}, "wall_s_runs": {...}}``; each factor is ``duration_s`` / the
+        wall time of that step's fastest run (``wall_s``; ``wall_s_runs`` every run's, in
+        order); ``cpu_s`` is the process's CPU time of that run (on a shared machine, wall
+        time much above it means the step waited for a core).
     """
+    repeat = int(repeat)
+    if repeat < 1:
+        raise ValueError(f"repeat: expected at least 1 run, got {repeat}")
     from ..analysis.report import analyze_bag
     from ..core.conventions import Topics
     from ..formats.bag import read_bag
@@ -101,39 +110,45 @@ def run_replay_benchmark(bag: str | Path | None = None, seconds: float | None = 
         _warm_up(path, observers)
         wall: dict = {"observe": {}, "observe_command": {}}
         cpu: dict = {"observe": {}, "observe_command": {}}
+        runs: dict = {"observe": {}, "observe_command": {}, "analyze": []}
 
         def timed(kind, name, fn, *args):
             t0, c0 = time.perf_counter(), time.process_time()
             fn(*args)
             wall_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
-            if name is None:
-                wall[kind], cpu[kind] = wall_s, cpu_s
-            else:
-                wall[kind][name], cpu[kind][name] = wall_s, cpu_s
+            walls, cpus = (wall, cpu) if name is None else (wall[kind], cpu[kind])
+            key = kind if name is None else name
+            (runs[kind] if name is None else runs[kind].setdefault(name, [])).append(wall_s)
+            if key not in walls or wall_s < walls[key]:
+                walls[key], cpus[key] = wall_s, cpu_s
 
-        for name in observers:
-            timed("observe", name, estimate, path, name)
-            if command:
-                out = tmp / f"observed_{name}"
-                timed("observe_command", name, observe_bag, path, name, out)
-                shutil.rmtree(out, ignore_errors=True)
-        timed("analyze", None, analyze_bag, path)
+        for _ in range(repeat):
+            for name in observers:
+                timed("observe", name, estimate, path, name)
+                if command:
+                    out = tmp / f"observed_{name}"
+                    timed("observe_command", name, observe_bag, path, name, out)
+                    shutil.rmtree(out, ignore_errors=True)
+            timed("analyze", None, analyze_bag, path)
     return {
         "bag": str(bag) if bag is not None else f"paper scenario, {duration:.3f} s (recorded)",
         "duration_s": duration,
         "samples": int(stamps.size),
+        "repeat": repeat,
         "observe_realtime_factor": {k: duration / v for k, v in wall["observe"].items()},
         "observe_command_realtime_factor": {k: duration / v
                                             for k, v in wall["observe_command"].items()},
         "analyze_realtime_factor": duration / wall["analyze"],
         "wall_s": wall,
         "cpu_s": cpu,
+        "wall_s_runs": runs,
     }
 
 
 def format_replay_benchmark(r: dict) -> str:
     """The benchmark's result as a plain-text table."""
-    lines = [f"bag: {r['bag']} ({r['duration_s']:.3f} s, {r['samples']} joint states)",
+    lines = [f"bag: {r['bag']} ({r['duration_s']:.3f} s, {r['samples']} joint states); "
+             f"the fastest of {r['repeat']} runs of each step",
              f"{'step':<42} {'wall [s]':>9} {'cpu [s]':>8} {'x real time':>12}"]
     wall, cpu = r["wall_s"], r["cpu_s"]
     for name, x in r["observe_realtime_factor"].items():

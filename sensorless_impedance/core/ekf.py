@@ -155,6 +155,19 @@ class JointTorqueEKF:
         return steady_kalman_gain(F, np.ascontiguousarray(F[:, self._te:]), self.torque_var,
                                   self._q_diag, self._r_diag, doublings)
 
+    def run(self, qd: np.ndarray, q: np.ndarray, u: np.ndarray, start: int, stop: int,
+            health, tau: np.ndarray) -> tuple[int, int] | None:
+        """Samples ``start .. stop - 1`` of a recording, each :meth:`step` and then
+        ``health``'s test (:meth:`.safety.EkfHealth.code`), in one compiled call: qd, q (N, 7)
+        and u (N, 7 or 21, this filter's input, row k the one sample k takes) C-contiguous
+        float64; writes ``tau[k]`` (7,), tau_ext after sample k's step. Stops after the first
+        sample whose health is not OK, which the caller recovers (:meth:`.safety.EkfHealth.
+        recover`), or before a sample whose dynamics the compiled chain refused, which the
+        caller steps. Returns (k, code): the sample it stopped at (``stop``: all done) and its
+        health code (:data:`.kernels.DYNAMICS_REFUSED`: not stepped); None where this filter
+        has no compiled run (then the caller steps each sample)."""
+        return None
+
     def step(self, qd: np.ndarray, q: np.ndarray, u: np.ndarray) -> np.ndarray:
         """One sample: predict with the input of the last period,
         ``P_prior = F P F^T + G diag(process_noise_torque) G^T + Q`` with ``G = df/dtau_ext``
@@ -265,6 +278,18 @@ class PaperEKF(JointTorqueEKF):
                                       da_dq, self.dt, qd, q, self._q_diag, self.torque_var,
                                       self._r_diag, self.F, self.x_prior, self.P_prior, self.K,
                                       self.S, self.y)
+
+    def run(self, qd, q, u, start, stop, health, tau):
+        chain = self.model.chain
+        if self.pid_model is not None or chain is None:
+            return None
+        k, code, self.nis, self.update_ok = kernels.paper_ekf_chain_run(
+            self.x, self.P, u, self._gains, chain, self.dt, qd, q, start, stop, self._q_diag,
+            self.torque_var, self._r_diag, self.F, self.x_prior, self.P_prior, self.K, self.S,
+            self.y, self._a, self._Binv, self._da_dq, self.nis, self.update_ok,
+            health.nis_window, health.window_state, health.sample_cap, health.bound,
+            health.rel_tol, tau)
+        return k, code
 
     def transition(self, x: np.ndarray, u: np.ndarray, with_jacobian: bool = True):
         """f(x, u) (28,) and, if asked, F = df/dx (28, 28), new arrays (see

@@ -132,6 +132,19 @@ class CommandedTorqueEKF(JointTorqueEKF):
                                           self._r_diag, self.F, self.x_prior, self.P_prior,
                                           self.K, self.S, self.y)
 
+    def run(self, qd, q, u, start, stop, health, tau):
+        m = self.model
+        if m.chain is None or m.friction_model is not None:
+            return None
+        k, code, self.nis, self.update_ok = kernels.commanded_ekf_chain_run(
+            self.x, self.P, u, m.chain, m.gravity_vector, FRICTION_P1, FRICTION_P2, FRICTION_P3,
+            FRICTION_OFFSET, m.friction_scale, self.dt, qd, q, start, stop, self._q_diag,
+            self.torque_var, self._r_diag, self.F, self.x_prior, self.P_prior, self.K, self.S,
+            self.y, self._tau, self._dfric, self._a, self._Binv, self._da_dq, self._da_dv,
+            self.nis, self.update_ok, health.nis_window, health.window_state,
+            health.sample_cap, health.bound, health.rel_tol, tau)
+        return k, code
+
     def transition(self, x: np.ndarray, u: np.ndarray, with_jacobian: bool = True):
         """f(x, u) (21,) for the applied torque u (7,) [Nm] and, if asked, F = df/dx (21, 21),
         new arrays (the filter's own step computes the same in

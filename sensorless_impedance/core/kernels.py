@@ -6,7 +6,9 @@ arithmetic in compiled loops, cached on disk (:mod:`.kernel_cache`: one cache pe
 file, shared by every checkout, venv and colcon install tree; ``sensorless-impedance warm-cache``
 fills it ahead of the first start). The executables import them compiled ahead of time
 (:mod:`.aot`) where warm-cache built that module.
-Pinocchio calls (ABA derivatives, kinematics, Coriolis) stay in Python around them.
+For a serial chain of revolute joints (the Panda) the rigid-body dynamics and kinematics the
+observers need are kernels too (``chain_*``, tested against Pinocchio); for any other model the
+Pinocchio calls stay in Python around the kernels.
 
 Every kernel is pure but for the arrays its docstring says it writes (named ``out``, or
 updated in place) and is tested against finite differences or a NumPy expression of the same
@@ -420,6 +422,17 @@ def commanded_ekf_chain_step(x, P, u, chain, gravity, gaz, p1, p2, p3, offset, s
     untouched (nis NaN, ok False)."""
     if gaz:
         gaz_applied_torque(x, u, p1, p2, p3, offset, scale, tau, dfric)
+    return _commanded_ekf_chain_predict_update(x, P, chain, gravity, dt, qd, q, q_diag,
+                                               torque_var, r_diag, F, x_prior, P_prior, K, S,
+                                               y, tau, dfric, a, Binv, da_dq, da_dv)
+
+
+@kernel
+def _commanded_ekf_chain_predict_update(x, P, chain, gravity, dt, qd, q, q_diag, torque_var,
+                                        r_diag, F, x_prior, P_prior, K, S, y, tau, dfric, a,
+                                        Binv, da_dq, da_dv):
+    """:func:`commanded_ekf_chain_step` after its applied torque (tau, dfric given), the
+    arguments and the result as there."""
     state = np.empty((2, N))
     qds, qs = state[0], state[1]
     for i in range(N):
@@ -430,6 +443,81 @@ def commanded_ekf_chain_step(x, P, u, chain, gravity, gaz, p1, p2, p3, offset, s
     nis, ok = commanded_ekf_step(x, P, a, Binv, da_dq, da_dv, dfric, dt, qd, q, q_diag,
                                  torque_var, r_diag, F, x_prior, P_prior, K, S, y)
     return nis, ok, True
+
+
+#: What :func:`paper_ekf_chain_run` and :func:`commanded_ekf_chain_run` return as the code of
+#: the sample they stopped at when the chain kernel refused its dynamics (B(q) not
+#: positive-definite): that sample was not stepped.
+DYNAMICS_REFUSED = -1
+
+
+@kernel
+def paper_ekf_chain_run(x, P, U, gains, chain, dt, QD, Q, start, stop, q_diag, torque_var,
+                        r_diag, F, x_prior, P_prior, K, S, y, a, Binv, da_dq, nis, update_ok,
+                        window, state, sample_cap, bound, rel_tol, tau):
+    """The samples ``start .. stop - 1`` of a recording through the paper's EKF and its health
+    test, in one call: at sample k, :func:`paper_ekf_chain_step` with the input ``U[k]`` (21,:
+    the reference of the sample before) and the measurement ``QD[k]``, ``Q[k]`` (7,), then
+    :func:`ekf_health` (window, state, sample_cap, bound, rel_tol as there) with the filter's
+    NIS (that of its last update, ``nis`` before the first) and ``update_ok``; writes ``tau[k]``
+    (7,), the posterior tau_ext. The other arguments as in :func:`paper_ekf_chain_step`. Stops
+    after the first sample whose health is not :data:`HEALTH_OK` (the caller recovers the
+    filter), or at a sample whose dynamics the chain kernel refused (not stepped, code
+    :data:`DYNAMICS_REFUSED`). Returns (k, code, nis,
+    update_ok): the sample it stopped at (``stop`` when every sample passed), its code, and the
+    filter's NIS and update_ok after its last step."""
+    for k in range(start, stop):
+        nis_k, ok, dynamics_ok = paper_ekf_chain_step(
+            x, P, U[k], gains, chain, dt, QD[k], Q[k], q_diag, torque_var, r_diag, F,
+            x_prior, P_prior, K, S, y, a, Binv, da_dq)
+        code, nis, update_ok = _ekf_sample_health(dynamics_ok, x, P, nis_k, ok, nis,
+                                                  update_ok, window, state, sample_cap, bound,
+                                                  rel_tol, tau[k])
+        if code != HEALTH_OK:
+            return k, code, nis, update_ok
+    return stop, HEALTH_OK, nis, update_ok
+
+
+@kernel
+def commanded_ekf_chain_run(x, P, U, chain, gravity, p1, p2, p3, offset, scale, dt, QD, Q,
+                            start, stop, q_diag, torque_var, r_diag, F, x_prior, P_prior, K, S,
+                            y, tau_applied, dfric, a, Binv, da_dq, da_dv, nis, update_ok,
+                            window, state, sample_cap, bound, rel_tol, tau):
+    """:func:`paper_ekf_chain_run` for the commanded-torque EKF with the nominal Gaz friction:
+    at sample k, :func:`commanded_ekf_chain_step` with the applied torque ``U[k]`` (7,) (the
+    sample's effort, the torque applied over the period before it), the other arguments as
+    there and in :func:`paper_ekf_chain_run`, which says what it writes and returns."""
+    for k in range(start, stop):
+        gaz_applied_torque(x, U[k], p1, p2, p3, offset, scale, tau_applied, dfric)
+        nis_k, ok, dynamics_ok = _commanded_ekf_chain_predict_update(
+            x, P, chain, gravity, dt, QD[k], Q[k], q_diag, torque_var, r_diag, F, x_prior,
+            P_prior, K, S, y, tau_applied, dfric, a, Binv, da_dq, da_dv)
+        code, nis, update_ok = _ekf_sample_health(dynamics_ok, x, P, nis_k, ok, nis,
+                                                  update_ok, window, state, sample_cap, bound,
+                                                  rel_tol, tau[k])
+        if code != HEALTH_OK:
+            return k, code, nis, update_ok
+    return stop, HEALTH_OK, nis, update_ok
+
+
+@kernel
+def _ekf_sample_health(dynamics_ok, x, P, nis_k, ok, nis, update_ok, window, state,
+                       sample_cap, bound, rel_tol, tau_row):
+    """After an EKF's step that gave (nis_k, ok, dynamics_ok), the filter's NIS and update_ok
+    before it (nis, update_ok): (code, nis, update_ok) after it. Its :func:`ekf_health` code,
+    NIS (nis_k if the update was made, else that of the last) and ok, and its tau_ext (the last
+    7 states) into tau_row (7,); :data:`DYNAMICS_REFUSED` and the values before when the step
+    was not made (dynamics_ok False)."""
+    if not dynamics_ok:
+        return DYNAMICS_REFUSED, nis, update_ok
+    if ok:
+        nis = nis_k
+    code = ekf_health(x, P, ok, nis, window, state, sample_cap, bound, rel_tol)
+    te = x.shape[0] - N
+    for i in range(N):
+        tau_row[i] = x[te + i]
+    return code, nis, ok
+
 
 # --- rigid-body dynamics of a revolute chain ----------------------------------------------------
 #: Columns of one joint's row in the chain parameters of :func:`chain_dynamics` (built by
@@ -566,26 +654,7 @@ def _chain_links(q, chain, sv, sw, mass, h, Io):
         R[r, r] = 1.0
     for i in range(n):
         row = chain[i]
-        ax = int(row[CHAIN_AXIS])
-        for r in range(3):  # p += R t, Rp = R R_placement
-            p[r] += (R[r, 0] * row[CHAIN_TRANSLATION] + R[r, 1] * row[CHAIN_TRANSLATION + 1]
-                     + R[r, 2] * row[CHAIN_TRANSLATION + 2])
-            for k in range(3):
-                Rp[r, k] = (R[r, 0] * row[CHAIN_ROTATION + k]
-                            + R[r, 1] * row[CHAIN_ROTATION + 3 + k]
-                            + R[r, 2] * row[CHAIN_ROTATION + 6 + k])
-        cq, sq = math.cos(q[i]), math.sin(q[i])
-        Rq[:, :] = 0.0
-        Rq[ax, ax] = 1.0
-        u1, u2 = (ax + 1) % 3, (ax + 2) % 3
-        Rq[u1, u1] = cq
-        Rq[u1, u2] = -sq
-        Rq[u2, u1] = sq
-        Rq[u2, u2] = cq
-        for r in range(3):
-            for k in range(3):
-                Rj[r, k] = Rp[r, 0] * Rq[0, k] + Rp[r, 1] * Rq[1, k] + Rp[r, 2] * Rq[2, k]
-        R[:, :] = Rj
+        ax = _chain_frame(row, q[i], R, p, Rp, Rj, Rq)
         for r in range(3):
             sw[i, r] = R[r, ax]
         sv[i, 0] = p[1] * sw[i, 2] - p[2] * sw[i, 1]
@@ -607,6 +676,81 @@ def _chain_links(q, chain, sv, sw, mass, h, Io):
                 Io[i, r, k] = (T[r, 0] * R[k, 0] + T[r, 1] * R[k, 1] + T[r, 2] * R[k, 2]
                                - m * c[r] * c[k])
             Io[i, r, r] += m * cc
+
+
+@kernel
+def _chain_frame(row, qi, R, p, Rp, Rj, Rq):
+    """Advance the base-frame rotation R (3, 3) and origin p (3,) [m] of joint i - 1's frame to
+    joint i's at its angle qi [rad] (row: joint i's row of the chain parameters); Rp, Rj, Rq
+    (3, 3) scratch. Returns the joint's axis index (0, 1, 2: x, y, z of its frame)."""
+    ax = int(row[CHAIN_AXIS])
+    for r in range(3):  # p += R t, Rp = R R_placement
+        p[r] += (R[r, 0] * row[CHAIN_TRANSLATION] + R[r, 1] * row[CHAIN_TRANSLATION + 1]
+                 + R[r, 2] * row[CHAIN_TRANSLATION + 2])
+        for k in range(3):
+            Rp[r, k] = (R[r, 0] * row[CHAIN_ROTATION + k]
+                        + R[r, 1] * row[CHAIN_ROTATION + 3 + k]
+                        + R[r, 2] * row[CHAIN_ROTATION + 6 + k])
+    cq, sq = math.cos(qi), math.sin(qi)
+    Rq[:, :] = 0.0
+    Rq[ax, ax] = 1.0
+    u1, u2 = (ax + 1) % 3, (ax + 2) % 3
+    Rq[u1, u1] = cq
+    Rq[u1, u2] = -sq
+    Rq[u2, u1] = sq
+    Rq[u2, u2] = cq
+    for r in range(3):
+        for k in range(3):
+            Rj[r, k] = Rp[r, 0] * Rq[0, k] + Rp[r, 1] * Rq[1, k] + Rp[r, 2] * Rq[2, k]
+    R[:, :] = Rj
+    return ax
+
+
+@kernel
+def chain_jacobian(q, chain, tool, J):
+    """The Jacobian (6, n) [linear; angular] of a point fixed to the last link of a revolute
+    chain at q (n,) [rad], in base-frame axes at that point (Pinocchio's
+    ``computeFrameJacobian`` with ``LOCAL_WORLD_ALIGNED``), into J (6, n). chain as in
+    :func:`chain_dynamics`; tool (12,) the point's frame in the last joint's frame: rotation
+    (row-major) and translation [m] (:data:`TOOL_ROTATION`, :data:`TOOL_TRANSLATION`; only the
+    translation moves the point). Column i is ``(z_i x (p_tool - p_i), z_i)`` for joint i's
+    axis z_i through its origin p_i."""
+    n = q.shape[0]
+    vec = np.empty((2, n, 3))
+    pos, axes = vec[0], vec[1]
+    small = np.zeros((2, 3))
+    p, pt = small[0], small[1]
+    rot = np.zeros((4, 3, 3))
+    R, Rp, Rj, Rq = rot[0], rot[1], rot[2], rot[3]
+    for r in range(3):
+        R[r, r] = 1.0
+    for i in range(n):
+        ax = _chain_frame(chain[i], q[i], R, p, Rp, Rj, Rq)
+        for r in range(3):
+            pos[i, r] = p[r]
+            axes[i, r] = R[r, ax]
+    for r in range(3):
+        pt[r] = p[r] + (R[r, 0] * tool[TOOL_TRANSLATION] + R[r, 1] * tool[TOOL_TRANSLATION + 1]
+                        + R[r, 2] * tool[TOOL_TRANSLATION + 2])
+    for i in range(n):
+        z = axes[i]
+        d0, d1, d2 = pt[0] - pos[i, 0], pt[1] - pos[i, 1], pt[2] - pos[i, 2]
+        J[0, i] = z[1] * d2 - z[2] * d1
+        J[1, i] = z[2] * d0 - z[0] * d2
+        J[2, i] = z[0] * d1 - z[1] * d0
+        for r in range(3):
+            J[3 + r, i] = z[r]
+
+
+@kernel
+def chain_jacobians(Q, chain, tool, out):
+    """:func:`chain_jacobian` at each row of Q (m, n) [rad] into out (m, 6, n), in one call."""
+    for s in range(Q.shape[0]):
+        chain_jacobian(Q[s], chain, tool, out[s])
+
+
+#: Columns of the tool frame of :func:`chain_jacobians` (12,): rotation, translation.
+TOOL_ROTATION, TOOL_TRANSLATION = 0, 9
 
 
 @kernel
@@ -1245,6 +1389,45 @@ def filter_state_code(x, P, rel_tol):
                 return 1
     return 2
 
+
+
+#: Codes of :func:`ekf_health`: the filter is healthy; its state or covariance is not finite
+#: (reset it); its covariance is not symmetric positive-definite, or its update was skipped
+#: (repair it); its windowed NIS is above the bound (divergence).
+HEALTH_OK, HEALTH_RESET, HEALTH_REPAIR, HEALTH_DIVERGENCE = 0, 1, 2, 3
+
+
+@kernel
+def ekf_health(x, P, update_ok, nis, window, state, sample_cap, bound, rel_tol):
+    """The health test of an EKF after its step (:class:`.safety.EkfHealth`, whose docstring
+    says what each test means): the :data:`HEALTH_OK`, ... code of the filter's posterior x
+    (n,), P (n, n) (:func:`filter_state_code` with ``rel_tol``), its ``update_ok`` and its NIS.
+    A finite, positive-definite filter with an update pushes ``min(nis, sample_cap)`` (a NaN:
+    sample_cap) into the NIS window: ``window`` (m,), the last m values, and ``state`` (3,)
+    = [their sum, the next index, the count of values since the last clear], updated in place
+    (the sum summed again from the window at each wrap, so that it does not drift); the code is
+    :data:`HEALTH_DIVERGENCE` when the window is full and its sum above ``bound``."""
+    code = filter_state_code(x, P, rel_tol)
+    if code == 1:
+        return HEALTH_RESET
+    if not update_ok or code == 2:
+        return HEALTH_REPAIR
+    value = nis if nis < sample_cap else sample_cap
+    m = window.shape[0]
+    i = int(state[1])
+    state[0] += value - window[i]
+    window[i] = value
+    i = (i + 1) % m
+    state[1] = i
+    if i == 0:
+        total = 0.0
+        for v in window:
+            total += v
+        state[0] = total
+    state[2] += 1.0
+    if state[2] >= m and state[0] > bound:
+        return HEALTH_DIVERGENCE
+    return HEALTH_OK
 
 @kernel
 def shifted_gram(J, shift):

@@ -22,10 +22,9 @@ a :class:`.faults.FaultCounter`), never logged: a caller reports them at its own
 
 from __future__ import annotations
 
-import itertools
-
 import numpy as np
 
+from . import kernels
 from .controller import wrench_from_joint_torques, wrenches_from_joint_torques
 from .faults import FaultCounter
 from .observers import REFERENCE, Observer
@@ -36,6 +35,12 @@ from .safety import EkfHealth, JointStateGate
 RESTART = "restart"
 RESTART_REASON = ("joint states resume after a gap: observer restarted at the measurement, "
                   "tau_ext kept")
+
+
+def _rows(a: np.ndarray) -> np.ndarray:
+    """``a`` as C-contiguous float64 rows (the compiled replay's layout; a copy only if it is
+    not)."""
+    return np.ascontiguousarray(a, dtype=np.float64)
 
 
 class Estimate:
@@ -187,27 +192,47 @@ class ObserverPipeline:
         """
         n = len(q)
         tau = np.empty((n, 7))
-        Js = np.empty((n, 6, 7)) if wrench else None  # the wrenches in one call after the loop
         obs, health, faults = self.observer, self.health, self.faults
+        q, qd = _rows(q), _rows(qd)
         rows = reference if self._takes_reference else effort
+        # The input sample k takes: the reference of sample k - 1 (sample 0 none), the effort
+        # of sample k.
         if rows is None:
-            inputs = itertools.repeat(None, n)
-        elif self._takes_reference:  # sample k takes row k - 1
-            inputs = itertools.chain((None,), rows[:n - 1])
+            inputs = None
+        elif self._takes_reference:
+            inputs = _rows(np.concatenate((rows[:1], rows[:n - 1]))) if n else _rows(rows[:0])
         else:
-            inputs = rows[:n]
-        step, check, jacobian = obs.step, None if health is None else health.check, \
-            self.kinematics.jacobian
-        for k, (qk, qdk, u) in enumerate(zip(q, qd, inputs, strict=True)):
-            te = step(qdk, qk, u) if obs.initialized else obs.reset(qdk, qk, u)
-            if check is not None:
-                reason = check(obs.filter, qdk, qk)
+            inputs = _rows(rows[:n])
+        replay = health is not None and inputs is not None
+        k = 0
+        while k < n:
+            qk, qdk = q[k], qd[k]
+            if replay and obs.initialized:
+                # The compiled run of the samples from k on; back here at a recovery.
+                stopped = obs.replay(qd, q, inputs, k, n, health, tau)
+                if stopped is None:
+                    replay = False
+                else:
+                    k, code = stopped
+                    if k == n:
+                        break
+                    qk, qdk = q[k], qd[k]
+                    if code != kernels.DYNAMICS_REFUSED:
+                        reason = health.recover(obs.filter, code, qdk, qk)
+                        faults.count(health.kind, reason)
+                        tau[k] = obs.current(qk, qdk)
+                        k += 1
+                        continue
+            u = None if inputs is None or (self._takes_reference and k == 0) else inputs[k]
+            te = obs.step(qdk, qk, u) if obs.initialized else obs.reset(qdk, qk, u)
+            if health is not None:
+                reason = health.check(obs.filter, qdk, qk)
                 if reason is not None:
                     faults.count(health.kind, reason)
                     te = obs.current(qk, qdk)
             tau[k] = te
-            if Js is not None:
-                Js[k] = jacobian(qk)
+            k += 1
+        Js = self.kinematics.jacobians(q) if wrench else None
         out = None if Js is None else wrenches_from_joint_torques(Js, tau)
         self.samples += n
         if n:

@@ -133,6 +133,13 @@ class Observer(Protocol):
     def set_config(self, config) -> None:
         """New parameters (the observer's config group, :mod:`.params`), the state kept."""
 
+    def replay(self, qd: np.ndarray, q: np.ndarray, u: np.ndarray, start: int, stop: int,
+               health, tau: np.ndarray) -> tuple[int, int] | None:
+        """Samples ``start .. stop - 1`` of a recording with the health test in one compiled
+        call (:meth:`.ekf.JointTorqueEKF.run`, which says what it takes and returns; row k of u
+        is the input sample k takes), or None where this observer has none (then the pipeline
+        steps each sample)."""
+
     def diagnostics(self) -> np.ndarray:
         """What the observer has to say of its last step: for the EKFs (3,) [|innovation of qd|
         [rad/s], |innovation of q| [rad], NIS [-]], else empty (0,)."""
@@ -157,6 +164,9 @@ class _KalmanObserver:
 
     def current(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
         return self.filter.tau_ext
+
+    def replay(self, qd, q, u, start, stop, health, tau):
+        return self.filter.run(qd, q, u, start, stop, health, tau)
 
     def diagnostics(self) -> np.ndarray:
         kf, d = self.filter, self._diagnostics
@@ -227,6 +237,11 @@ class PaperEkfObserver(_KalmanObserver):
         te = self.filter.tau_ext
         return te if self.correction is None else te - self.correction(q, qd)
 
+    def replay(self, qd, q, u, start, stop, health, tau):
+        # The compensation error's correction is Python's: each sample stepped then.
+        return None if self.correction is not None else \
+            self.filter.run(qd, q, u, start, stop, health, tau)
+
 
 class CommandedEkfObserver(_KalmanObserver):
     """The commanded-torque EKF (:class:`.ekf_commanded.CommandedTorqueEKF`), input the joint
@@ -281,6 +296,9 @@ class MomentumBankObserver:
 
     def current(self, q, qd):
         return self.momentum.r[0]
+
+    def replay(self, qd, q, u, start, stop, health, tau):
+        return None
 
     def set_config(self, config) -> None:
         """New ``k_o`` of row 0 (the sweep's rows kept)."""

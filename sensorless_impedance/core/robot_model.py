@@ -124,6 +124,18 @@ def friction_derivative(qd: np.ndarray, scale: float | np.ndarray = 1.0) -> np.n
 _REVOLUTE_AXES = {"JointModelRX": 0, "JointModelRY": 1, "JointModelRZ": 2}
 
 
+def tool_parameters(model: pin.Model, frame_id: int) -> np.ndarray | None:
+    """The frame ``frame_id``'s placement in its joint's frame as :func:`.kernels.
+    chain_jacobians` takes it (12,), when that joint is the last of the chain; else None."""
+    frame = model.frames[frame_id]
+    if frame.parentJoint != model.njoints - 1:
+        return None
+    tool = np.zeros(12)
+    tool[kernels.TOOL_ROTATION:kernels.TOOL_ROTATION + 9] = frame.placement.rotation.ravel()
+    tool[kernels.TOOL_TRANSLATION:kernels.TOOL_TRANSLATION + 3] = frame.placement.translation
+    return tool
+
+
 def chain_parameters(model: pin.Model) -> np.ndarray | None:
     """The rows of :func:`.kernels.chain_dynamics` (nv, ``kernels.CHAIN_WIDTH``) for a Pinocchio
     model whose joints form a serial chain (joint i's parent is i - 1, the first's the base) of
@@ -208,6 +220,9 @@ class RobotModel:
         #: The model's gravitational acceleration in the base frame (3,) [m/s^2], as the chain
         #: kernels take it.
         self.gravity_vector = np.array(self.model.gravity.linear, dtype=float)
+        #: The TCP frame in the last joint's frame for :func:`.kernels.chain_jacobians` (12,),
+        #: or None (no chain, or a TCP on another link: then :meth:`jacobians` uses Pinocchio).
+        self.tool = None if self.chain is None else tool_parameters(self.model, self.tcp_id)
 
     # --- dynamics -----------------------------------------------------------------------
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
@@ -268,6 +283,21 @@ class RobotModel:
         return pin.computeFrameJacobian(
             self.model, self.data, q, self.tcp_id, pin.LOCAL_WORLD_ALIGNED
         ).copy()
+
+    def jacobians(self, q: np.ndarray) -> np.ndarray:
+        """:meth:`jacobian` at each row of q (N, 7) [rad]: (N, 6, 7), a new array. By the
+        compiled :func:`.kernels.chain_jacobians` in one call where :attr:`chain` and
+        :attr:`tool` qualify (the same Jacobian by another evaluation: equal to
+        :meth:`jacobian`'s to rounding, a few 1e-16), else by :meth:`jacobian` row by row."""
+        out = np.empty((len(q), 6, N_JOINTS))
+        if self.tool is not None:
+            kernels.chain_jacobians(np.ascontiguousarray(q, dtype=np.float64), self.chain,
+                                    self.tool, out)
+            return out
+        for k, qk in enumerate(q):
+            out[k] = pin.computeFrameJacobian(self.model, self.data, qk, self.tcp_id,
+                                              pin.LOCAL_WORLD_ALIGNED)
+        return out
 
     def pose_and_jacobian(self, q: np.ndarray):
         """(p (3,), R (3, 3), J (6, 7)) of the TCP with one kinematics pass."""

@@ -265,10 +265,12 @@ class EkfHealth:
         self.bound = scale * chi2_quantile(1.0 - false_alarm, self.window * nz)
         self.sample_cap = scale * chi2_quantile(1.0 - false_alarm, nz)
         self.min_eigenvalue = min_eigenvalue
-        self._nis = np.zeros(self.window)
-        self._sum = 0.0  # of _nis, kept as samples come (recomputed once per window: no drift)
-        self._i = 0
-        self._n = 0
+        #: Symmetry tolerance of the covariance test, relative to max |P| (at least 1).
+        self.rel_tol = 1e-9
+        #: The NIS window (:func:`.kernels.ekf_health`): the last ``window`` capped NIS values,
+        #: and [their sum, the next index, the count since the last clear].
+        self.nis_window = np.zeros(self.window)
+        self.window_state = np.zeros(3)
         self.divergences = 0
         self.repairs = 0
         self.resets = 0
@@ -279,19 +281,30 @@ class EkfHealth:
     def windowed_nis(self) -> float:
         """Sum of the NIS over the window, each sample capped at ``sample_cap`` (fewer samples
         before the window is full)."""
-        return self._sum
+        return float(self.window_state[0])
+
+    def code(self, kf) -> int:
+        """The health code (:data:`.kernels.HEALTH_OK`, ...) of ``kf`` after its step, its NIS
+        taken into the window (one compiled call, :func:`.kernels.ekf_health`)."""
+        return kernels.ekf_health(kf.x, kf.P, kf.update_ok, kf.nis, self.nis_window,
+                                  self.window_state, self.sample_cap, self.bound, self.rel_tol)
 
     def check(self, kf, qd: np.ndarray, q: np.ndarray) -> str | None:
         """Check ``kf`` after its step with measurement (qd, q); recover it in place if needed.
         Returns the reason of a recovery (None if the filter is healthy)."""
-        code = kernels.filter_state_code(kf.x, kf.P, 1e-9)  # one compiled pass
-        if code == 1:
+        code = self.code(kf)
+        return None if code == kernels.HEALTH_OK else self.recover(kf, code, qd, q)
+
+    def recover(self, kf, code: int, qd: np.ndarray, q: np.ndarray) -> str:
+        """Recover ``kf`` in place from the health ``code`` (not OK) :meth:`code` gave after its
+        step with measurement (qd, q); returns the reason."""
+        if code == kernels.HEALTH_RESET:
             kf.reset(qd, q)
             self.resets += 1
             self._clear()
             return self._say("reset", "state or covariance not finite: filter reset at the "
                              "measurement")
-        if not kf.update_ok or code == 2:
+        if code == kernels.HEALTH_REPAIR:
             P = 0.5 * (kf.P + kf.P.T)
             w, V = np.linalg.eigh(P)
             kf.P = (V * np.maximum(w, self.min_eigenvalue)) @ V.T
@@ -301,30 +314,17 @@ class EkfHealth:
                 else "covariance not symmetric positive-definite"
             return self._say("repair",
                              f"{what}: covariance repaired (min eigenvalue {w.min():.3g})")
-        nis = kf.nis
-        value = nis if nis < self.sample_cap else self.sample_cap  # NaN: the cap
-        i = self._i
-        self._sum += value - self._nis.item(i)
-        self._nis[i] = value
-        self._i = (i + 1) % self.window
-        if self._i == 0:
-            self._sum = float(self._nis.sum())
-        self._n += 1
-        if self._n >= self.window:
-            total = self.windowed_nis
-            if total > self.bound:
-                kf.reset_tau_ext()
-                self.divergences += 1
-                self._clear()
-                return self._say("divergence",
-                                 f"NIS over the last {self.window} samples {total:.4g} > "
-                                 f"{self.bound:.4g}: divergence, tau_ext and its covariance reset")
-        return None
+        total = self.windowed_nis
+        kf.reset_tau_ext()
+        self.divergences += 1
+        self._clear()
+        return self._say("divergence",
+                         f"NIS over the last {self.window} samples {total:.4g} > "
+                         f"{self.bound:.4g}: divergence, tau_ext and its covariance reset")
 
     def _clear(self) -> None:
-        self._nis[:] = 0.0
-        self._sum = 0.0
-        self._n = 0
+        self.nis_window[:] = 0.0
+        self.window_state[:] = 0.0
 
     def _say(self, kind: str, reason: str) -> str:
         self.kind = kind

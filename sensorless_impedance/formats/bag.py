@@ -39,6 +39,7 @@ No rclpy import here: the ROS-free runner uses this module.
 from __future__ import annotations
 
 import contextlib
+import functools
 import operator
 import struct
 from collections.abc import Iterable, Mapping
@@ -517,7 +518,6 @@ def read_bag(
             f"{path}: no topic {sorted(wanted - acc.keys())} in the bag; topics: {sorted(acc)}"
         )
     bag = Bag(metadata=metadata)
-    stores: dict[tuple[str, str], InstalledTypes] = {}  # one per (type, schema text)
     for topic, a in acc.items():
         bag.types[topic] = a.msg_type
         bag.counts[topic] = a.count
@@ -527,12 +527,7 @@ def read_bag(
             continue
         log_time_ns, matrix, payloads = a.rows()
         # Layouts the fast decoders do not take are read with the bag's own definition.
-        key = (a.msg_type, a.schema)
-        types = stores.get(key)
-        if types is None:
-            types = stores[key] = InstalledTypes(
-                lambda t, a=a: a.schema if a.schema and t == a.msg_type
-                else interfaces.ros2msg_schema(t))
+        types = _bag_types(a.msg_type, a.schema)
         try:
             series = None
             if matrix is not None and a.msg_type in _BULK_BUILDERS:
@@ -545,6 +540,16 @@ def read_bag(
         except ValueError as err:
             raise ValueError(f"{path}: topic {topic!r}: {err}") from err
     return bag
+
+
+@functools.lru_cache(maxsize=64)
+def _bag_types(msg_type: str, schema: str) -> InstalledTypes:
+    """The decoders of a topic of ``msg_type`` whose bag stores its definition as ``schema``
+    (ros2msg text; empty: the installed one), its dependencies the installed ones: one per
+    (type, schema text) in the process, since building a type's decoders costs tens of ms and
+    a replay or a tuner reads the same kind of bag again and again."""
+    return InstalledTypes(lambda t: schema if schema and t == msg_type
+                          else interfaces.ros2msg_schema(t))
 
 
 @contextlib.contextmanager
