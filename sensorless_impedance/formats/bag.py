@@ -623,9 +623,17 @@ _MESSAGE_HEAD = 1 + 8 + 2 + 4 + 8 + 8
 _INDEX_HEAD = struct.Struct("<BQHI")  # MessageIndex: opcode, length, channel id, records length
 
 
-def _gather_u64(buf: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-    """Little-endian uint64 at each byte offset of ``buf`` (N,)."""
-    return np.lib.stride_tricks.sliding_window_view(buf, 8)[offsets].view("<u8")[:, 0]
+def _u64_column(rows: np.ndarray, start: int) -> np.ndarray:
+    """Little-endian uint64 at byte ``start`` of each row of ``rows`` (N, width) uint8: (N,)."""
+    return np.ascontiguousarray(rows[:, start:start + 8]).view("<u8")[:, 0]
+
+
+def _windows(buf: np.ndarray, width: int) -> np.ndarray:
+    """Read-only rows of ``width`` bytes of ``buf`` starting at each of its bytes (a view): the
+    rows at some offsets, fancy-indexed, copy only those."""
+    if width == 0 or buf.size < width:
+        return np.empty((max(buf.size, 0), width), np.uint8)
+    return np.lib.stride_tricks.sliding_window_view(buf, width)
 
 
 def _read_indexed(
@@ -684,6 +692,8 @@ def _chunk_blocks(stream, chunk_index: ChunkIndex, picked: dict):
     chunk = Chunk.read(ReadDataStream(stream))
     data_stream, size = get_chunk_data_stream(chunk)
     buf = np.frombuffer(data_stream.read(size), np.uint8)
+    heads = _windows(buf, _MESSAGE_HEAD)  # one view a chunk, shared by its channels
+    payload_windows: dict[int, np.ndarray] = {}  # by payload length
     out = []
     for cid in wanted:
         stream.seek(chunk_index.message_index_offsets[cid])
@@ -694,18 +704,22 @@ def _chunk_blocks(stream, chunk_index: ChunkIndex, picked: dict):
         if offsets.size == 0:
             continue
         offsets.sort(kind="stable")  # file order
-        if offsets[-1] + _MESSAGE_HEAD > buf.size or np.any(buf[offsets] != _MESSAGE_OPCODE):
+        if offsets[-1] + _MESSAGE_HEAD > buf.size:
             return None
-        sizes = _gather_u64(buf, offsets + 1).astype(np.int64) - (_MESSAGE_HEAD - 9)
-        log_times = _gather_u64(buf, offsets + 15).astype(np.int64)
-        publish_times = _gather_u64(buf, offsets + 23)
+        head = heads[offsets]  # (n, _MESSAGE_HEAD): each message record's head
+        if np.any(head[:, 0] != _MESSAGE_OPCODE):
+            return None
+        sizes = _u64_column(head, 1).astype(np.int64) - (_MESSAGE_HEAD - 9)
+        log_times = _u64_column(head, 15).astype(np.int64)
+        publish_times = _u64_column(head, 23)
         if np.any(sizes < 0) or np.any(offsets + _MESSAGE_HEAD + sizes > buf.size):
             return None
         start = offsets + _MESSAGE_HEAD
         if np.all(sizes == sizes[0]):  # rows of a read-only sliding window: one copy a row
             width = int(sizes[0])
-            window = np.lib.stride_tricks.sliding_window_view(buf, width) if width else \
-                np.empty((buf.size, 0), np.uint8)
+            window = payload_windows.get(width)
+            if window is None:
+                window = payload_windows[width] = _windows(buf, width)
             payloads = window[start]
         else:
             payloads = [buf[b:b + k].tobytes() for b, k in zip(start, sizes, strict=True)]
