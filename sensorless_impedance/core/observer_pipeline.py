@@ -178,8 +178,12 @@ class ObserverPipeline:
             reference: np.ndarray | None = None, *, wrench: bool = True
             ) -> tuple[np.ndarray, np.ndarray | None]:
         """:meth:`step` over a recording of valid, gap-free samples, the loop in one place (the
-        replay of a bag and the tuner call it; the numbers are those of :meth:`step` one sample
-        at a time).
+        replay of a bag and the tuner call it). The observer's estimates are those of
+        :meth:`step` one sample at a time, bit for bit: an EKF with a compiled run
+        (:meth:`.observers.Observer.replay`) runs every sample in one call and comes back here
+        only at a recovery of its health monitor. The wrenches follow the loop, the Jacobians
+        of every sample in one call (:meth:`.robot_model.RobotModel.jacobians`) and the
+        wrenches in another: :meth:`step`'s to rounding.
 
         Args:
             q, qd: (N, 7) [rad], [rad/s]; effort: (N, 7) [Nm] or None (as in :meth:`step`).
