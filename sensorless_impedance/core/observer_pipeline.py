@@ -211,7 +211,7 @@ class ObserverPipeline:
         k = 0
         while k < n:
             qk, qdk = q[k], qd[k]
-            if replay and obs.initialized:
+            if replay and obs.initialized and (k or not self._takes_reference):
                 # The compiled run of the samples from k on; back here at a recovery.
                 stopped = obs.replay(qd, q, inputs, k, n, health, tau)
                 if stopped is None:

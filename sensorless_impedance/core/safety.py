@@ -323,8 +323,10 @@ class EkfHealth:
                          f"{self.bound:.4g}: divergence, tau_ext and its covariance reset")
 
     def _clear(self) -> None:
+        """Empty the window (its sum and count; the next index goes on)."""
         self.nis_window[:] = 0.0
-        self.window_state[:] = 0.0
+        self.window_state[0] = 0.0
+        self.window_state[2] = 0.0
 
     def _say(self, kind: str, reason: str) -> str:
         self.kind = kind
