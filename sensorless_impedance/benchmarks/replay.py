@@ -108,19 +108,14 @@ def run_replay_benchmark(bag: str | Path | None = None, seconds: float | None = 
             raise ValueError(f"{path}: fewer than 2 joint states, nothing to replay")
         duration = float(stamps[-1] - stamps[0]) * 1e-9 + float(np.median(np.diff(stamps))) * 1e-9
         _warm_up(path, observers)
-        wall: dict = {"observe": {}, "observe_command": {}}
-        cpu: dict = {"observe": {}, "observe_command": {}}
+        # (wall, cpu) [s] of every run: by observer for the observe steps, a list for analyze
         runs: dict = {"observe": {}, "observe_command": {}, "analyze": []}
 
         def timed(kind, name, fn, *args):
             t0, c0 = time.perf_counter(), time.process_time()
             fn(*args)
-            wall_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
-            walls, cpus = (wall, cpu) if name is None else (wall[kind], cpu[kind])
-            key = kind if name is None else name
-            (runs[kind] if name is None else runs[kind].setdefault(name, [])).append(wall_s)
-            if key not in walls or wall_s < walls[key]:
-                walls[key], cpus[key] = wall_s, cpu_s
+            run = (time.perf_counter() - t0, time.process_time() - c0)
+            (runs[kind] if name is None else runs[kind].setdefault(name, [])).append(run)
 
         for _ in range(repeat):
             for name in observers:
@@ -130,6 +125,15 @@ def run_replay_benchmark(bag: str | Path | None = None, seconds: float | None = 
                     timed("observe_command", name, observe_bag, path, name, out)
                     shutil.rmtree(out, ignore_errors=True)
             timed("analyze", None, analyze_bag, path)
+
+    def of_fastest(column: int, kind: str):
+        """Column 0 (wall) or 1 (CPU) of each step's fastest run."""
+        if kind == "analyze":
+            return min(runs[kind])[column]
+        return {name: min(r)[column] for name, r in runs[kind].items()}
+
+    kinds = ("observe", "observe_command", "analyze")
+    wall = {kind: of_fastest(0, kind) for kind in kinds}
     return {
         "bag": str(bag) if bag is not None else f"paper scenario, {duration:.3f} s (recorded)",
         "duration_s": duration,
@@ -140,8 +144,10 @@ def run_replay_benchmark(bag: str | Path | None = None, seconds: float | None = 
                                             for k, v in wall["observe_command"].items()},
         "analyze_realtime_factor": duration / wall["analyze"],
         "wall_s": wall,
-        "cpu_s": cpu,
-        "wall_s_runs": runs,
+        "cpu_s": {kind: of_fastest(1, kind) for kind in kinds},
+        "wall_s_runs": {"analyze": [w for w, _ in runs["analyze"]],
+                        **{kind: {name: [w for w, _ in r] for name, r in runs[kind].items()}
+                           for kind in kinds[:2]}},
     }
 
 

@@ -711,10 +711,9 @@ def chain_jacobian(q, chain, tool, J):
     """The Jacobian (6, n) [linear; angular] of a point fixed to the last link of a revolute
     chain at q (n,) [rad], in base-frame axes at that point (Pinocchio's
     ``computeFrameJacobian`` with ``LOCAL_WORLD_ALIGNED``), into J (6, n). chain as in
-    :func:`chain_dynamics`; tool (12,) the point's frame in the last joint's frame: rotation
-    (row-major) and translation [m] (:data:`TOOL_ROTATION`, :data:`TOOL_TRANSLATION`; only the
-    translation moves the point). Column i is ``(z_i x (p_tool - p_i), z_i)`` for joint i's
-    axis z_i through its origin p_i."""
+    :func:`chain_dynamics`; tool (3,) the point in the last joint's frame [m] (a frame's
+    orientation does not change its point's Jacobian in base-frame axes). Column i is
+    ``(z_i x (p_tool - p_i), z_i)`` for joint i's axis z_i through its origin p_i."""
     n = q.shape[0]
     vec = np.empty((2, n, 3))
     pos, axes = vec[0], vec[1]
@@ -730,8 +729,7 @@ def chain_jacobian(q, chain, tool, J):
             pos[i, r] = p[r]
             axes[i, r] = R[r, ax]
     for r in range(3):
-        pt[r] = p[r] + (R[r, 0] * tool[TOOL_TRANSLATION] + R[r, 1] * tool[TOOL_TRANSLATION + 1]
-                        + R[r, 2] * tool[TOOL_TRANSLATION + 2])
+        pt[r] = p[r] + R[r, 0] * tool[0] + R[r, 1] * tool[1] + R[r, 2] * tool[2]
     for i in range(n):
         z = axes[i]
         d0, d1, d2 = pt[0] - pos[i, 0], pt[1] - pos[i, 1], pt[2] - pos[i, 2]
@@ -748,9 +746,6 @@ def chain_jacobians(Q, chain, tool, out):
     for s in range(Q.shape[0]):
         chain_jacobian(Q[s], chain, tool, out[s])
 
-
-#: Columns of the tool frame of :func:`chain_jacobians` (12,): rotation, translation.
-TOOL_ROTATION, TOOL_TRANSLATION = 0, 9
 
 
 @kernel
@@ -811,18 +806,13 @@ def _chain_inverse_mass(chain, sv, sw, mc, hc, Ioc, fl, fa, Binv):
 
 
 @kernel
-def _chain_motion(qd, gravity, sv, sw, mass, h, Io, vv, vw, uv, uw, Hv, Hw, Av, Aw,
-                  dh, dIo):
+def _chain_motion(qd, gravity, sv, sw, mass, h, Io, vv, vw, uv, uw, Hv, Hw, Av, Aw):
     """The velocity terms of each link k of a revolute chain in motion (the links of
     :func:`_chain_links`, qd (n,) [rad/s], gravity (3,) [m/s^2]), rows of (n, 3) arrays: its
     velocity ``v_k = sum_{l <= k} S_l qd_l`` (vv, vw), ``u_k = S_k x v_k`` (uv, uw), its momentum
-    ``H_k = I_k v_k`` (Hv, Hw), its acceleration at qdd = 0, ``A_k = a_g - sum_{l <= k} u_l qd_l``
-    with ``a_g = (-gravity, 0)`` (Av, Aw), and the time derivative of its inertia
-    ``dI_k/dt = v_k x* I_k - I_k v_k x``, a symmetric spatial inertia of zero mass: first moment
-    ``dh = m v + w x h`` (n, 3) and rotational part ``dIo = [w x, Io] + 2 (h . v) 1 - v h^T -
-    h v^T`` (n, 3, 3), for ``v_k = (v, w)``."""
+    ``H_k = I_k v_k`` (Hv, Hw) and its acceleration at qdd = 0, ``A_k = a_g - sum_{l <= k} u_l
+    qd_l`` with ``a_g = (-gravity, 0)`` (Av, Aw)."""
     n = qd.shape[0]
-    W = np.zeros((3, 3))
     for k in range(n):
         for r in range(3):
             vv[k, r] = (vv[k - 1, r] if k > 0 else 0.0) + sv[k, r] * qd[k]
@@ -832,6 +822,16 @@ def _chain_motion(qd, gravity, sv, sw, mass, h, Io, vv, vw, uv, uw, Hv, Hw, Av, 
             Av[k, r] = (Av[k - 1, r] if k > 0 else -gravity[r]) - uv[k, r] * qd[k]
             Aw[k, r] = (Aw[k - 1, r] if k > 0 else 0.0) - uw[k, r] * qd[k]
         _inertia_times(mass[k], h[k], Io[k], vv[k], vw[k], Hv[k], Hw[k])
+
+
+@kernel
+def _chain_inertia_rates(vv, vw, mass, h, Io, dh, dIo):
+    """The time derivative of each link's inertia (its velocity ``v_k = (v, w)`` in vv, vw
+    (n, 3), its inertia as :func:`_chain_links` writes it), ``dI_k/dt = v_k x* I_k - I_k v_k x``:
+    a symmetric spatial inertia of zero mass, first moment ``dh = m v + w x h`` (n, 3) and
+    rotational part ``dIo = [w x, Io] + 2 (h . v) 1 - v h^T - h v^T`` (n, 3, 3)."""
+    W = np.zeros((3, 3))
+    for k in range(mass.shape[0]):
         v, w, hk, Ik = vv[k], vw[k], h[k], Io[k]
         dh[k, 0] = mass[k] * v[0] + w[1] * hk[2] - w[2] * hk[1]
         dh[k, 1] = mass[k] * v[1] + w[2] * hk[0] - w[0] * hk[2]
@@ -861,12 +861,12 @@ def chain_aba_derivatives(q, qd, tau, chain, gravity, a, Binv, da_dq, da_dv):
     ``model.gravity.linear``); a [rad/s^2], Binv [1/(kg m^2)], da_dq [1/s^2], da_dv [1/s].
 
     In the base frame, spatial vectors at its origin, with the links' terms of
-    :func:`_chain_links` and :func:`_chain_motion`: the accelerations ``A_k += sum_{l <= k} S_l
-    a_l``, the forces ``f_k = I_k A_k + v_k x* H_k`` and the suffix sums ``F``, ``Hc``, ``Ic``,
-    ``Bc`` of f, H, I and dI/dt over links i..n-1. RNEA is ``tau_i = S_i . F_i + armature_i
-    a_i``. Turning joint j turns every link k >= j about ``S_j`` (each of their motion, force
-    and inertia by ``S_j x``), but for the parts of v_k and A_k that come from the joints up to
-    j; with ``w_j = S_j x A_j + v_j x u_j`` that gives
+    :func:`_chain_links`, :func:`_chain_motion` and :func:`_chain_inertia_rates`: the
+    accelerations ``A_k += sum_{l <= k} S_l a_l``, the forces ``f_k = I_k A_k + v_k x* H_k`` and
+    the suffix sums ``F``, ``Hc``, ``Ic``, ``Bc`` of f, H, I and dI/dt over links i..n-1. RNEA
+    is ``tau_i = S_i . F_i + armature_i a_i``. Turning joint j turns every link k >= j about
+    ``S_j`` (each of their motion, force and inertia by ``S_j x``), but for the parts of v_k and
+    A_k that come from the joints up to j; with ``w_j = S_j x A_j + v_j x u_j`` that gives
 
         d tau_i / d q_j  = -(Ic_i S_i) . w_j + (S_i x* Hc_i - Bc_i S_i) . u_j    for j <= i,
                          =  S_i . (S_j x* F_j - Ic_j w_j - u_j x* Hc_j - Bc_j u_j)  for j > i,
@@ -887,8 +887,8 @@ def chain_aba_derivatives(q, qd, tau, chain, gravity, a, Binv, da_dq, da_dv):
     motion = np.empty((10, n, 3))
     vv, vw, uv, uw = motion[0], motion[1], motion[2], motion[3]
     Hv, Hw, Av, Aw, dh, dhc = motion[4], motion[5], motion[6], motion[7], motion[8], motion[9]
-    _chain_motion(qd, gravity, sv, sw, mass, h, Io, vv, vw, uv, uw, Hv, Hw, Av, Aw, dh,
-                  dIo)
+    _chain_motion(qd, gravity, sv, sw, mass, h, Io, vv, vw, uv, uw, Hv, Hw, Av, Aw)
+    _chain_inertia_rates(vv, vw, mass, h, Io, dh, dIo)
     zero = np.zeros(n)
     _chain_composites(zero, dh, dIo, zero, dhc, dIoc)
     # The bias forces and torques n = C qd + g (RNEA at a = 0), the momenta's suffix sums.
@@ -1005,15 +1005,13 @@ def chain_momentum(q, qd, chain, gravity, p, beta):
     n = q.shape[0]
     links = np.empty((3, n, 3))
     sv, sw, h = links[0], links[1], links[2]
-    inertias = np.empty((2, n, 3, 3))
-    Io, dIo = inertias[0], inertias[1]
+    Io = np.empty((n, 3, 3))
     mass = np.empty(n)
     _chain_links(q, chain, sv, sw, mass, h, Io)
-    motion = np.empty((9, n, 3))
+    motion = np.empty((8, n, 3))
     vv, vw, uv, uw = motion[0], motion[1], motion[2], motion[3]
-    Hv, Hw, Av, Aw, dh = motion[4], motion[5], motion[6], motion[7], motion[8]
-    _chain_motion(qd, gravity, sv, sw, mass, h, Io, vv, vw, uv, uw, Hv, Hw, Av, Aw, dh,
-                  dIo)
+    Hv, Hw, Av, Aw = motion[4], motion[5], motion[6], motion[7]
+    _chain_motion(qd, gravity, sv, sw, mass, h, Io, vv, vw, uv, uw, Hv, Hw, Av, Aw)
     sums = np.zeros((5, 3))
     Hl, Ha, hg, gl, ga = sums[0], sums[1], sums[2], sums[3], sums[4]
     mg = 0.0

@@ -125,15 +125,13 @@ _REVOLUTE_AXES = {"JointModelRX": 0, "JointModelRY": 1, "JointModelRZ": 2}
 
 
 def tool_parameters(model: pin.Model, frame_id: int) -> np.ndarray | None:
-    """The frame ``frame_id``'s placement in its joint's frame as :func:`.kernels.
-    chain_jacobians` takes it (12,), when that joint is the last of the chain; else None."""
+    """The origin of frame ``frame_id`` in its joint's frame (3,) [m], as
+    :func:`.kernels.chain_jacobians` takes it, when that joint is the last of the chain; else
+    None."""
     frame = model.frames[frame_id]
     if frame.parentJoint != model.njoints - 1:
         return None
-    tool = np.zeros(12)
-    tool[kernels.TOOL_ROTATION:kernels.TOOL_ROTATION + 9] = frame.placement.rotation.ravel()
-    tool[kernels.TOOL_TRANSLATION:kernels.TOOL_TRANSLATION + 3] = frame.placement.translation
-    return tool
+    return np.array(frame.placement.translation, dtype=float)
 
 
 def chain_parameters(model: pin.Model) -> np.ndarray | None:
@@ -220,7 +218,7 @@ class RobotModel:
         #: The model's gravitational acceleration in the base frame (3,) [m/s^2], as the chain
         #: kernels take it.
         self.gravity_vector = np.array(self.model.gravity.linear, dtype=float)
-        #: The TCP frame in the last joint's frame for :func:`.kernels.chain_jacobians` (12,),
+        #: The TCP in the last joint's frame for :func:`.kernels.chain_jacobians` (3,) [m],
         #: or None (no chain, or a TCP on another link: then :meth:`jacobians` uses Pinocchio).
         self.tool = None if self.chain is None else tool_parameters(self.model, self.tcp_id)
 
@@ -295,8 +293,7 @@ class RobotModel:
                                     self.tool, out)
             return out
         for k, qk in enumerate(q):
-            out[k] = pin.computeFrameJacobian(self.model, self.data, qk, self.tcp_id,
-                                              pin.LOCAL_WORLD_ALIGNED)
+            out[k] = self.jacobian(qk)
         return out
 
     def pose_and_jacobian(self, q: np.ndarray):
